@@ -1,0 +1,1 @@
+"""Benchmarks (``doughlab bench ...``): each measures, prints a table and writes JSON."""

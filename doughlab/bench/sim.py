@@ -1,0 +1,133 @@
+"""`doughlab bench sim`: forward speed, gradient cost and gradient memory of the MPM engine.
+
+The scene is a block of dough on the floor under a rolling pin that rolls and presses (the dough
+task's regime). Forward speed counts substeps of ``MPMSim.step``; the gradient is a whole episode of
+``substeps`` substeps through :func:`doughlab.sim.simulate` with checkpoints every
+``segment`` substeps, and ``grad_over_forward`` = (forward + backward time) / forward time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
+
+
+@dataclass
+class SimBenchResult:
+    n_particles: int
+    grid: list[int]
+    batch: int
+    device: str
+    dtype: str
+    substeps: int
+    segment: int
+    substeps_per_s: float
+    particle_substeps_per_s: float
+    forward_episode_s: float
+    grad_episode_s: float
+    grad_over_forward: float
+    peak_rss_mb: float
+    grad_rss_increase_mb: float
+    workspace_mb: float
+    machine: str
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class _PeakRSS:
+    """Samples the process's resident memory every 2 ms while active."""
+
+    def __enter__(self):
+        self.peak, self._stop = _rss_mb(), False
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    def _run(self):
+        while not self._stop:
+            self.peak = max(self.peak, _rss_mb())
+            time.sleep(0.002)
+
+    def __exit__(self, *exc):
+        self._stop = True
+        self._t.join()
+
+
+def _scene(n: int, grid: tuple[int, int, int], batch: int, device: str | None, dtype: str, segment: int):
+    nx, ny, nz = grid
+    dx = 1.0 / max(grid)
+    wave = 74.5  # PL material
+    cfg = SimConfig(grid=grid, dx=dx, dt=min(2e-4, 0.45 * dx / wave), substeps=segment, device=device, dtype=dtype)
+    sim = MPMSim(cfg, [ToolSpec("capsule", (0.03, 0.15, 0.0), softness=666.0)], n, batch=batch)
+    g = torch.Generator().manual_seed(0)
+    floor = cfg.bound * dx
+    lo = torch.tensor([0.5 * nx * dx - 0.15, floor, 0.5 * nz * dx - 0.15])
+    ext = torch.tensor([0.3, min(0.12, (ny - 2 * cfg.bound - 4) * dx), 0.3])
+    x0 = (lo + ext * torch.rand(batch, n, 3, generator=g)).to(sim.torch_dtype).to(sim.torch_device)
+    centre = torch.tensor([[0.5 * nx * dx, floor + ext[1].item() + 0.035, 0.5 * nz * dx - 0.1]] * batch)
+    return sim, SimState.at_rest(x0), centre.to(sim.torch_dtype).to(sim.torch_device)
+
+
+def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = False):
+    a = torch.tensor([0.6, 0.1, -0.8], dtype=sim.torch_dtype, device=sim.torch_device)
+    actions = a.expand(steps, sim.B, 3).clone().requires_grad_(requires_grad)
+    pos, quat, *_ = rolling_pin_poses(centre, torch.zeros(sim.B, dtype=sim.torch_dtype, device=sim.torch_device),
+                                      actions, (0.01, 0.02, 0.002), sim.S, 0.03)
+    return actions, pos[:, :, None], quat[:, :, None]
+
+
+def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
+                  segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
+                  repeats: int = 2) -> SimBenchResult:
+    """Measure the engine; see the module docstring. Pins torch to one thread (one core)."""
+    torch.set_num_threads(1)
+    steps = max(1, substeps // segment)
+    sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment)
+    _, pos, quat = _poses(sim, centre, steps)
+    sim.set_state(state0)
+    sim.step(pos[:segment + 1], quat[:segment + 1])  # compile / load kernels
+    best_fwd = float("inf")
+    for _ in range(repeats):
+        sim.set_state(state0)
+        t0 = time.perf_counter()
+        for t in range(steps):
+            sim.step(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
+        best_fwd = min(best_fwd, time.perf_counter() - t0)
+    rss_before = _rss_mb()
+    best_grad = float("inf")
+    with _PeakRSS() as peak:
+        for _ in range(repeats):
+            actions, pos, quat = _poses(sim, centre, steps, requires_grad=True)
+            t0 = time.perf_counter()
+            xs = simulate(sim, state0, pos, quat)
+            (xs[-1, ..., 1].mean() + xs[1:, ..., 0].var()).backward()
+            best_grad = min(best_grad, time.perf_counter() - t0)
+            assert torch.isfinite(actions.grad).all()
+    total = steps * segment
+    return SimBenchResult(
+        n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, substeps=total,
+        segment=segment, substeps_per_s=total / best_fwd, particle_substeps_per_s=total * particles * batch / best_fwd,
+        forward_episode_s=best_fwd, grad_episode_s=best_grad, grad_over_forward=best_grad / best_fwd,
+        peak_rss_mb=peak.peak, grad_rss_increase_mb=peak.peak - rss_before,
+        workspace_mb=sim.memory_bytes() / 2**20, machine=f"{platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores")
+
+
+def write_result(result: SimBenchResult, path: str | Path | None) -> dict:
+    d = asdict(result)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(d, indent=2))
+    return d

@@ -1,0 +1,1 @@
+"""The ``doughlab`` command line: wiring only; every command calls a library function."""

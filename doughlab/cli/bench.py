@@ -1,0 +1,36 @@
+"""`doughlab bench ...`: benchmarks that print a table and write JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="Benchmarks (results as JSON).", no_args_is_help=True)
+
+
+def print_table(title: str, result: dict) -> None:
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in result.items():
+        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    Console().print(table)
+
+
+@app.command("sim")
+def sim(particles: int = typer.Option(5000, help="particles per scene"),
+        grid: tuple[int, int, int] = typer.Option((32, 32, 32), help="grid cells NX NY NZ"),
+        substeps: int = typer.Option(500, help="substeps of the gradient episode"),
+        segment: int = typer.Option(20, help="substeps per env step (checkpoint segment)"),
+        batch: int = typer.Option(1, help="batched scenes B"),
+        device: str = typer.Option("cpu", help="cpu | cuda"),
+        dtype: str = typer.Option("float32", help="float32 | float64"),
+        json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Forward substeps/s, particle-substeps/s, gradient/forward time ratio and peak memory."""
+    from doughlab.bench.sim import run_sim_bench, write_result
+
+    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
+    print_table("doughlab bench sim", result)

@@ -1,0 +1,13 @@
+"""Entry point of the ``doughlab`` command: one sub-command group per stage."""
+
+import typer
+
+from doughlab.cli import bench, demos
+
+app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
+                  no_args_is_help=True, pretty_exceptions_show_locals=False)
+app.add_typer(bench.app, name="bench")
+app.add_typer(demos.app, name="demos")
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,26 @@
+"""Demonstration data: a zarr store with atomic episodes, resumable parallel generation, a torch Dataset.
+
+``DemoStore`` (store.py) reads and writes the store; ``generate_episodes`` (generate.py) fills it from
+``Job`` s on any executor of :mod:`doughlab.parallel`; ``DemoDataset`` (dataset.py, imports torch) serves
+``(obs, action)`` pairs. ``synthetic.py`` holds a cheap deterministic episode function for tests.
+"""
+
+from typing import Any
+
+from doughlab.data.errors import DatasetError
+from doughlab.data.generate import EpisodeResult, GenerationError, Job, generate_episodes, job_fingerprint
+from doughlab.data.store import FORMAT_VERSION, REQUIRED_ARRAYS, DemoStore, Episode, episode_digest, read_header
+
+__all__ = [
+    "FORMAT_VERSION", "REQUIRED_ARRAYS", "SEED_ACTION_NOISE_STD", "DatasetError", "DemoDataset", "DemoStore",
+    "Episode", "EpisodeResult", "GenerationError", "Job", "episode_digest", "generate_episodes",
+    "job_fingerprint", "read_header",
+]
+
+
+def __getattr__(name: str) -> Any:  # DemoDataset imports torch: load it only when asked for
+    if name in ("DemoDataset", "SEED_ACTION_NOISE_STD"):
+        from doughlab.data import dataset
+
+        return getattr(dataset, name)
+    raise AttributeError(f"module 'doughlab.data' has no attribute {name!r}")

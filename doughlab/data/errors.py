@@ -1,0 +1,8 @@
+"""Errors of the data layer."""
+
+
+class DatasetError(RuntimeError):
+    """A demonstration store is missing, corrupt, locked, or from another format version.
+
+    The message always names the store's path and the problem.
+    """

@@ -1,0 +1,340 @@
+"""The common policy interface, observation specs, normalization and checkpoint I/O.
+
+A policy is an ``nn.Module`` that
+
+- ``predict(obs_batch) -> actions (B, A)``: numpy in → numpy out, torch in → torch out; accepts a
+  vector batch ``(B, D)`` or a point-cloud dict ``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,7)}``
+  (an unbatched observation gives an unbatched action);
+- ``loss(obs, action) -> (loss, metrics)``: the training objective on a raw (unnormalized) batch;
+- ``save(dir)`` / :func:`load_policy` ``(dir)``: a checkpoint directory holding ``model.safetensors``
+  (weights), ``config.json`` (format, version, kind, observation spec, hyper-parameters) and
+  ``normalization.json`` (statistics). Loading a checkpoint of another kind or format version raises
+  :class:`CheckpointError`.
+
+Normalization (:class:`Normalizer`): actions map to [−1, 1] with bounds = data min/max ± 5 % of the range
+(IBC); vector observations are standardized per dimension; point clouds (observed and goal) and the tool
+position are centred on the dataset's mean point and divided by one isotropic scale (geometry is kept),
+the tool's remaining entries (the quaternion) are left as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder, VectorEncoder
+
+CHECKPOINT_FORMAT = "doughlab.policy"
+CHECKPOINT_VERSION = 1
+POINT_KEYS = ("points", "goal", "tool")
+
+Obs = Tensor | np.ndarray | dict[str, Tensor | np.ndarray]
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory is missing, corrupt, of another kind or of another format version."""
+
+
+class ObservationError(ValueError):
+    """An observation batch does not match the policy's observation spec."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# observation spec
+# ----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ObsSpec:
+    """What a policy observes: ``kind="vector"`` with ``dim``, or ``kind="pointcloud"`` with cloud sizes.
+
+    Point-cloud encoders accept any cloud size; ``n_points``/``n_goal`` record what the data had.
+    """
+
+    kind: str
+    dim: int = 0
+    n_points: int = 0
+    n_goal: int = 0
+    tool_dim: int = 0
+
+    @staticmethod
+    def from_sample(obs: Obs) -> ObsSpec:
+        """Spec of one *unbatched* observation (a dataset item's ``obs``)."""
+        if isinstance(obs, dict):
+            missing = [k for k in POINT_KEYS if k not in obs]
+            if missing:
+                raise ObservationError(f"point-cloud observation lacks keys {missing} (has {sorted(obs)})")
+            p, g, t = (np.shape(obs[k]) for k in POINT_KEYS)
+            if len(p) != 2 or p[1] != 3 or len(g) != 2 or g[1] != 3 or len(t) != 1:
+                raise ObservationError(f"point-cloud observation shapes points {p}, goal {g}, tool {t}; "
+                                       "expected (N,3), (M,3), (T,)")
+            return ObsSpec("pointcloud", n_points=p[0], n_goal=g[0], tool_dim=t[0])
+        shape = np.shape(obs)
+        if len(shape) != 1:
+            raise ObservationError(f"vector observation must have shape (D,), got {shape}")
+        return ObsSpec("vector", dim=shape[0])
+
+    def compatible(self, other: ObsSpec) -> bool:
+        """Same kind and same input widths (cloud sizes may differ)."""
+        if self.kind != other.kind:
+            return False
+        if self.kind == "vector":
+            return self.dim == other.dim
+        return self.tool_dim == other.tool_dim
+
+    def describe(self) -> str:
+        if self.kind == "vector":
+            return f"vector observations of dimension {self.dim}"
+        return f"point clouds ({self.n_points} points, {self.n_goal} goal points, tool {self.tool_dim})"
+
+
+# ----------------------------------------------------------------------------------------------------
+# normalization
+# ----------------------------------------------------------------------------------------------------
+class Normalizer(nn.Module):
+    """Dataset statistics (non-persistent buffers: they are saved in ``normalization.json``).
+
+    - ``action_low``/``action_high`` (A,): bounds = min/max ± ``margin``·range; actions ↔ [−1, 1].
+    - vector: ``obs_mean``/``obs_std`` (D,).
+    - point cloud: ``center`` (3,), ``scale`` () isotropic; ``cloud_radius`` = median per-cloud RMS radius
+      after normalization (sets the PointNet++ ball-query radii).
+    """
+
+    def __init__(self, stats: dict[str, Any]):
+        super().__init__()
+        self.kind = stats["kind"]
+        for key in ("action_low", "action_high", "obs_mean", "obs_std", "center", "scale"):
+            if key in stats:
+                self.register_buffer(key, torch.as_tensor(stats[key], dtype=torch.float32), persistent=False)
+        self.cloud_radius = float(stats.get("cloud_radius", 1.0))
+
+    # -- construction -----------------------------------------------------------------------------
+    @staticmethod
+    def compute(actions: Tensor, obs: Tensor | dict[str, Tensor], margin: float = 0.05) -> Normalizer:
+        """Statistics from actions ``(N, A)`` and observations ``(N, D)`` or a dict of ``(N, …)`` arrays."""
+        actions = torch.as_tensor(actions, dtype=torch.float64)
+        if actions.ndim != 2 or len(actions) == 0:
+            raise ValueError(f"need a non-empty (N, A) action array, got shape {tuple(actions.shape)}")
+        lo, hi = actions.amin(0), actions.amax(0)
+        half = ((hi - lo) / 2).clamp_min(1e-3)  # a constant action dimension still gets a range
+        mid = (hi + lo) / 2
+        half = half * (1 + 2 * margin)  # ± margin of the full range on each side
+        stats: dict[str, Any] = {"action_low": (mid - half).tolist(), "action_high": (mid + half).tolist()}
+        if isinstance(obs, dict):
+            pts = torch.as_tensor(obs["points"], dtype=torch.float64)  # (N, P, 3)
+            center = pts.reshape(-1, 3).mean(0)
+            scale = float((pts.reshape(-1, 3) - center).square().sum(-1).mean().sqrt().clamp_min(1e-6))
+            own = (pts - pts.mean(1, keepdim=True)).square().sum(-1).mean(1).sqrt() / scale  # (N,)
+            stats.update(kind="pointcloud", center=center.tolist(), scale=scale,
+                         cloud_radius=float(own.median().clamp_min(1e-3)))
+        else:
+            obs = torch.as_tensor(obs, dtype=torch.float64)
+            stats.update(kind="vector", obs_mean=obs.mean(0).tolist(),
+                         obs_std=obs.std(0, unbiased=False).clamp_min(1e-6).tolist())
+        return Normalizer(stats)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"kind": self.kind, "cloud_radius": self.cloud_radius}
+        for name, buf in self.named_buffers():
+            out[name] = buf.tolist()
+        return out
+
+    # -- transforms ---------------------------------------------------------------------------------
+    def normalize_action(self, a: Tensor) -> Tensor:
+        return 2 * (a - self.action_low) / (self.action_high - self.action_low) - 1
+
+    def unnormalize_action(self, a: Tensor) -> Tensor:
+        return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+
+    def normalize_obs(self, obs: Tensor | dict[str, Tensor]) -> Tensor | dict[str, Tensor]:
+        if self.kind == "vector":
+            return (obs - self.obs_mean) / self.obs_std
+        tool = obs["tool"]
+        tool = torch.cat([(tool[..., :3] - self.center) / self.scale, tool[..., 3:]], dim=-1)
+        return {"points": (obs["points"] - self.center) / self.scale,
+                "goal": (obs["goal"] - self.center) / self.scale, "tool": tool}
+
+
+# ----------------------------------------------------------------------------------------------------
+# config (de)serialization
+# ----------------------------------------------------------------------------------------------------
+def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Rebuild a (nested) dataclass from :func:`dataclasses.asdict` output; lists become tuples."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise CheckpointError(f"{cls.__name__} has no fields {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            value = config_from_dict(hint, value)
+        elif isinstance(value, list):
+            value = _to_tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _to_tuple(value: Any) -> Any:
+    return tuple(_to_tuple(v) for v in value) if isinstance(value, list) else value
+
+
+# ----------------------------------------------------------------------------------------------------
+# the policy base class
+# ----------------------------------------------------------------------------------------------------
+POLICY_REGISTRY: dict[str, type[Policy]] = {}
+
+
+def register(cls: type[Policy]) -> type[Policy]:
+    """Class decorator: make ``cls.kind`` loadable by :func:`load_policy`."""
+    POLICY_REGISTRY[cls.kind] = cls
+    return cls
+
+
+class Policy(nn.Module):
+    """Base of every policy. Subclasses set ``kind``/``config_cls`` and implement ``loss``/``_act``."""
+
+    kind: ClassVar[str] = ""
+    config_cls: ClassVar[type] = object
+
+    def __init__(self, spec: ObsSpec, action_dim: int, normalizer: Normalizer, config: Any):
+        super().__init__()
+        if normalizer.kind != spec.kind:
+            raise ValueError(f"normalizer is for {normalizer.kind} observations but the spec is {spec.kind}")
+        self.spec, self.action_dim, self.normalizer, self.config = spec, action_dim, normalizer, config
+        if spec.kind == "vector":
+            self.encoder: nn.Module = VectorEncoder(spec.dim)
+        else:
+            enc_cfg: EncoderConfig = config.encoder
+            self.encoder = PointCloudEncoder(enc_cfg, spec.tool_dim, radius_scale=normalizer.cloud_radius)
+        self.feature_dim: int = self.encoder.out_dim
+
+    # -- to implement ---------------------------------------------------------------------------------
+    def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None
+             ) -> tuple[Tensor, dict[str, float]]:
+        """Training loss on a raw batch (``obs`` as in :meth:`predict`, ``action (B, A)``)."""
+        raise NotImplementedError
+
+    def _act(self, feats: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Normalized actions ``(B, A)`` in [−1, 1] units from encoder features ``(B, F)``."""
+        raise NotImplementedError
+
+    # -- shared machinery -------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def prepare_obs(self, obs: Obs) -> tuple[Tensor | dict[str, Tensor], bool]:
+        """Raw observation → normalized torch batch on the policy's device; also says if it was batched."""
+        dev = self.device
+        if self.spec.kind == "vector":
+            if isinstance(obs, dict):
+                raise ObservationError(f"policy expects {self.spec.describe()}, got a dict observation")
+            x = torch.as_tensor(obs, dtype=torch.float32, device=dev)
+            batched = x.ndim == 2
+            x = x if batched else x.unsqueeze(0)
+            if x.ndim != 2 or x.shape[1] != self.spec.dim:
+                raise ObservationError(f"policy expects {self.spec.describe()}, got shape {tuple(x.shape)}")
+            return self.normalizer.normalize_obs(x), batched
+        if not isinstance(obs, dict):
+            raise ObservationError(f"policy expects {self.spec.describe()} as a dict, got {type(obs).__name__}")
+        missing = [k for k in POINT_KEYS if k not in obs]
+        if missing:
+            raise ObservationError(f"observation lacks keys {missing}")
+        t = {k: torch.as_tensor(obs[k], dtype=torch.float32, device=dev) for k in POINT_KEYS}
+        batched = t["tool"].ndim == 2
+        if not batched:
+            t = {k: v.unsqueeze(0) for k, v in t.items()}
+        B = t["tool"].shape[0]
+        if (t["points"].ndim != 3 or t["points"].shape[2] != 3 or t["goal"].ndim != 3 or t["goal"].shape[2] != 3
+                or t["tool"].shape[1] != self.spec.tool_dim or t["points"].shape[0] != B or t["goal"].shape[0] != B):
+            shapes = {k: tuple(v.shape) for k, v in t.items()}
+            raise ObservationError(f"policy expects {self.spec.describe()}; got batch shapes {shapes}")
+        return self.normalizer.normalize_obs(t), batched
+
+    def prepare_action(self, action: Tensor | np.ndarray) -> Tensor:
+        a = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        if a.ndim != 2 or a.shape[1] != self.action_dim:
+            raise ObservationError(f"actions must be (B, {self.action_dim}), got {tuple(a.shape)}")
+        return self.normalizer.normalize_action(a)
+
+    @torch.no_grad()
+    def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor | np.ndarray:
+        """Actions ``(B, A)`` for an observation batch (numpy in → numpy out). Sets eval mode."""
+        self.eval()
+        is_numpy = not isinstance(obs.get("tool") if isinstance(obs, dict) else obs, Tensor)
+        x, batched = self.prepare_obs(obs)
+        a = self.normalizer.unnormalize_action(self._act(self.encoder(x), generator))
+        a = a if batched else a[0]
+        return a.cpu().numpy() if is_numpy else a
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.safetensors``, ``config.json`` and ``normalization.json`` into ``directory``."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(state, str(d / "model.safetensors"))
+        meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": self.kind,
+                "obs_spec": dataclasses.asdict(self.spec), "action_dim": self.action_dim,
+                "config": dataclasses.asdict(self.config)}
+        (d / "config.json").write_text(json.dumps(meta, indent=2))
+        (d / "normalization.json").write_text(json.dumps(self.normalizer.to_json(), indent=2))
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> Policy:
+        """Load a checkpoint of this class's kind (raises :class:`CheckpointError` on another kind)."""
+        return load_policy(directory, kind=cls.kind if cls.kind else None, map_location=map_location)
+
+
+def read_checkpoint_meta(directory: str | Path) -> dict[str, Any]:
+    """``config.json`` of a checkpoint, validated for format and version."""
+    d = Path(directory)
+    path = d / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{d} is not a policy checkpoint: {path.name} not found")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path} is not valid JSON: {e}") from e
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: format {meta.get('format')!r} is not {CHECKPOINT_FORMAT!r}")
+    if meta.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {meta.get('version')} but this doughlab reads "
+                              f"version {CHECKPOINT_VERSION}")
+    return meta
+
+
+def load_policy(directory: str | Path, kind: str | None = None,
+                map_location: str | torch.device = "cpu") -> Policy:
+    """Rebuild a policy from a checkpoint directory; ``kind`` (if given) must match the checkpoint's."""
+    import doughlab.policies  # noqa: F401  (registers every policy class)
+
+    d = Path(directory)
+    meta = read_checkpoint_meta(d)
+    if kind is not None and meta["kind"] != kind:
+        raise CheckpointError(f"{d} holds a {meta['kind']!r} policy, not {kind!r}")
+    if meta["kind"] not in POLICY_REGISTRY:
+        raise CheckpointError(f"{d}: unknown policy kind {meta['kind']!r} (known: {sorted(POLICY_REGISTRY)})")
+    cls = POLICY_REGISTRY[meta["kind"]]
+    for name in ("model.safetensors", "normalization.json"):
+        if not (d / name).is_file():
+            raise CheckpointError(f"{d} is incomplete: {name} not found")
+    spec = ObsSpec(**meta["obs_spec"])
+    normalizer = Normalizer(json.loads((d / "normalization.json").read_text()))
+    policy = cls(spec, int(meta["action_dim"]), normalizer, config_from_dict(cls.config_cls, meta["config"]))
+    state = load_file(str(d / "model.safetensors"))
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{d}: weights do not match the config: {e}") from e
+    return policy.to(map_location)

@@ -1,0 +1,217 @@
+"""Observation encoders: vector identity, plain PointNet and PointNet++ (pure torch).
+
+Every encoder maps a *normalized* observation batch to a feature batch ``(B, out_dim)``:
+
+- vector observations ``(B, D)`` go through :class:`VectorEncoder` (identity, ``out_dim = D``);
+- point-cloud observations ``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,T)}`` go through
+  :class:`PointCloudEncoder`: the observed cloud and the goal cloud each through their own PointNet++
+  (or PointNet) branch, the tool pose through a small MLP, all three fused by one linear layer into the
+  seed's 1024-d state vector.
+
+PointNet++ (Qi et al. 2017) set abstraction = farthest-point sampling of centroids, ball query of up to
+``k`` neighbours within a radius, a shared MLP on ``[relative xyz, features]`` and a max over the
+neighbours; a final "group all" layer pools everything into one vector. Nothing is cached across calls.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass
+class EncoderConfig:
+    """Point-cloud encoder hyper-parameters (ignored for vector observations).
+
+    Radii are in units of the dataset's median cloud radius (``Normalizer.cloud_radius``), so they keep
+    their meaning whatever the scene's scale. Defaults are the ``quick`` preset (fits the CPU latency
+    targets); the ``paper`` preset doubles the centroid counts.
+    """
+
+    kind: str = "pointnet2"  # "pointnet2" | "pointnet"
+    feature_dim: int = 1024  # seed: 1024-d state vector
+    # PointNet++ branch for the observed cloud: one entry per set-abstraction level
+    sa_centroids: tuple[int, ...] = (128, 32)
+    sa_radius: tuple[float, ...] = (0.3, 0.7)
+    sa_neighbors: tuple[int, ...] = (16, 16)
+    sa_mlp: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128))
+    global_mlp: tuple[int, ...] = (128, 256)
+    # the goal cloud uses the same widths with these centroid counts
+    goal_centroids: tuple[int, ...] = (64, 16)
+    # plain PointNet branch (kind == "pointnet"): shared per-point MLP then max-pool
+    pointnet_mlp: tuple[int, ...] = (64, 128, 256)
+    tool_hidden: int = 64
+
+
+ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
+
+
+def activation_module(name: str) -> nn.Module:
+    """A fresh activation layer by name (relu, silu, elu, tanh, gelu)."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]()
+
+
+def mlp(sizes: list[int] | tuple[int, ...], activation: str = "relu", last_activation: bool = False) -> nn.Sequential:
+    """Linear layers ``sizes[0] → … → sizes[-1]`` with an activation between (and after, if asked)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_activation:
+            layers.append(activation_module(activation))
+    return nn.Sequential(*layers)
+
+
+# ----------------------------------------------------------------------------------------------------
+# PointNet++ building blocks
+# ----------------------------------------------------------------------------------------------------
+def farthest_point_sample(xyz: Tensor, n_samples: int) -> Tensor:
+    """Indices ``(B, S)`` of ``S = n_samples`` farthest-point-sampled points of ``xyz (B, N, 3)``.
+
+    Deterministic: starts from point 0, then repeatedly takes the point farthest from those chosen.
+    For small ``B·N²`` the pairwise distances are computed once so each iteration is one row lookup.
+    """
+    B, N, _ = xyz.shape
+    S = min(n_samples, N)
+    idx = torch.zeros(B, S, dtype=torch.long, device=xyz.device)
+    dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
+    farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(B, device=xyz.device)
+    if B * N * N <= 2_000_000:
+        d2 = torch.cdist(xyz, xyz).square_()  # (B, N, N)
+        for i in range(S):
+            idx[:, i] = farthest
+            torch.minimum(dist, d2[rows, farthest], out=dist)
+            farthest = dist.argmax(-1)
+    else:
+        for i in range(S):
+            idx[:, i] = farthest
+            centroid = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
+            torch.minimum(dist, (xyz - centroid).square().sum(-1), out=dist)
+            farthest = dist.argmax(-1)
+    return idx
+
+
+def ball_query(xyz: Tensor, centroids: Tensor, radius: float, k: int) -> Tensor:
+    """Indices ``(B, S, k)`` of up to ``k`` points of ``xyz (B,N,3)`` within ``radius`` of each centroid.
+
+    PointNet++ semantics: the first ``k`` in-radius points in index order; slots left over repeat the
+    first one found (a centroid taken from ``xyz`` always finds itself).
+    """
+    B, N, _ = xyz.shape
+    k = min(k, N)
+    d2 = torch.cdist(centroids, xyz).square_()  # (B, S, N)
+    order = torch.arange(N, device=xyz.device).expand_as(d2)
+    masked = torch.where(d2 <= radius * radius, order, N)
+    idx = masked.topk(k, dim=-1, largest=False, sorted=True).values  # (B, S, k)
+    first = idx[..., :1]
+    idx = torch.where(idx == N, first, idx)
+    # a centroid with no point in range (not taken from xyz): fall back to its nearest point
+    nearest = d2.argmin(-1, keepdim=True)
+    return torch.where(idx == N, nearest, idx)
+
+
+def gather_points(x: Tensor, idx: Tensor) -> Tensor:
+    """``x (B, N, C)`` gathered at ``idx (B, *I)`` → ``(B, *I, C)``."""
+    B, C = x.shape[0], x.shape[-1]
+    flat = idx.reshape(B, -1)
+    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, C))
+    return out.reshape(*idx.shape, C)
+
+
+class SetAbstraction(nn.Module):
+    """One PointNet++ set-abstraction level: FPS → ball query → shared MLP on [rel xyz, feat] → max."""
+
+    def __init__(self, n_centroids: int, radius: float, k: int, in_features: int, widths: tuple[int, ...]):
+        super().__init__()
+        self.n_centroids, self.radius, self.k = n_centroids, radius, k
+        self.mlp = mlp([in_features + 3, *widths], last_activation=True)
+        self.out_features = widths[-1]
+
+    def forward(self, xyz: Tensor, feats: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``xyz (B,N,3)``, ``feats (B,N,C)|None`` → centroids ``(B,S,3)``, features ``(B,S,C')``."""
+        with torch.no_grad():
+            cidx = farthest_point_sample(xyz, self.n_centroids)
+            centroids = gather_points(xyz, cidx)
+            nidx = ball_query(xyz, centroids, self.radius, self.k)
+        grouped = gather_points(xyz, nidx) - centroids.unsqueeze(2)  # (B, S, k, 3)
+        if feats is not None:
+            grouped = torch.cat([grouped, gather_points(feats, nidx)], dim=-1)
+        return centroids, self.mlp(grouped).amax(dim=2)
+
+
+class PointNet2Branch(nn.Module):
+    """PointNet++ for one cloud ``(B, N, 3)`` → ``(B, global_mlp[-1])``."""
+
+    def __init__(self, cfg: EncoderConfig, centroids: tuple[int, ...], radius_scale: float):
+        super().__init__()
+        n = len(centroids)
+        if not (len(cfg.sa_radius) == len(cfg.sa_neighbors) == len(cfg.sa_mlp) == n):
+            raise ValueError("EncoderConfig: sa_centroids/goal_centroids, sa_radius, sa_neighbors and sa_mlp "
+                             f"must have one entry per level (got {n} levels)")
+        levels, c_in = [], 0
+        for s, r, k, w in zip(centroids, cfg.sa_radius, cfg.sa_neighbors, cfg.sa_mlp, strict=True):
+            levels.append(SetAbstraction(s, r * radius_scale, k, c_in, tuple(w)))
+            c_in = w[-1]
+        self.levels = nn.ModuleList(levels)
+        self.global_mlp = mlp([c_in + 3, *cfg.global_mlp], last_activation=True)
+        self.out_features = cfg.global_mlp[-1]
+
+    def forward(self, xyz: Tensor) -> Tensor:
+        feats = None
+        for level in self.levels:
+            xyz, feats = level(xyz, feats)
+        return self.global_mlp(torch.cat([xyz, feats], dim=-1)).amax(dim=1)  # group all
+
+
+class PointNetBranch(nn.Module):
+    """Plain PointNet for one cloud: shared per-point MLP on xyz, max-pool → ``(B, pointnet_mlp[-1])``."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        self.mlp = mlp([3, *cfg.pointnet_mlp], last_activation=True)
+        self.out_features = cfg.pointnet_mlp[-1]
+
+    def forward(self, xyz: Tensor) -> Tensor:
+        return self.mlp(xyz).amax(dim=1)
+
+
+class PointCloudEncoder(nn.Module):
+    """``{"points","goal","tool"}`` (normalized) → feature ``(B, cfg.feature_dim)``.
+
+    The observed and goal clouds get their own branch (PointNet++ or PointNet), the tool pose a small
+    MLP; a linear layer + ReLU fuses the three into the state vector.
+    """
+
+    def __init__(self, cfg: EncoderConfig, tool_dim: int = 7, radius_scale: float = 1.0):
+        super().__init__()
+        if cfg.kind == "pointnet2":
+            self.points_branch = PointNet2Branch(cfg, tuple(cfg.sa_centroids), radius_scale)
+            self.goal_branch = PointNet2Branch(cfg, tuple(cfg.goal_centroids), radius_scale)
+        elif cfg.kind == "pointnet":
+            self.points_branch = PointNetBranch(cfg)
+            self.goal_branch = PointNetBranch(cfg)
+        else:
+            raise ValueError(f"unknown encoder kind {cfg.kind!r}; choose 'pointnet2' or 'pointnet'")
+        self.tool_mlp = mlp([tool_dim, cfg.tool_hidden, cfg.tool_hidden], last_activation=True)
+        fused = self.points_branch.out_features + self.goal_branch.out_features + cfg.tool_hidden
+        self.fuse = nn.Sequential(nn.Linear(fused, cfg.feature_dim), nn.ReLU())
+        self.out_dim = cfg.feature_dim
+
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        parts = [self.points_branch(obs["points"]), self.goal_branch(obs["goal"]), self.tool_mlp(obs["tool"])]
+        return self.fuse(torch.cat(parts, dim=-1))
+
+
+class VectorEncoder(nn.Module):
+    """Identity on a normalized vector observation ``(B, D)``; ``out_dim = D``."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.out_dim = dim
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return obs

@@ -1,0 +1,213 @@
+"""Implicit behavioural cloning (Florence et al. 2021; seed §Energy-based Policy Learning).
+
+The policy is â = argminₐ E_θ(o, a) with E_θ(o, a) = MLP([feature(o), a]) over normalized actions.
+The observation is encoded once per batch row and tiled over its candidate actions; the first layer is
+split as W·[f, a] = W_f·f + W_a·a so the feature part is also computed once (same function).
+
+Training: InfoNCE — softmax cross-entropy that picks the expert action among N negatives:
+    L = mean_i [ E(oᵢ, aᵢ) + log( e^{−E(oᵢ,aᵢ)} + Σⱼ e^{−E(oᵢ,ãᵢʲ)} ) ]
+(:func:`info_nce_loss`; temperature 1).
+
+- ``ibc-dfo`` (:class:`DFOPolicy`): uniform negatives (seed: batch 100, 256 negatives); inference by the
+  derivative-free optimizer (``samplers.dfo_optimize``; ``dfo.proposal="gmm"`` for the seed's EM mixture).
+- ``ibc-langevin`` (:class:`LangevinPolicy`): negatives = final states of Langevin chains started from
+  uniform noise or, for a fraction ``replay_fraction``, from a replay buffer of past chain states (seed);
+  gradient penalty on the final states; inference = Langevin with ``inference_steps_factor``× the
+  training steps from uniform noise, then the lowest-energy chain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from doughlab.policies.base import Obs, Policy, register
+from doughlab.policies.encoders import EncoderConfig, activation_module, mlp
+from doughlab.policies.samplers import (
+    DFOConfig,
+    LangevinConfig,
+    dfo_optimize,
+    gradient_penalty,
+    langevin_sample,
+    uniform_actions,
+)
+
+
+def info_nce_loss(energies: Tensor, positive_index: int = 0, temperature: float = 1.0) -> Tensor:
+    """InfoNCE over ``energies (B, 1+N)`` whose column ``positive_index`` is the expert action."""
+    target = torch.full((energies.shape[0],), positive_index, dtype=torch.long, device=energies.device)
+    return F.cross_entropy(-energies / temperature, target)
+
+
+class EnergyMLP(nn.Module):
+    """E(f, a) = MLP([f, a]) → scalar, with the first layer split into W_f·f (once per row) + W_a·a."""
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden: tuple[int, ...], activation: str):
+        super().__init__()
+        self.first_f = nn.Linear(feature_dim, hidden[0])
+        self.first_a = nn.Linear(action_dim, hidden[0], bias=False)
+        self.rest = nn.Sequential(activation_module(activation), *mlp([*hidden, 1], activation))
+
+    def project(self, feats: Tensor) -> Tensor:
+        """``feats (B, F)`` → ``(B, H₀)``: the observation's share of the first layer."""
+        return self.first_f(feats)
+
+    def energy(self, proj: Tensor, actions: Tensor) -> Tensor:
+        """Energies ``(B, K)`` of candidates ``actions (B, K, A)`` given ``proj (B, H₀)``."""
+        return self.rest(proj.unsqueeze(1) + self.first_a(actions)).squeeze(-1)
+
+    def forward(self, feats: Tensor, actions: Tensor) -> Tensor:
+        return self.energy(self.project(feats), actions)
+
+
+@dataclass
+class EnergyConfig:
+    """Energy MLP widths/activation (IBC: dense MLP, width 256–512, ReLU)."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    activation: str = "relu"
+
+
+class ImplicitPolicy(Policy):
+    """Shared parts of the two IBC variants: energy model, InfoNCE."""
+
+    def __init__(self, spec, action_dim, normalizer, config):
+        super().__init__(spec, action_dim, normalizer, config)
+        self.energy = EnergyMLP(self.feature_dim, action_dim, tuple(config.energy.hidden), config.energy.activation)
+
+    def energy_fn(self, feats: Tensor):
+        """Closure ``actions (B,K,A) → energies (B,K)`` for features ``(B, F)`` (encoded once)."""
+        proj = self.energy.project(feats)
+        return lambda actions: self.energy.energy(proj, actions)
+
+    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
+        raise NotImplementedError
+
+    def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
+        x, _ = self.prepare_obs(obs)
+        pos = self.prepare_action(action).unsqueeze(1)  # (B, 1, A)
+        feats = self.encoder(x)
+        negs = self.negatives(self.energy_fn(feats.detach()), pos.shape[0], generator)  # (B, N, A)
+        e_fn = self.energy_fn(feats)
+        energies = e_fn(torch.cat([pos, negs], dim=1))
+        loss = info_nce_loss(energies, 0, self.config.temperature)
+        metrics = {"info_nce": float(loss),
+                   "acc": float((energies.argmin(-1) == 0).float().mean())}
+        return self.extra_loss(e_fn, negs, loss, metrics)
+
+    def extra_loss(self, e_fn, negs: Tensor, loss: Tensor, metrics: dict[str, float]):
+        return loss, metrics
+
+
+# ----------------------------------------------------------------------------------------------------
+# DFO variant
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class DFOPolicyConfig:
+    """``ibc-dfo`` hyper-parameters. Seed/IBC: 256 uniform negatives; DFO 16,384 samples × 3 iterations."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    n_negatives: int = 256
+    temperature: float = 1.0
+    dfo: DFOConfig = field(default_factory=DFOConfig)
+
+
+@register
+class DFOPolicy(ImplicitPolicy):
+    """IBC with uniform negatives and derivative-free inference."""
+
+    kind = "ibc-dfo"
+    config_cls = DFOPolicyConfig
+
+    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
+        return uniform_actions(batch, self.config.n_negatives, self.action_dim, generator, self.device)
+
+    def _act(self, feats: Tensor, generator=None) -> Tensor:
+        best, _, _ = dfo_optimize(self.energy_fn(feats), feats.shape[0], self.action_dim, self.config.dfo,
+                                  generator, feats.device)
+        return best
+
+
+# ----------------------------------------------------------------------------------------------------
+# Langevin variant
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class LangevinPolicyConfig:
+    """``ibc-langevin`` hyper-parameters (IBC: 8 negatives, 100 steps, inference ×2, gradient penalty 1;
+    seed: replay buffer of past chain states initialises new chains)."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    energy: EnergyConfig = field(default_factory=lambda: EnergyConfig(activation="relu"))
+    n_negatives: int = 8
+    temperature: float = 1.0
+    langevin: LangevinConfig = field(default_factory=LangevinConfig)
+    inference_steps_factor: float = 2.0
+    inference_samples: int = 64  # chains at inference; the lowest-energy final state is the action
+    grad_penalty_weight: float = 1.0
+    grad_margin: float = 1.0
+    replay_size: int = 10000  # 0 disables the replay buffer
+    replay_fraction: float = 0.5  # share of training chains started from the buffer
+
+
+@register
+class LangevinPolicy(ImplicitPolicy):
+    """IBC with Langevin-MCMC negatives and Langevin inference."""
+
+    kind = "ibc-langevin"
+    config_cls = LangevinPolicyConfig
+
+    def __init__(self, spec, action_dim, normalizer, config: LangevinPolicyConfig):
+        super().__init__(spec, action_dim, normalizer, config)
+        # replay buffer of past chain states (normalized actions); training state, not weights
+        self.register_buffer("replay", torch.zeros(config.replay_size, action_dim), persistent=False)
+        self.replay_count = 0
+
+    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
+        cfg = self.config
+        init = uniform_actions(batch, cfg.n_negatives, self.action_dim, generator, self.device)
+        filled = min(self.replay_count, cfg.replay_size)
+        if filled > 0 and cfg.replay_fraction > 0:
+            use = torch.rand(batch, cfg.n_negatives, generator=generator, device=self.device) < cfg.replay_fraction
+            pick = torch.randint(filled, (batch, cfg.n_negatives), generator=generator, device=self.device)
+            init = torch.where(use.unsqueeze(-1), self.replay[pick], init)
+        negs = langevin_sample(energy_fn, init, cfg.langevin, generator=generator)
+        self._push_replay(negs.reshape(-1, self.action_dim))
+        return negs
+
+    def _push_replay(self, states: Tensor) -> None:
+        size = self.config.replay_size
+        if size <= 0:
+            return
+        states = states[-size:]
+        idx = (torch.arange(len(states), device=states.device) + self.replay_count) % size
+        self.replay[idx] = states.detach()
+        self.replay_count += len(states)
+
+    def extra_loss(self, e_fn, negs, loss, metrics):
+        if self.config.grad_penalty_weight > 0:
+            gp = gradient_penalty(e_fn, negs, self.config.grad_margin)
+            metrics["grad_penalty"] = float(gp)
+            loss = loss + self.config.grad_penalty_weight * gp
+        return loss, metrics
+
+    def _act(self, feats: Tensor, generator=None) -> Tensor:
+        cfg = self.config
+        init = uniform_actions(feats.shape[0], cfg.inference_samples, self.action_dim, generator, feats.device)
+        e_fn = self.energy_fn(feats)
+        steps = max(1, round(cfg.langevin.n_steps * cfg.inference_steps_factor))
+        final = langevin_sample(e_fn, init, cfg.langevin, n_steps=steps, generator=generator)
+        with torch.no_grad():
+            e = e_fn(final)
+        return torch.gather(final, 1, e.argmin(-1)[:, None, None].expand(-1, 1, self.action_dim))[:, 0]
+
+    # training state kept with "last/" checkpoints
+    def train_state(self) -> dict:
+        return {"replay": self.replay.cpu().clone(), "replay_count": self.replay_count}
+
+    def load_train_state(self, state: dict) -> None:
+        self.replay.copy_(state["replay"].to(self.replay.device))
+        self.replay_count = int(state["replay_count"])

@@ -1,0 +1,371 @@
+"""Training loop shared by every policy kind.
+
+Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a vector ``(D,)`` or a point-cloud
+dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}``. AdamW with linear warm-up then cosine decay,
+seeded, gradient clipping, the seed's N(0, σ) action noise (``noise_std``, raw action units), a
+validation metric every ``eval_every`` steps (default: MSE of ``predict`` against the held-out actions,
+because IBC's training loss oscillates) keeping ``best/``, ``last/`` every ``ckpt_every`` steps with the
+optimizer state for resuming, ``train_log.json``, TensorBoard logs in ``tb/`` and a progress bar.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from doughlab.policies.base import (
+    CheckpointError,
+    Normalizer,
+    ObservationError,
+    ObsSpec,
+    Policy,
+    load_policy,
+    read_checkpoint_meta,
+)
+from doughlab.policies.presets import make_policy
+
+
+class TrainDataError(ValueError):
+    """The training data is missing, empty, malformed or does not match the policy."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (seed: batch 100; AdamW lr 1e-3 as IBC's Adam 1e-3)."""
+
+    steps: int = 5000
+    batch_size: int = 100
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    lr_schedule: str = "cosine"  # "cosine" (to min_lr_ratio·lr) | "constant"
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0  # max gradient norm; <= 0 disables
+    noise_std: float = 0.01  # seed: N(0, 0.01) noise on demonstration actions
+    seed: int = 0
+    device: str = "cpu"
+    ckpt_every: int = 500
+    eval_every: int = 0  # 0: same as ckpt_every
+    val_max_samples: int = 256
+    log_every: int = 25
+    tensorboard: bool = True
+    progress: bool = True
+    resume: bool = True
+
+
+# ----------------------------------------------------------------------------------------------------
+# datasets
+# ----------------------------------------------------------------------------------------------------
+class ArrayDataset(Dataset):
+    """In-memory ``(obs, action)`` dataset: ``obs (N, D)`` or a dict of ``(N, …)`` tensors, ``actions (N, A)``."""
+
+    def __init__(self, obs: Tensor | dict[str, Tensor], actions: Tensor):
+        self.obs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in obs.items()} if isinstance(obs, dict) \
+            else torch.as_tensor(obs, dtype=torch.float32)
+        self.actions = torch.as_tensor(actions, dtype=torch.float32)
+        n = len(self.actions)
+        lens = {len(v) for v in self.obs.values()} if isinstance(self.obs, dict) else {len(self.obs)}
+        if lens != {n}:
+            raise TrainDataError(f"ArrayDataset: {n} actions but observation lengths {sorted(lens)}")
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def take(self, idx: Tensor) -> tuple[Tensor | dict[str, Tensor], Tensor]:
+        """A batch at indices ``idx``."""
+        obs = {k: v[idx] for k, v in self.obs.items()} if isinstance(self.obs, dict) else self.obs[idx]
+        return obs, self.actions[idx]
+
+    def __getitem__(self, i: int):
+        return self.take(torch.as_tensor(i))
+
+    def subset(self, idx: Tensor) -> ArrayDataset:
+        return ArrayDataset(*self.take(torch.as_tensor(idx)))
+
+
+def split_dataset(dataset: Dataset, val_fraction: float, seed: int = 0) -> tuple[Dataset, Dataset | None]:
+    """Random item split (use episode splits where a dataset has episodes, see ``policies.data``)."""
+    n = len(dataset)
+    n_val = int(round(n * val_fraction)) if val_fraction > 0 else 0
+    if n_val == 0:
+        return dataset, None
+    if n_val >= n:
+        raise TrainDataError(f"val_fraction {val_fraction} leaves no training items out of {n}")
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    tr, va = perm[n_val:].sort().values, perm[:n_val].sort().values
+    if isinstance(dataset, ArrayDataset):
+        return dataset.subset(tr), dataset.subset(va)
+    return Subset(dataset, tr.tolist()), Subset(dataset, va.tolist())
+
+
+def _item_spec(dataset: Dataset, name: str) -> tuple[ObsSpec, int]:
+    if dataset is None or len(dataset) == 0:
+        raise TrainDataError(f"the {name} dataset is empty")
+    try:
+        item = dataset[0]
+        obs, action = item
+    except (TypeError, ValueError) as e:
+        raise TrainDataError(f"{name} dataset items must be (obs, action) pairs: {e}") from e
+    try:
+        spec = ObsSpec.from_sample(obs)
+    except ObservationError as e:
+        raise TrainDataError(f"{name} dataset: {e}") from e
+    shape = tuple(np.shape(action))
+    if len(shape) != 1:
+        raise TrainDataError(f"{name} dataset: actions must have shape (A,), got {shape}")
+    return spec, shape[0]
+
+
+def check_dataset(dataset: Dataset, spec: ObsSpec, action_dim: int, name: str = "training") -> None:
+    """Raise :class:`TrainDataError` if ``dataset`` is empty or its items do not fit (spec, action_dim)."""
+    got, a = _item_spec(dataset, name)
+    if not spec.compatible(got):
+        raise TrainDataError(f"{name} dataset holds {got.describe()} but the policy expects {spec.describe()}")
+    if a != action_dim:
+        raise TrainDataError(f"{name} dataset has {a}-d actions but the policy outputs {action_dim}-d actions")
+
+
+def dataset_arrays(dataset: Dataset, max_obs: int = 2000, seed: int = 0
+                   ) -> tuple[Tensor, Tensor | dict[str, Tensor]]:
+    """All actions ``(N, A)`` and up to ``max_obs`` observations (stacked) for normalization statistics."""
+    if isinstance(dataset, ArrayDataset):
+        idx = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:max_obs]
+        return dataset.actions, dataset.take(idx)[0]
+    n = len(dataset)
+    keep = set(torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:max_obs].tolist())
+    actions, obs_list = [], []
+    for i in range(n):
+        obs, a = dataset[i]
+        actions.append(torch.as_tensor(a, dtype=torch.float32))
+        if i in keep:
+            obs_list.append(obs)
+    acts = torch.stack(actions)
+    if isinstance(obs_list[0], dict):
+        stacked: Tensor | dict[str, Tensor] = {k: torch.stack([torch.as_tensor(o[k]) for o in obs_list]).float()
+                                               for k in obs_list[0]}
+    else:
+        stacked = torch.stack([torch.as_tensor(o) for o in obs_list]).float()
+    if not torch.isfinite(acts).all():
+        raise TrainDataError("the training actions contain NaN or infinite values")
+    return acts, stacked
+
+
+def build_policy(kind: str, dataset: Dataset, preset: str = "quick", encoder: str = "pointnet2",
+                 config: Any = None, **overrides: Any) -> Policy:
+    """A fresh policy of ``kind`` whose spec and normalization come from ``dataset``."""
+    spec, action_dim = _item_spec(dataset, "training")
+    actions, obs = dataset_arrays(dataset)
+    return make_policy(kind, spec, action_dim, Normalizer.compute(actions, obs), config, preset, encoder, **overrides)
+
+
+def iterate_batches(dataset: Dataset, batch_size: int, generator: torch.Generator) -> Iterator[tuple[Any, Tensor]]:
+    """Endless shuffled batches (epochs of a seeded permutation)."""
+    bs = min(batch_size, len(dataset))
+    if isinstance(dataset, ArrayDataset):
+        while True:
+            perm = torch.randperm(len(dataset), generator=generator)
+            for s in range(0, len(perm) - bs + 1, bs):
+                yield dataset.take(perm[s:s + bs])
+    loader = DataLoader(dataset, batch_size=bs, shuffle=True, drop_last=True, generator=generator, num_workers=0)
+    while True:
+        yield from loader
+
+
+def _to_device(obs: Any, device: torch.device) -> Any:
+    if isinstance(obs, dict):
+        return {k: torch.as_tensor(v).to(device) for k, v in obs.items()}
+    return torch.as_tensor(obs).to(device)
+
+
+# ----------------------------------------------------------------------------------------------------
+# validation
+# ----------------------------------------------------------------------------------------------------
+def val_action_mse(policy: Policy, dataset: Dataset, max_samples: int = 256, seed: int = 0,
+                   batch_size: int = 64) -> float:
+    """Mean squared error (raw action units, mean over dimensions) of ``predict`` on up to
+    ``max_samples`` items of ``dataset`` (the first ones of a seeded permutation; inference seeded)."""
+    n = min(len(dataset), max_samples)
+    idx = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:n].sort().values
+    gen = torch.Generator(device=policy.device).manual_seed(seed)
+    total = 0.0
+    for s in range(0, n, batch_size):
+        chunk = idx[s:s + batch_size]
+        if isinstance(dataset, ArrayDataset):
+            obs, act = dataset.take(chunk)
+        else:
+            items = [dataset[int(i)] for i in chunk]
+            obs0 = items[0][0]
+            obs = {k: torch.stack([torch.as_tensor(it[0][k]) for it in items]) for k in obs0} \
+                if isinstance(obs0, dict) else torch.stack([torch.as_tensor(it[0]) for it in items])
+            act = torch.stack([torch.as_tensor(it[1]) for it in items])
+        pred = policy.predict(_to_device(obs, policy.device), generator=gen)
+        total += float((pred.cpu() - act.float()).square().mean(-1).sum())
+    return total / n
+
+
+# ----------------------------------------------------------------------------------------------------
+# the loop
+# ----------------------------------------------------------------------------------------------------
+def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        if cfg.lr_schedule == "constant":
+            return 1.0
+        t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+    if cfg.lr_schedule not in ("cosine", "constant"):
+        raise ValueError(f"unknown lr_schedule {cfg.lr_schedule!r}; choose 'cosine' or 'constant'")
+    return f
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: str | Path,
+          cfg: TrainConfig, val_metric: Callable[[Policy], float] | None = None) -> dict[str, Any]:
+    """Train ``policy`` in place; returns the log written to ``out_dir/train_log.json``.
+
+    ``val_metric(policy) -> float`` (lower is better) overrides the default validation (action MSE on
+    ``val_set``); with neither, ``best/`` is the last evaluated checkpoint. If ``cfg.resume`` and
+    ``out_dir/last`` holds a training state of the same kind, training continues from it.
+    """
+    out = Path(out_dir)
+    check_dataset(train_set, policy.spec, policy.action_dim, "training")
+    if val_set is not None:
+        check_dataset(val_set, policy.spec, policy.action_dim, "validation")
+    device = torch.device(cfg.device)
+    policy.to(device)
+    _seed_all(cfg.seed)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
+    gen = torch.Generator().manual_seed(cfg.seed)  # data order
+    dgen = torch.Generator(device=device).manual_seed(cfg.seed + 1)  # negatives / chains / noise
+    log: dict[str, Any] = {"kind": policy.kind, "train_config": asdict(cfg), "n_train": len(train_set),
+                           "n_val": len(val_set) if val_set is not None else 0, "history": [], "val": [],
+                           "best": None}
+    step, best = 0, math.inf
+    state_path = out / "last" / "train_state.pt"
+    if cfg.resume and state_path.is_file():
+        step, best, log = _resume(policy, opt, sched, gen, dgen, out, log)
+    out.mkdir(parents=True, exist_ok=True)
+    eval_every = cfg.eval_every or cfg.ckpt_every
+    if val_metric is None and val_set is not None:
+        def val_metric(p: Policy) -> float:
+            return val_action_mse(p, val_set, cfg.val_max_samples, cfg.seed)
+
+    writer = None
+    if cfg.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"))
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=cfg.steps, initial=step, desc=f"train {policy.kind}", unit="step", dynamic_ncols=True)
+
+    batches = iterate_batches(train_set, cfg.batch_size, gen)
+    t0, seen, ema = time.perf_counter(), 0, None
+    while step < cfg.steps:
+        policy.train()
+        obs, action = next(batches)
+        obs, action = _to_device(obs, device), torch.as_tensor(action, dtype=torch.float32).to(device)
+        if cfg.noise_std > 0:
+            action = action + cfg.noise_std * torch.randn(action.shape, generator=dgen, device=device)
+        loss, metrics = policy.loss(obs, action, generator=dgen)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{policy.kind}: non-finite loss at step {step}: {metrics}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip))
+        opt.step()
+        sched.step()
+        step += 1
+        seen += len(action)
+        ema = float(loss) if ema is None else 0.95 * ema + 0.05 * float(loss)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = seen / max(time.perf_counter() - t0, 1e-9)
+            entry = {"step": step, "loss": float(loss), "lr": sched.get_last_lr()[0], "samples_per_s": rate, **metrics}
+            log["history"].append(entry)
+            if writer is not None:
+                for k, v in entry.items():
+                    if k != "step":
+                        writer.add_scalar(f"train/{k}", v, step)
+            if bar is not None:
+                bar.set_postfix(loss=f"{ema:.4f}", samples_s=f"{rate:.0f}")
+        if bar is not None:
+            bar.update(1)
+        final = step == cfg.steps
+        if step % eval_every == 0 or final:
+            value = float(val_metric(policy)) if val_metric is not None else math.nan
+            log["val"].append({"step": step, "metric": value})
+            if writer is not None and val_metric is not None:
+                writer.add_scalar("val/metric", value, step)
+            if val_metric is None or value < best or log["best"] is None:
+                best = value if val_metric is not None else best
+                log["best"] = {"step": step, "metric": value}
+                policy.save(out / "best")
+        if step % cfg.ckpt_every == 0 or final:
+            _save_last(policy, opt, sched, gen, dgen, step, best, log, out)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    elapsed = time.perf_counter() - t0
+    log["samples_per_s"] = seen / elapsed if seen else None
+    (out / "train_log.json").write_text(json.dumps(log, indent=2))
+    return log
+
+
+def _save_last(policy, opt, sched, gen, dgen, step, best, log, out: Path) -> None:
+    policy.save(out / "last")
+    state = {"step": step, "best": best, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+             "gen": gen.get_state(), "dgen": dgen.get_state(), "torch_rng": torch.get_rng_state(),
+             "log": json.dumps(log)}
+    if hasattr(policy, "train_state"):
+        state["policy"] = policy.train_state()
+    tmp = out / "last" / "train_state.pt.tmp"
+    torch.save(state, tmp)
+    tmp.replace(out / "last" / "train_state.pt")
+    (out / "train_log.json").write_text(json.dumps(log, indent=2))
+
+
+def _resume(policy, opt, sched, gen, dgen, out: Path, log):
+    last = out / "last"
+    meta = read_checkpoint_meta(last)
+    if meta["kind"] != policy.kind:
+        raise CheckpointError(f"{out} holds a {meta['kind']!r} training run; cannot resume it as {policy.kind!r} "
+                              "(use another --out or delete it)")
+    loaded = load_policy(last, kind=policy.kind, map_location=policy.device)
+    if not loaded.spec.compatible(policy.spec) or loaded.action_dim != policy.action_dim:
+        raise TrainDataError(f"{out}/last was trained on {loaded.spec.describe()} with {loaded.action_dim}-d actions; "
+                             f"the data now has {policy.spec.describe()} with {policy.action_dim}-d actions")
+    if loaded.normalizer.to_json() != policy.normalizer.to_json():
+        raise CheckpointError(f"{last} was trained with other normalization statistics; resume with the policy "
+                              f"from load_policy('{last}') (run_training does this)")
+    policy.load_state_dict(loaded.state_dict())
+    state = torch.load(last / "train_state.pt", map_location="cpu", weights_only=True)
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    gen.set_state(state["gen"])
+    dgen.set_state(state["dgen"])
+    torch.set_rng_state(state["torch_rng"])
+    if hasattr(policy, "load_train_state") and "policy" in state:
+        policy.load_train_state(state["policy"])
+    prev = json.loads(state["log"])
+    prev["resumed_at"] = prev.get("resumed_at", []) + [int(state["step"])]
+    return int(state["step"]), float(state["best"]), prev

@@ -1,0 +1,68 @@
+"""PlasticineLab's task loss on one state, differentiable in torch.
+
+loss = w_d · Σ_nodes |m − m*| + w_s · Σ_nodes SDF*·m + w_c · contact, with PL's weights (10, 10, 1).
+m is the dough's grid mass (simulator B-spline P2G) with every particle carrying 1/N, so the total mass
+is 1 at every preset and resolution (PL's absolute mass differs by a constant factor). m* is the same
+for the target particles; SDF* is the distance of each node to the target disc solid (PL units, 0
+inside). contact = (min over particles of max(roller SDF, 0))²: zero once the roller touches the dough,
+pulling the roller towards it before.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from doughlab.tasks.configs import ROLLER_HALF_LENGTH, ROLLER_RADIUS, TaskConfig
+from doughlab.tasks.presets import LossWeights, Preset, get_preset
+from doughlab.tasks.scene import disc_sdf, grid_node_positions, target_particles
+
+LOSS_TERMS = ("loss", "density_loss", "sdf_loss", "contact_loss")
+
+
+def roller_spec(softness: float = 0.0):
+    """The rolling pin: ToolSpec("capsule", (0.03, 0.15, 0)), friction 0.9, given contact softness."""
+    from doughlab.sim import ToolSpec
+
+    return ToolSpec("capsule", (ROLLER_RADIUS, ROLLER_HALF_LENGTH, 0.0), friction=0.9, softness=float(softness))
+
+
+@dataclass
+class TorchTarget:
+    """Target of a configuration on the sim device: particles (N,3), mass (nx,ny,nz), sdf (nx,ny,nz)."""
+
+    particles: torch.Tensor
+    mass: torch.Tensor
+    sdf: torch.Tensor
+
+    @classmethod
+    def build(cls, config: TaskConfig, preset: str | Preset, dtype: torch.dtype = torch.float32,
+              device: torch.device | str = "cpu") -> TorchTarget:
+        from doughlab.sim import grid_mass
+
+        p = get_preset(preset)
+        particles = torch.tensor(target_particles(config, p.n_particles), dtype=dtype, device=device)
+        mass = grid_mass(particles[None], 1.0 / p.n_particles, p.sim_config(device="cpu"))[0]
+        sdf = torch.tensor(disc_sdf(grid_node_positions(p), config), dtype=dtype, device=device)
+        return cls(particles, mass, sdf)
+
+
+def state_loss(x: torch.Tensor, tool_pos: torch.Tensor, tool_quat: torch.Tensor, target: TorchTarget,
+               preset: str | Preset, weights: LossWeights | None = None) -> dict[str, torch.Tensor]:
+    """Loss terms (each (B,)) of particle positions x (B,N,3) with the roller at pos (B,3), quat (B,4).
+
+    Returns ``loss`` (weighted total), ``density_loss`` Σ|m−m*|, ``sdf_loss`` Σ SDF*·m and
+    ``contact_loss`` (min positive roller SDF)², unweighted except ``loss``.
+    """
+    from doughlab.sim import grid_mass, tool_sdf
+
+    p = get_preset(preset)
+    w = weights or p.weights
+    m = grid_mass(x, 1.0 / x.shape[1], p.sim_config(device="cpu"))
+    density = (m - target.mass).abs().flatten(1).sum(1)
+    sdf = (m * target.sdf).flatten(1).sum(1)
+    d = tool_sdf(x, tool_pos, tool_quat, roller_spec()).clamp(min=0.0)
+    contact = d.min(dim=1).values ** 2
+    total = w.density * density + w.sdf * sdf + w.contact * contact
+    return {"loss": total, "density_loss": density, "sdf_loss": sdf, "contact_loss": contact}

@@ -1,0 +1,107 @@
+"""Particles of the dough and of its target, and the target's grid mass and signed-distance field.
+
+All positions are in PL units (N,3) float64 numpy unless stated; sampling is seeded by the
+configuration's ``seed`` so a configuration always gives the same particles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from doughlab.tasks.configs import DISC_THICKNESS, TaskConfig
+from doughlab.tasks.presets import Preset, get_preset
+
+FLOOR_CLEARANCE = 1e-4
+"""The dough sphere's lowest particle sits this far above the floor."""
+
+
+def sample_sphere(center: np.ndarray, radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points uniform in the ball (N,3)."""
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = radius * rng.random(n) ** (1.0 / 3.0)
+    return np.asarray(center, dtype=float) + d * r[:, None]
+
+
+def sample_disc(center_xz: np.ndarray, radius: float, thickness: float, n: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """n points uniform in the solid cylinder of the given radius lying on the floor (y ∈ [0, thickness])."""
+    phi = rng.uniform(0.0, 2.0 * math.pi, n)
+    r = radius * np.sqrt(rng.random(n))
+    y = thickness * rng.random(n)
+    return np.stack([center_xz[0] + r * np.cos(phi), y, center_xz[1] + r * np.sin(phi)], axis=1)
+
+
+def dough_particles(config: TaskConfig, n: int) -> np.ndarray:
+    """Initial dough: n particles uniform in the sphere resting on the floor (N,3)."""
+    rng = np.random.default_rng([config.seed, 0])
+    c = config.dough_center.copy()
+    c[1] += FLOOR_CLEARANCE
+    return sample_sphere(c, config.radius, n, rng)
+
+
+def target_particles(config: TaskConfig, n: int) -> np.ndarray:
+    """Target: n particles uniform in the disc of the dough's volume, thickness DISC_THICKNESS (N,3)."""
+    rng = np.random.default_rng([config.seed, 1])
+    g = config.target_center
+    return sample_disc(np.array([g[0], g[2]]), config.disc_radius, DISC_THICKNESS, n, rng)
+
+
+def disc_sdf(points: np.ndarray, config: TaskConfig) -> np.ndarray:
+    """Unsigned distance (≥ 0, 0 inside) from points (...,3) to the target disc solid."""
+    g = config.target_center
+    p = np.asarray(points, dtype=float)
+    r = np.hypot(p[..., 0] - g[0], p[..., 2] - g[2]) - config.disc_radius
+    dy = np.maximum(-p[..., 1], p[..., 1] - DISC_THICKNESS)
+    return np.hypot(np.maximum(r, 0.0), np.maximum(dy, 0.0))
+
+
+def grid_node_positions(preset: Preset) -> np.ndarray:
+    """World positions of the preset's grid nodes (nx,ny,nz,3)."""
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in preset.grid], indexing="ij"), -1)
+    return np.asarray(preset.origin) + idx * preset.dx
+
+
+@dataclass
+class Target:
+    """The goal of one configuration at one preset.
+
+    particles (N,3); mass: grid mass of the particles with total mass 1, (nx,ny,nz); sdf: distance of
+    every grid node to the disc, 0 inside (nx,ny,nz); both numpy float64.
+    """
+
+    particles: np.ndarray
+    mass: np.ndarray
+    sdf: np.ndarray
+
+
+def grid_mass_np(x: np.ndarray, preset: Preset, total_mass: float = 1.0) -> np.ndarray:
+    """Quadratic B-spline P2G of particle mass (total ``total_mass``) onto the preset grid, numpy.
+
+    The same weights as the simulator's ``grid_mass`` (checked in the tests); used where torch is not.
+    """
+    nx, ny, nz = preset.grid
+    xg = (np.asarray(x, dtype=float) - np.asarray(preset.origin)) / preset.dx
+    base = np.floor(xg - 0.5).astype(int)
+    fx = xg - base
+    w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+    m = np.zeros((nx, ny, nz))
+    pm = total_mass / len(xg)
+    for a in range(3):
+        for b in range(3):
+            for c in range(3):
+                idx = base + np.array([a, b, c])
+                wt = w[a][:, 0] * w[b][:, 1] * w[c][:, 2] * pm
+                ok = np.all((idx >= 0) & (idx < np.array([nx, ny, nz])), axis=1)
+                np.add.at(m, (idx[ok, 0], idx[ok, 1], idx[ok, 2]), wt[ok])
+    return m
+
+
+def make_target(config: TaskConfig, preset: str | Preset) -> Target:
+    """Target particles, grid mass (total 1) and node SDF for a configuration at a preset."""
+    p = get_preset(preset)
+    particles = target_particles(config, p.n_particles)
+    return Target(particles=particles, mass=grid_mass_np(particles, p), sdf=disc_sdf(grid_node_positions(p), config))

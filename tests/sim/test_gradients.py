@@ -1,0 +1,62 @@
+"""Reverse-mode gradients of the checkpointed episode against central finite differences."""
+
+import torch
+
+from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
+from tests.sim.conftest import block
+
+N, T = 150, 4
+CFG = SimConfig(grid=(16, 12, 16), dx=1 / 16, dt=4e-4, substeps=5, dtype="float64")
+PIN = ToolSpec("capsule", (0.05, 0.15, 0.0), softness=666.0)
+X0 = block((0.4, 0.19, 0.4), (0.6, 0.4, 0.6), N, dtype=torch.float64)
+WEIGHTS = torch.linspace(0, 1, N, dtype=torch.float64)
+
+
+def episode_loss(sim, actions, x0):
+    pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64),
+                                      torch.zeros(1, dtype=torch.float64), actions, (0.05, 0.1, 0.06),
+                                      sim.S, radius=0.05)
+    xs = simulate(sim, SimState.at_rest(x0), pos[:, :, None], quat[:, :, None])
+    return (xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()
+
+
+def test_gradient_matches_finite_differences():
+    sim = MPMSim(CFG, [PIN], N)
+    actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)
+    x0 = X0.clone().requires_grad_(True)
+    episode_loss(sim, actions, x0).backward()
+    eps = 1e-6
+    for t, j in [(0, 2), (1, 0), (3, 1), (2, 2)]:
+        ap, am = actions.detach().clone(), actions.detach().clone()
+        ap[t, 0, j] += eps
+        am[t, 0, j] -= eps
+        fd = (episode_loss(sim, ap, X0) - episode_loss(sim, am, X0)).item() / (2 * eps)
+        assert abs(actions.grad[t, 0, j].item() - fd) <= 1e-5 * max(1.0, abs(fd)), (t, j)
+    for p, j in [(0, 0), (5, 1), (17, 2), (99, 1)]:
+        xp, xm = X0.clone(), X0.clone()
+        xp[0, p, j] += eps
+        xm[0, p, j] -= eps
+        fd = (episode_loss(sim, actions.detach(), xp) - episode_loss(sim, actions.detach(), xm)).item() / (2 * eps)
+        assert abs(x0.grad[0, p, j].item() - fd) <= 1e-5 * max(1.0, abs(fd)), (p, j)
+    # the pin actually touches the dough: the vertical action matters
+    assert actions.grad[:, 0, 2].abs().max() > 1e-3
+
+
+def test_checkpointed_equals_single_segment():
+    """Segments of 5 substeps (checkpointed) and one 20-substep segment give the same gradient."""
+    actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None]
+    pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64),
+                                      torch.zeros(1, dtype=torch.float64), actions, (0.05, 0.1, 0.06), 5,
+                                      radius=0.05)
+    grads = []
+    for cfg in (CFG, SimConfig(**{**CFG.__dict__, "substeps": 20})):
+        sim = MPMSim(cfg, [PIN], N)
+        p = pos[:, :, None].clone().requires_grad_(True)
+        x0 = X0.clone().requires_grad_(True)
+        xs = simulate(sim, SimState.at_rest(x0), p, quat[:, :, None])
+        (xs[-1, 0, :, 1] * WEIGHTS).sum().backward()
+        grads.append((p.grad, x0.grad, xs[-1].detach()))
+    assert torch.allclose(grads[0][2], grads[1][2], atol=1e-12)
+    assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-8, atol=1e-10)
+    assert torch.allclose(grads[0][1], grads[1][1], rtol=1e-8, atol=1e-10)
+    assert grads[0][0].abs().sum() > 0
