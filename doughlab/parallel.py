@@ -36,7 +36,8 @@ class TaskError(RuntimeError):
     def __init__(self, index: int, error: BaseException | str, remote_traceback: str = "") -> None:
         self.index = index
         self.remote_traceback = remote_traceback
-        super().__init__(f"task {index} failed: {error}" + (f"\n{remote_traceback}" if remote_traceback else ""))
+        tail = f"\n{remote_traceback}" if remote_traceback else ""
+        super().__init__(f"task {index} failed: {error}{tail}")
 
 
 def default_workers() -> int:

@@ -1,4 +1,4 @@
-"""``doughlab demos ...``: demonstration datasets (``info`` here; ``generate`` and ``view`` join this group)."""
+"""``doughlab demos ...``: demonstration datasets (``info``; ``generate`` and ``view`` join this group)."""
 
 from __future__ import annotations
 
@@ -31,14 +31,13 @@ def info(
 
     from doughlab.data import DatasetError, DemoStore
 
-    err = Console(stderr=True)
     try:
         with DemoStore(path, mode="r") as store:
             summary = store.summary()
             if verify:
                 summary["verified_episodes"] = store.verify()
     except DatasetError as e:
-        err.print(f"[red]error:[/red] {e}", highlight=False)
+        typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1) from None
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
@@ -47,15 +46,67 @@ def info(
     t = Table(title=f"demo store {summary['path']}", show_header=False)
     t.add_row("format version", str(summary["format_version"]))
     t.add_row("episodes", str(summary["episodes"]))
-    t.add_row("steps", f"{summary['steps']}  (per episode {spe['min']}–{spe['max']}, mean {_fmt(spe['mean'], 1)})")
+    t.add_row("steps", f"{summary['steps']}  (per episode {spe['min']}–{spe['max']}, "
+                       f"mean {_fmt(spe['mean'], 1)})")
     t.add_row("expert score", f"{_fmt(summary['expert_score_mean'])} ± {_fmt(summary['expert_score_std'])}"
               f"  (min {_fmt(summary['expert_score_min'])}, max {_fmt(summary['expert_score_max'])})"
               f"  over {summary['expert_score_count']} episodes")
     for name, a in summary["arrays"].items():
-        t.add_row(f"data/{name}", f"(T, {', '.join(map(str, a['step_shape']))}) {a['dtype']}".replace("(T, )", "(T,)"))
+        shape = ", ".join(["T", *map(str, a["step_shape"])])
+        t.add_row(f"data/{name}", f"({shape}{',' if not a['step_shape'] else ''}) {a['dtype']}")
     t.add_row("size on disk", f"{summary['bytes'] / 2**20:.2f} MiB")
     if summary["attrs"]:
         t.add_row("attributes", json.dumps(summary["attrs"]))
     if verify:
         t.add_row("verified", f"{summary['verified_episodes']} episodes match their digests")
     Console().print(t)
+
+
+@app.command("generate")
+def generate(
+    preset: str = typer.Option("quick", help="tiny | quick | paper"),
+    split: str = typer.Option("train", help="configurations to sample: train | heldout"),
+    episodes: int = typer.Option(150, help="number of demonstrations"),
+    out: Path = typer.Option(..., help="demo store directory (resumed if it exists)"),
+    workers: int = typer.Option(None, help="parallel workers (default: all cores)"),
+    executor: str = typer.Option("local", help="local | ray"),
+    address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
+    seed: int = typer.Option(0, help="dataset seed"),
+    iterations: int = typer.Option(None, help="expert Adam iterations (default: the preset's)"),
+    lr: float = typer.Option(None, help="expert learning rate (default: the preset's)"),
+    init: str = typer.Option(None, help="expert warm start: scripted | zero"),
+) -> None:
+    """Generate expert demonstrations by trajectory optimisation (resumable; skips finished episodes)."""
+    from doughlab.data.demos import generate_demos
+    from doughlab.expert import expert_settings
+
+    settings = expert_settings(preset, iterations=iterations, lr=lr, init=init)
+    summary = generate_demos(out, preset, split, episodes, workers, executor, address, seed, settings)
+    typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "written", "skipped",
+                                                    "expert_score_mean", "wall_s") if k in summary}, indent=2))
+    if summary.get("failed"):
+        typer.echo(f"failed episodes: {summary['failed']}", err=True)
+        raise typer.Exit(1)
+
+
+@app.command("view")
+def view(
+    path: Path = typer.Argument(..., help="demo store directory"),
+    episode: int = typer.Option(0, help="episode index"),
+    out: Path = typer.Option(..., help="video file (.mp4 or .gif)"),
+    fps: int = typer.Option(10),
+) -> None:
+    """Re-simulate a stored episode's actions and write a video of it."""
+    from doughlab.data import DatasetError, DemoStore
+    from doughlab.expert import replay
+    from doughlab.tasks import write_video
+
+    try:
+        with DemoStore(path, mode="r") as store:
+            ep = store.episode(episode)
+    except (DatasetError, IndexError, KeyError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+    _, info, frames = replay(ep.meta["config"], ep.arrays["action"], ep.meta["preset"], render=True)
+    written = write_video(frames, out, fps=fps)
+    typer.echo(f"wrote {written} ({len(frames)} frames, final normalized EMD {info['normalized_emd']:.3f})")

@@ -2,12 +2,13 @@
 
 import typer
 
-from doughlab.cli import bench, demos
+from doughlab.cli import bench, demos, tasks
 
 app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
                   no_args_is_help=True, pretty_exceptions_show_locals=False)
 app.add_typer(bench.app, name="bench")
 app.add_typer(demos.app, name="demos")
+tasks.register(app)  # configs ..., render
 
 if __name__ == "__main__":
     app()

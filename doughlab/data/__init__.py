@@ -9,7 +9,14 @@ from typing import Any
 
 from doughlab.data.errors import DatasetError
 from doughlab.data.generate import EpisodeResult, GenerationError, Job, generate_episodes, job_fingerprint
-from doughlab.data.store import FORMAT_VERSION, REQUIRED_ARRAYS, DemoStore, Episode, episode_digest, read_header
+from doughlab.data.store import (
+    FORMAT_VERSION,
+    REQUIRED_ARRAYS,
+    DemoStore,
+    Episode,
+    episode_digest,
+    read_header,
+)
 
 __all__ = [
     "FORMAT_VERSION", "REQUIRED_ARRAYS", "SEED_ACTION_NOISE_STD", "DatasetError", "DemoDataset", "DemoStore",

@@ -52,7 +52,8 @@ class DemoDataset(Dataset):
             if idx == list(range(store.n_episodes)):  # everything: one bulk read per array
                 full = {n: store.read_steps(n) for n in (store.array_names if verify else names)}
                 bounds = [store.episode_range(i) for i in idx]
-                eps = [(i, {n: a[b0:b1] for n, a in full.items()}) for i, (b0, b1) in zip(idx, bounds)]
+                eps = [(i, {n: a[b0:b1] for n, a in full.items()})
+                       for i, (b0, b1) in zip(idx, bounds, strict=True)]
             else:
                 eps = [(i, store.episode(i).arrays) for i in idx]
                 full = {n: np.concatenate([arrays[n] for _, arrays in eps]) for n in names}

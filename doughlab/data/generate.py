@@ -58,7 +58,7 @@ class GenerationError(RuntimeError):
 
 
 def job_fingerprint(settings: Any) -> str:
-    """A short stable hash (16 hex digits) of JSON-serialisable ``settings`` (dataclasses and numpy allowed)."""
+    """A short stable hash (16 hex digits) of JSON-serialisable ``settings`` (dataclasses, numpy allowed)."""
     text = json.dumps(_jsonable(settings, "settings"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -74,7 +74,8 @@ def _run_job(payload: tuple[Callable[[Job], Any], Job]) -> tuple[bool, Any, dict
         if isinstance(res, tuple) and len(res) == 2:
             res = EpisodeResult(arrays=res[0], meta=res[1])
         if not isinstance(res, EpisodeResult):
-            raise TypeError(f"episode_fn must return EpisodeResult (or (arrays, meta)), got {type(res).__name__}")
+            raise TypeError("episode_fn must return EpisodeResult (or (arrays, meta)), "
+                            f"got {type(res).__name__}")
         ok, out = True, res
     except Exception as e:  # noqa: BLE001 - reported per episode
         ok, out = False, (f"{type(e).__name__}: {e}", traceback.format_exc())

@@ -1,4 +1,4 @@
-"""Demonstration store: a zarr v3 directory in the diffusion_policy layout, written one atomic episode at a time.
+"""Demonstration store: a zarr v3 directory in the diffusion_policy layout, one atomic episode at a time.
 
 Layout (time first; S = steps of all committed episodes, E = committed episodes)::
 
@@ -72,7 +72,8 @@ _CHUNK_BYTES = 1 << 20  # target size of one time chunk of a data array
 def _after_phase(phase: str, index: int) -> None:
     """Called after each step of the commit protocol; a no-op (tests replace it to inject crashes).
 
-    Phases, in order: ``"data:<name>"`` (after each array), ``"data_written"``, ``"meta_written"``, ``"ends_chunk_written"``, ``"committed"``.
+    Phases, in order: ``"data:<name>"`` (after each array), ``"data_written"``, ``"meta_written"``,
+    ``"ends_chunk_written"``, ``"committed"``.
     """
 
 
@@ -139,7 +140,7 @@ def _jsonable(obj: Any, where: str = "meta") -> Any:
 
 
 def episode_digest(arrays: Mapping[str, np.ndarray]) -> str:
-    """SHA-256 over the arrays' names, dtypes, shapes and bytes (sorted by name): identical content ⇔ same digest."""
+    """SHA-256 over the arrays' names, dtypes, shapes and bytes, by name: same content ⇔ same digest."""
     h = hashlib.sha256()
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
@@ -201,7 +202,7 @@ def _read_head(p: Path) -> dict:
 
 
 def read_header(path: str | os.PathLike) -> dict:
-    """Check that ``path`` is a doughlab demo store of this format version; return its ``doughlab`` attributes.
+    """Check that ``path`` is a doughlab demo store of this format version; return its ``doughlab`` attrs.
 
     Raises :class:`DatasetError` naming the path and the problem otherwise.
     """
@@ -317,6 +318,9 @@ class DemoStore:
     def _create(self) -> None:
         """Build an empty store in a temporary sibling directory and rename it into place (atomic)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        for what in ("creating", "deleting"):  # temporary directories of a killed run
+            for stale in self.path.parent.glob(f".{self.path.name}.{what}-*"):
+                shutil.rmtree(stale, ignore_errors=True)
         tmp = self.path.with_name(f".{self.path.name}.creating-{uuid.uuid4().hex}")
         try:
             store = _AtomicLocalStore(tmp)
@@ -381,7 +385,7 @@ class DemoStore:
                              f"the metadata of episode {i} (meta/episodes/{i:06d})")
             a = doc.get("attributes")
             if not isinstance(a, dict) or not isinstance(a.get("key"), str) or "meta" not in a:
-                raise DatasetError(f"{p}: corrupt demo store: meta/episodes/{i:06d} has no key/meta attributes")
+                raise DatasetError(f"{p}: corrupt demo store: meta/episodes/{i:06d} lacks key/meta attrs")
             t = int(ends[i] - (ends[i - 1] if i else 0))
             if a.get("n_steps") != t:
                 raise DatasetError(f"{p}: corrupt demo store: inconsistent meta/episode_ends: episode {i} "
@@ -413,7 +417,7 @@ class DemoStore:
                     shutil.rmtree(child)
             self._data = {}
         else:
-            for name, arr in self._data.items():
+            for arr in self._data.values():
                 if arr.shape[0] != n_steps:
                     arr.resize((n_steps, *arr.shape[1:]))
         for child in (p / "meta" / "episodes").iterdir():
@@ -433,7 +437,8 @@ class DemoStore:
         self.close()
 
     def __repr__(self) -> str:
-        return f"DemoStore({str(self.path)!r}, mode={self.mode!r}, episodes={self.n_episodes}, steps={self.n_steps})"
+        return (f"DemoStore({str(self.path)!r}, mode={self.mode!r}, episodes={self.n_episodes}, "
+                f"steps={self.n_steps})")
 
     # ---------------------------------------------------------------- reading
 
@@ -605,14 +610,15 @@ class DemoStore:
             raise DatasetError(f"{p}: episode {key!r}: arrays must be a non-empty dict of name -> array")
         missing = [n for n in REQUIRED_ARRAYS if n not in arrays]
         if missing:
-            raise DatasetError(f"{p}: episode {key!r}: missing arrays {missing} (need {list(REQUIRED_ARRAYS)})")
+            raise DatasetError(f"{p}: episode {key!r}: missing arrays {missing} "
+                               f"(need {list(REQUIRED_ARRAYS)})")
         out: dict[str, np.ndarray] = {}
         for name, value in arrays.items():
             if not isinstance(name, str) or not _KEY_RE.match(name):
                 raise DatasetError(f"{p}: episode {key!r}: bad array name {name!r}")
             a = np.asarray(value, dtype=np.float32 if name in REQUIRED_ARRAYS else None)
             if a.ndim == 0:
-                raise DatasetError(f"{p}: episode {key!r}: array {name!r} is a scalar, need time first (T, ...)")
+                raise DatasetError(f"{p}: episode {key!r}: array {name!r} is a scalar; need (T, ...)")
             out[name] = np.ascontiguousarray(a)
         t = len(out["action"])
         if t == 0:

@@ -48,7 +48,7 @@ class BCPolicy(Policy):
         target = self.prepare_action(action)
         pred = self.head(self.encoder(x))
         loss = (pred - target).square().mean()
-        return loss, {"mse": float(loss)}
+        return loss, {"mse": loss.item()}
 
     def _act(self, feats: Tensor, generator=None) -> Tensor:
         return self.head(feats)
@@ -72,7 +72,7 @@ class GaussianBCPolicy(BCPolicy):
         mean, log_std = self.distribution(self.encoder(x))
         nll = 0.5 * ((target - mean) / log_std.exp()).square() + log_std + 0.5 * math.log(2 * math.pi)
         loss = nll.sum(-1).mean()
-        return loss, {"nll": float(loss), "mse": float((mean - target).square().mean())}
+        return loss, {"nll": loss.item(), "mse": (mean - target).detach().square().mean().item()}
 
     def _act(self, feats: Tensor, generator=None) -> Tensor:
         return self.distribution(feats)[0]

@@ -94,8 +94,8 @@ class ImplicitPolicy(Policy):
         e_fn = self.energy_fn(feats)
         energies = e_fn(torch.cat([pos, negs], dim=1))
         loss = info_nce_loss(energies, 0, self.config.temperature)
-        metrics = {"info_nce": float(loss),
-                   "acc": float((energies.argmin(-1) == 0).float().mean())}
+        metrics = {"info_nce": loss.item(),
+                   "acc": (energies.detach().argmin(-1) == 0).float().mean().item()}
         return self.extra_loss(e_fn, negs, loss, metrics)
 
     def extra_loss(self, e_fn, negs: Tensor, loss: Tensor, metrics: dict[str, float]):
@@ -190,7 +190,7 @@ class LangevinPolicy(ImplicitPolicy):
     def extra_loss(self, e_fn, negs, loss, metrics):
         if self.config.grad_penalty_weight > 0:
             gp = gradient_penalty(e_fn, negs, self.config.grad_margin)
-            metrics["grad_penalty"] = float(gp)
+            metrics["grad_penalty"] = gp.item()
             loss = loss + self.config.grad_penalty_weight * gp
         return loss, metrics
 

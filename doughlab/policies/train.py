@@ -296,10 +296,11 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         sched.step()
         step += 1
         seen += len(action)
-        ema = float(loss) if ema is None else 0.95 * ema + 0.05 * float(loss)
+        lv = loss.item()
+        ema = lv if ema is None else 0.95 * ema + 0.05 * lv
         if step % cfg.log_every == 0 or step == cfg.steps:
             rate = seen / max(time.perf_counter() - t0, 1e-9)
-            entry = {"step": step, "loss": float(loss), "lr": sched.get_last_lr()[0], "samples_per_s": rate, **metrics}
+            entry = {"step": step, "loss": lv, "lr": sched.get_last_lr()[0], "samples_per_s": rate, **metrics}
             log["history"].append(entry)
             if writer is not None:
                 for k, v in entry.items():

@@ -82,6 +82,8 @@ class MPMSim:
         self.k = build_kernels(config.dtype, self.K)
         self.p_vol = particle_volume if particle_volume is not None else (0.5 * config.dx) ** 3
         self.p_mass = self.p_vol * config.material.density
+        # grid nodes lighter than this are treated as empty: 1e-6 (float32) / 1e-12 (float64) of a particle
+        self.min_node_mass = self.p_mass * (1e-6 if config.dtype == "float32" else 1e-12)
         self._alloc()
         self.steps_taken = 0
 
@@ -167,7 +169,7 @@ class MPMSim:
                   inputs=[s, nx, ny, nz, c.bound, w["grid_mv"], w["grid_m"], w["grid_v"],
                           w["tool_pos"], w["tool_quat"], self.w_tool_shape, self.w_tool_size,
                           self.w_tool_friction, self.w_tool_softness, origin, dx, dt,
-                          k.vec3(*c.gravity), k.dtype(c.floor_friction)])
+                          k.vec3(*c.gravity), k.dtype(c.floor_friction), k.dtype(self.min_node_mass)])
         wp.launch(k.g2p, dim=self.B * self.N, device=self.device,
                   inputs=[s, self.N, nx, ny, nz, w["x"], w["v"], w["C"], w["grid_v"], origin, dx, dt])
 

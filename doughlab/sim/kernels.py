@@ -150,7 +150,7 @@ def build_kernels(dtype_name: str, n_tools: int):
                     tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat),
                     tool_shape: wp.array(dtype=wp.int32), tool_size: wp.array(dtype=vec3),
                     tool_friction: wp.array(dtype=dtype), tool_softness: wp.array(dtype=dtype),
-                    origin: vec3, dx: dtype, dt: dtype, gravity: vec3, floor_friction: dtype):
+                    origin: vec3, dx: dtype, dt: dtype, gravity: vec3, floor_friction: dtype, min_mass: dtype):
         cell = wp.tid()
         n_cells = nx * ny * nz
         b = cell // n_cells
@@ -160,7 +160,7 @@ def build_kernels(dtype_name: str, n_tools: int):
         k = r % nz
         m = grid_m[s, cell]
         vout = vec3()
-        if m > dtype(0.0):
+        if m > min_mass:  # nodes with a vanishing B-spline weight are skipped (their adjoint 1/m² overflows)
             vout = grid_mv[s, cell] / m + dt * gravity
             xpos = origin + vec3(dtype(i), dtype(j), dtype(k)) * dx
             for t in range(wp.static(K)):

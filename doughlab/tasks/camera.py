@@ -92,7 +92,7 @@ def visible_mask(points: np.ndarray, camera: Camera, spacing: float, pixel_facto
     resolution = max(8, int(math.ceil(camera.pixel_footprint(1) / (pixel_factor * spacing))))
     px, depth = camera.to_pixels(pts, resolution)
     ij = np.floor(px).astype(np.int64)
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < resolution) & (ij[:, 1] >= 0) & (ij[:, 1] < resolution) & (depth > 0)
+    inside = (ij >= 0).all(1) & (ij < resolution).all(1) & (depth > 0)
     flat = np.where(inside, ij[:, 1] * resolution + ij[:, 0], -1)
     zbuf = np.full(resolution * resolution, np.inf)
     np.minimum.at(zbuf, flat[inside], depth[inside])

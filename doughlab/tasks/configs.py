@@ -168,7 +168,7 @@ class TaskConfig:
         r = self.radius
         lo, hi = DOMAIN_MARGIN, DOMAIN_XZ - DOMAIN_MARGIN
         if 2 * r > DOMAIN_Y:
-            raise ConfigError("volume", f"dough of radius {r:.3f} is taller than the domain (height {DOMAIN_Y})")
+            raise ConfigError("volume", f"dough of radius {r:.3f} is taller than the domain ({DOMAIN_Y})")
         x, z = self.dough_pos
         if min(x, z) - r < lo or max(x, z) + r > hi:
             raise ConfigError("dough_pos", f"dough sphere (radius {r:.3f}) at (x, z) = ({x:.3f}, {z:.3f}) "

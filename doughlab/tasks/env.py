@@ -182,8 +182,8 @@ class RollDoughEnv(gym.Env):
         if self.t >= self.preset.horizon:
             raise RuntimeError(f"episode is over (horizon {self.preset.horizon}); call reset()")
         at = self._t(np.clip(a, -1.0, 1.0))[None, None]
-        pos, quat, centers, yaws, rolls = rolling_pin_poses(self.center, self.yaw, at, self._scale,
-                                                             self.preset.substeps, ROLLER_RADIUS, roll0=self.roll)
+        pos, quat, centers, yaws, rolls = rolling_pin_poses(
+            self.center, self.yaw, at, self._scale, self.preset.substeps, ROLLER_RADIUS, roll0=self.roll)
         info: dict[str, Any] = {}
         try:
             self.sim.step(pos[:, :, None], quat[:, :, None])
@@ -216,8 +216,9 @@ class RollDoughEnv(gym.Env):
         """A copy of the env's full state (see :class:`EnvState`)."""
         if self.config is None:
             raise RuntimeError("call reset() before get_state()")
-        return EnvState(self.sim.get_state(), self.center.clone(), self.yaw.clone(), self.roll.clone(), self.t,
-                        self._last_loss, self.config, self._d0, copy.deepcopy(self.np_random.bit_generator.state))
+        return EnvState(self.sim.get_state(), self.center.clone(), self.yaw.clone(), self.roll.clone(),
+                        self.t, self._last_loss, self.config, self._d0,
+                        copy.deepcopy(self.np_random.bit_generator.state))
 
     def set_state(self, state: EnvState) -> None:
         """Restore a state from :meth:`get_state` (same preset); later steps reproduce exactly."""

@@ -3,9 +3,10 @@
 loss = w_d · Σ_nodes |m − m*| + w_s · Σ_nodes SDF*·m + w_c · contact, with PL's weights (10, 10, 1).
 m is the dough's grid mass (simulator B-spline P2G) with every particle carrying 1/N, so the total mass
 is 1 at every preset and resolution (PL's absolute mass differs by a constant factor). m* is the same
-for the target particles; SDF* is the distance of each node to the target disc solid (PL units, 0
-inside). contact = (min over particles of max(roller SDF, 0))²: zero once the roller touches the dough,
-pulling the roller towards it before.
+for the target particles; SDF* is the distance (PL units) of each node to the target's grid-mass
+support (0 on it; PL's definition, :func:`doughlab.tasks.scene.support_sdf`), so the target particles
+themselves have zero loss apart from contact. contact = (min over particles of max(roller SDF, 0))²:
+zero once the roller touches the dough, pulling the roller towards it before.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 
 from doughlab.tasks.configs import ROLLER_HALF_LENGTH, ROLLER_RADIUS, TaskConfig
 from doughlab.tasks.presets import LossWeights, Preset, get_preset
-from doughlab.tasks.scene import disc_sdf, grid_node_positions, target_particles
+from doughlab.tasks.scene import support_sdf, target_particles
 
 LOSS_TERMS = ("loss", "density_loss", "sdf_loss", "contact_loss")
 
@@ -25,7 +26,8 @@ def roller_spec(softness: float = 0.0):
     """The rolling pin: ToolSpec("capsule", (0.03, 0.15, 0)), friction 0.9, given contact softness."""
     from doughlab.sim import ToolSpec
 
-    return ToolSpec("capsule", (ROLLER_RADIUS, ROLLER_HALF_LENGTH, 0.0), friction=0.9, softness=float(softness))
+    return ToolSpec("capsule", (ROLLER_RADIUS, ROLLER_HALF_LENGTH, 0.0), friction=0.9,
+                    softness=float(softness))
 
 
 @dataclass
@@ -43,9 +45,9 @@ class TorchTarget:
 
         p = get_preset(preset)
         particles = torch.tensor(target_particles(config, p.n_particles), dtype=dtype, device=device)
-        mass = grid_mass(particles[None], 1.0 / p.n_particles, p.sim_config(device="cpu"))[0]
-        sdf = torch.tensor(disc_sdf(grid_node_positions(p), config), dtype=dtype, device=device)
-        return cls(particles, mass, sdf)
+        mass = grid_mass(particles[None].cpu(), 1.0 / p.n_particles, p.sim_config(device="cpu"))[0]
+        sdf = torch.tensor(support_sdf(mass.double().numpy(), p.dx), dtype=dtype, device=device)
+        return cls(particles, mass.to(device), sdf)
 
 
 def state_loss(x: torch.Tensor, tool_pos: torch.Tensor, tool_quat: torch.Tensor, target: TorchTarget,

@@ -55,5 +55,5 @@ def normalized_emd(initial, final, target, n_samples: int = DEFAULT_EMD_SAMPLES,
     if d0 is None:
         d0 = emd(initial, target, n_samples, seed)
     if d0 <= 0:
-        raise ValueError("D(P0, Pg) is 0: the initial dough already equals the target, the score is undefined")
+        raise ValueError("D(P0, Pg) is 0: the initial dough equals the target, the score is undefined")
     return (d0 - emd(final, target, n_samples, seed)) / d0

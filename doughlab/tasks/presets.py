@@ -4,8 +4,8 @@ Every preset covers the same task domain (:mod:`doughlab.tasks.configs`): its gr
 the simulator's boundary band (``bound`` cells) on every side. The floor stops downward velocity at
 the nodes below the band, and resting particles settle half a cell below the first free node layer,
 so ``origin = (−bound·dx, −(bound − ½)·dx, −bound·dx)`` puts that resting level at y = 0 (a sphere
-placed on y = 0 starts at rest instead of sinking into the band). The action scale is the per-episode budget divided by the
-horizon, so an action sequence means the same roller path at every preset.
+placed on y = 0 starts at rest instead of sinking into the band). The action scale is the per-episode
+budget divided by the horizon, so an action sequence means the same roller path at every preset.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ class Preset:
         """Cells (nx, ny, nz): the task domain plus the boundary band on every side."""
         nxz = round(DOMAIN_XZ / self.dx)
         if abs(nxz * self.dx - DOMAIN_XZ) > 1e-9:
-            raise ValueError(f"preset {self.name}: dx = {self.dx} does not divide the domain side {DOMAIN_XZ}")
+            raise ValueError(f"preset {self.name}: dx = {self.dx} does not divide the domain {DOMAIN_XZ}")
         ny = math.ceil(DOMAIN_Y / self.dx - 0.5 - 1e-9)
         b = 2 * self.bound
         return (nxz + b, ny + b, nxz + b)

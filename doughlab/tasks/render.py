@@ -54,7 +54,8 @@ def render_frame(x: np.ndarray, config: TaskConfig | None = None, tool_pos: np.n
     img = Image.new("RGB", (size, size), BACKGROUND)
     draw = ImageDraw.Draw(img)
     # floor square
-    corners = np.array([[0, 0, 0], [DOMAIN_XZ, 0, 0], [DOMAIN_XZ, 0, DOMAIN_XZ], [0, 0, DOMAIN_XZ], [0, 0, 0]])
+    L = DOMAIN_XZ
+    corners = np.array([[0, 0, 0], [L, 0, 0], [L, 0, L], [0, 0, L], [0, 0, 0]])
     pc, _ = cam.to_pixels(corners, size)
     draw.line([tuple(p) for p in pc], fill=FLOOR_COLOR, width=1)
     pts = [np.asarray(x, dtype=float)]

@@ -22,7 +22,10 @@ from doughlab.tasks.scene import dough_particles
 
 def check_actions(actions, horizon: int | None = None) -> None:
     """Raise ValueError unless actions (T,3) (or (3,) for one step) are finite and within [−1, 1]."""
-    a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions, dtype=float)
+    if isinstance(actions, torch.Tensor):
+        a = actions.detach().cpu().numpy()
+    else:
+        a = np.asarray(actions, dtype=float)
     if a.shape[-1:] != (3,):
         raise ValueError(f"actions must have 3 components (roll, yaw, vertical), got shape {a.shape}")
     if horizon is not None and (a.ndim != 2 or a.shape[0] != horizon):
@@ -117,8 +120,9 @@ _CACHE: OrderedDict[tuple, Rollout] = OrderedDict()
 _CACHE_SIZE = 4
 
 
-def get_rollout(config: TaskConfig | str | dict, preset: str | Preset = "quick", softness: float | None = None,
-                device: str | None = None, dtype: str | None = None) -> Rollout:
+def get_rollout(config: TaskConfig | str | dict, preset: str | Preset = "quick",
+                softness: float | None = None, device: str | None = None,
+                dtype: str | None = None) -> Rollout:
     """A cached :class:`Rollout` (the last few (config, preset, softness, device, dtype) are kept)."""
     cfg = load_config(config)
     p = get_preset(preset)
@@ -134,7 +138,8 @@ def get_rollout(config: TaskConfig | str | dict, preset: str | Preset = "quick",
 
 
 def rollout_loss(config: TaskConfig | str | dict, actions: torch.Tensor, preset: str | Preset = "quick",
-                 softness: float | None = None, device: str | None = None, dtype: str | None = None) -> torch.Tensor:
+                 softness: float | None = None, device: str | None = None,
+                 dtype: str | None = None) -> torch.Tensor:
     """Summed episode task loss of actions (T,3) ∈ [−1,1] (a torch tensor, may require grad).
 
     Differentiable through the simulator's autograd Function; the simulator is built once per

@@ -69,8 +69,9 @@ def grid_node_positions(preset: Preset) -> np.ndarray:
 class Target:
     """The goal of one configuration at one preset.
 
-    particles (N,3); mass: grid mass of the particles with total mass 1, (nx,ny,nz); sdf: distance of
-    every grid node to the disc, 0 inside (nx,ny,nz); both numpy float64.
+    particles (N,3); mass: grid mass of the particles with total mass 1, (nx,ny,nz); sdf: distance
+    (PL units) of every grid node to the target's mass support (nodes with mass > SUPPORT_THRESHOLD),
+    0 on it (nx,ny,nz) — PlasticineLab's definition, so the target itself has zero SDF loss.
     """
 
     particles: np.ndarray
@@ -100,8 +101,25 @@ def grid_mass_np(x: np.ndarray, preset: Preset, total_mass: float = 1.0) -> np.n
     return m
 
 
+SUPPORT_THRESHOLD = 1e-6
+"""Grid nodes holding more than this fraction of the target's mass form its support (SDF = 0). PL uses
+an absolute 1e-4 with its total mass ~0.6; a lower threshold leaves the target's own SDF loss ~1e-7
+instead of ~1e-4 (the support is then the B-spline footprint of the target particles)."""
+
+
+def support_sdf(mass: np.ndarray, dx: float, threshold: float = SUPPORT_THRESHOLD) -> np.ndarray:
+    """Euclidean distance (PL units) from each node to the nearest node with mass > threshold·Σmass."""
+    from scipy.ndimage import distance_transform_edt
+
+    support = mass > threshold * mass.sum()
+    if not support.any():
+        raise ValueError("the target has no grid mass above the support threshold")
+    return distance_transform_edt(~support) * dx
+
+
 def make_target(config: TaskConfig, preset: str | Preset) -> Target:
     """Target particles, grid mass (total 1) and node SDF for a configuration at a preset."""
     p = get_preset(preset)
     particles = target_particles(config, p.n_particles)
-    return Target(particles=particles, mass=grid_mass_np(particles, p), sdf=disc_sdf(grid_node_positions(p), config))
+    mass = grid_mass_np(particles, p)
+    return Target(particles=particles, mass=mass, sdf=support_sdf(mass, p.dx))

@@ -29,8 +29,10 @@ def test_samples_are_the_stored_steps(reference_store: Path) -> None:
             assert np.array_equal(obs[k].numpy(), ep[k][t])
         assert action.dtype == torch.float32 and np.array_equal(action.numpy(), ep["action"][t])
     all_actions = store.read_steps("action")
-    assert np.array_equal(ds.action_low, all_actions.min(0)) and np.array_equal(ds.action_high, all_actions.max(0))
-    assert ds.episode_index.tolist() == np.repeat(np.arange(N_REF), np.diff(store.episode_ends, prepend=0)).tolist()
+    assert np.array_equal(ds.action_low, all_actions.min(0))
+    assert np.array_equal(ds.action_high, all_actions.max(0))
+    lengths = np.diff(store.episode_ends, prepend=0)
+    assert ds.episode_index.tolist() == np.repeat(np.arange(N_REF), lengths).tolist()
 
 
 def test_episode_selection_by_index_and_key(reference_store: Path) -> None:
@@ -42,7 +44,8 @@ def test_episode_selection_by_index_and_key(reference_store: Path) -> None:
     assert ds.episode_index.tolist() == [3] * lengths[0] + [1] * lengths[1] + [N_REF - 1] * lengths[2]
     obs, action = ds[lengths[0]]  # first step of ep_00001
     assert np.array_equal(action.numpy(), store.episode(1)["action"][0])
-    assert np.array_equal(ds.action_high, np.concatenate([store.episode(i)["action"] for i in (3, 1, N_REF - 1)]).max(0))
+    chosen = np.concatenate([store.episode(i)["action"] for i in (3, 1, N_REF - 1)])
+    assert np.array_equal(ds.action_high, chosen.max(0))
     with pytest.raises(DatasetError, match="no episode with key 'nope'"):
         DemoDataset(reference_store, episodes=["nope"])
     with pytest.raises(DatasetError, match="out of range"):
@@ -55,11 +58,14 @@ def test_action_noise(reference_store: Path) -> None:
     clean = DemoDataset(reference_store)
     noisy = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=3)
     again = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=3)
+    other = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=4)
     assert SEED_ACTION_NOISE_STD == 0.01
+    first = noisy[2][1]
+    assert torch.equal(first, again[2][1]) and not torch.equal(first, other[2][1])  # seeded
+    assert not torch.equal(first, noisy[2][1])  # fresh noise on every access
     draws = torch.stack([noisy[5][1] - clean[5][1] for _ in range(4000)])
     assert draws.mean().abs() < 0.001  # 3σ of the mean of 12,000 N(0, 0.01) draws is 0.00027
     assert draws.std().item() == pytest.approx(0.01, rel=0.05)
-    assert torch.equal(noisy[2][1], again[2][1]) and not torch.equal(noisy[2][1], noisy[2][1])
     assert torch.equal(noisy[5][0]["points"], clean[5][0]["points"])  # observations are not perturbed
     assert torch.equal(clean[5][1], clean[5][1])
     with pytest.raises(ValueError, match="noise_std"):

@@ -56,8 +56,9 @@ def test_round_trip_arrays_and_meta(tmp_path: Path, episodes: list[dict[str, np.
                 assert got[name].dtype == np.float32
                 assert np.array_equal(got[name], ep[name].astype(np.float32))
             assert got["reward"].dtype == np.float64 and np.array_equal(got["reward"], ep["reward"])
-            assert got.meta == {"config": {"volume": 1.0 + i, "dir": [1, 0, 0]}, "expert_score": 0.5 + 0.1 * i,
-                                "loss_curve": [3.0, 2.0, 1.0 / (i + 1)], "seed": i, "np": 0.25}
+            assert got.meta == {"config": {"volume": 1.0 + i, "dir": [1, 0, 0]},
+                                "expert_score": 0.5 + 0.1 * i, "loss_curve": [3.0, 2.0, 1.0 / (i + 1)],
+                                "seed": i, "np": 0.25}
         assert s.episode("ep_00002")["action"].shape == (1, 3)
         assert s.episode(-1).key == "ep_00003"
         assert s.verify() == 4
@@ -160,6 +161,17 @@ def test_mode_w_replaces_a_store_but_not_other_directories(tmp_path: Path, episo
         DemoStore(other, "w")
     assert (other / "precious.txt").read_text() == "keep"
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temp dirs left
+
+
+def test_append_mode_creates_in_an_empty_directory(tmp_path: Path) -> None:
+    (tmp_path / "d").mkdir()
+    with DemoStore(tmp_path / "d", "a") as s:
+        s.append_episode("k", make_episode(np.random.default_rng(2), 3), {"expert_score": 0.7})
+    with DemoStore(tmp_path / "d") as s:
+        assert s.episode_keys == ["k"] and s.summary()["expert_score_mean"] == pytest.approx(0.7)
+    with pytest.raises(DatasetError, match="no zarr.json"):
+        (tmp_path / "e").mkdir()
+        DemoStore(tmp_path / "e")  # reading never creates
 
 
 def test_store_attrs(tmp_path: Path) -> None:

@@ -113,7 +113,8 @@ def test_rerun_of_a_finished_store_writes_nothing(tmp_path: Path, reference_stor
     assert (out["skipped"], out["written"], out["episodes"]) == (5, N_REF - 5, N_REF)
     out = generate_episodes(path, synthetic_jobs(N_REF), synthetic_episode, progress=False)
     assert (out["skipped"], out["written"]) == (N_REF, 0)
-    assert out["expert_score_mean"] == pytest.approx(DemoStore(reference_store).summary()["expert_score_mean"])
+    ref_mean = DemoStore(reference_store).summary()["expert_score_mean"]
+    assert out["expert_score_mean"] == pytest.approx(ref_mean)
     assert_same_store(path, reference_store)
 
 

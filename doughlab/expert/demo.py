@@ -1,0 +1,63 @@
+"""One expert demonstration: optimise a plan, then replay it through the env to record what a policy sees.
+
+:func:`make_demo` returns ``(arrays, meta)``: per-step ``points`` (T,n_obs,3), ``goal`` (T,n_goal,3),
+``tool`` (T,7), ``action`` (T,3), ``reward`` (T,) — the observation *before* each action — and JSON meta
+(configuration, expert score = normalised EMD at the end of the replay, loss and score curves, the
+scripted warm start's score, settings).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from doughlab.expert.optimize import ExpertSettings, optimize_actions
+from doughlab.tasks import load_config
+
+
+@dataclass(frozen=True)
+class DemoSpec:
+    """Everything that determines one demonstration: preset name, configuration (dict), seed, settings."""
+
+    preset: str
+    config: dict
+    seed: int
+    settings: ExpertSettings
+
+
+def replay(config, actions: np.ndarray, preset: str, seed: int = 0, render: bool = False):
+    """Play ``actions`` (T,3) open loop in the env; returns (arrays, final info, frames)."""
+    from doughlab.tasks.env import RollDoughEnv
+
+    env = RollDoughEnv(preset=preset, config=config, render_mode="rgb_array" if render else None)
+    obs, info = env.reset(seed=seed)
+    rec: dict[str, list] = {"points": [], "goal": [], "tool": [], "action": [], "reward": []}
+    frames = [env.render()] if render else []
+    for a in np.asarray(actions, dtype=np.float32):
+        for k in ("points", "goal", "tool"):
+            rec[k].append(obs[k])
+        obs, reward, terminated, truncated, info = env.step(a)
+        rec["action"].append(a)
+        rec["reward"].append(np.float32(reward))
+        if render:
+            frames.append(env.render())
+        if terminated:
+            raise RuntimeError(f"expert replay of {env.config.name} failed: {info.get('sim_error')}")
+    return {k: np.stack(v) for k, v in rec.items()}, info, frames
+
+
+def make_demo(spec: DemoSpec) -> tuple[dict[str, np.ndarray], dict]:
+    """Optimise and replay one demonstration (a picklable top-level function for the executors)."""
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = load_config(spec.config)
+    result = optimize_actions(cfg, spec.preset, spec.settings, final_score=False)
+    arrays, info, _ = replay(cfg, result.actions, spec.preset, seed=spec.seed)
+    meta = {"config": cfg.to_dict(), "config_name": cfg.name, "seed": spec.seed, "preset": spec.preset,
+            "expert_score": float(info["normalized_emd"]), "init_score": result.init_score,
+            "loss_curve": result.loss_curve, "best_loss": result.best_loss, "best_iteration": result.best_iteration,
+            "score_curve": [list(p) for p in result.score_curve], "settings": asdict(spec.settings),
+            "optimize_seconds": round(result.seconds, 3)}
+    return arrays, meta

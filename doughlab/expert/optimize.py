@@ -1,0 +1,143 @@
+"""The expert: Adam over the action sequence through the differentiable simulator (seed §3.1, PL).
+
+    a ← clip(a − Adam(∇ₐ Σₜ L_task(sₜ) + λ L_contact(sₜ)), −1, 1),   keep the best iterate by loss.
+
+The loss is :func:`doughlab.tasks.rollout_loss` (soft roller contact, softness 666, as PlasticineLab
+optimises). The optimisation starts from the scripted press-and-roll plan (``init="scripted"``) or from
+zero actions (``init="zero"``, PL's choice). The score of a plan is the normalised EMD of its final
+state in the gymnasium env (hard contact), i.e. what a policy is measured by.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from doughlab.tasks import Preset, TaskConfig, get_preset, get_rollout, load_config, scripted_actions
+
+
+@dataclass(frozen=True)
+class ExpertSettings:
+    """Trajectory-optimisation settings.
+
+    iterations: Adam steps; lr: Adam learning rate (actions live in [−1, 1]); init: ``scripted`` warm
+    start or ``zero``; score_every: compute the env score of the current best plan every this many
+    iterations (0: only at the end) for the score curve; grad_clip: max gradient norm (0 = off).
+    """
+
+    iterations: int = 1000
+    lr: float = 0.005
+    init: Literal["scripted", "zero"] = "scripted"
+    score_every: int = 0
+    grad_clip: float = 0.0
+
+
+# The seed's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
+EXPERT_SETTINGS: dict[str, ExpertSettings] = {
+    "paper": ExpertSettings(iterations=1000, lr=0.005),
+    "quick": ExpertSettings(iterations=40, lr=0.05),
+    "tiny": ExpertSettings(iterations=12, lr=0.1),
+}
+
+
+def expert_settings(preset: str | Preset, **overrides) -> ExpertSettings:
+    """The default settings of a preset, with overrides (e.g. ``iterations=100``)."""
+    name = get_preset(preset).name
+    base = EXPERT_SETTINGS.get(name, EXPERT_SETTINGS["quick"])
+    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+
+@dataclass
+class ExpertResult:
+    """actions (T,3): best plan; loss_curve: loss per iteration (plan before the update);
+    best_loss; best_iteration; score: env normalised EMD of the best plan; score_curve:
+    [(iteration, score)]; init_score: env score of the initial plan; seconds: wall time."""
+
+    actions: np.ndarray
+    loss_curve: list[float]
+    best_loss: float
+    best_iteration: int
+    score: float
+    init_score: float
+    score_curve: list[tuple[int, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def meta(self) -> dict:
+        d = asdict(self)
+        d.pop("actions")
+        return d
+
+
+def initial_actions(config: TaskConfig, preset: Preset, init: str) -> np.ndarray:
+    if init == "scripted":
+        return scripted_actions(config, preset)
+    if init == "zero":
+        return np.zeros((preset.horizon, 3))
+    raise ValueError(f"init must be 'scripted' or 'zero', got {init!r}")
+
+
+def env_score(config: TaskConfig | str | dict, actions: np.ndarray, preset: str | Preset) -> float:
+    """Normalised EMD of the final state when ``actions`` (T,3) are played open loop in the env."""
+    from doughlab.tasks.env import RollDoughEnv
+
+    env = RollDoughEnv(preset=preset, config=config)
+    env.reset(seed=0)
+    info = {}
+    for a in np.asarray(actions):
+        _, _, terminated, truncated, info = env.step(np.clip(a, -1, 1))
+        if terminated or truncated:
+            break
+    return float(info.get("normalized_emd", np.nan))
+
+
+def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "quick",
+                     settings: ExpertSettings | None = None, device: str | None = "cpu",
+                     callback: Callable[[int, float], None] | None = None, final_score: bool = True) -> ExpertResult:
+    """Optimise the action sequence of one configuration; returns the best plan and its curves.
+
+    final_score=False skips the final env replay (``score`` is then NaN; callers that replay anyway).
+    """
+    cfg, p = load_config(config), get_preset(preset)
+    s = settings or expert_settings(p)
+    t0 = time.perf_counter()
+    rollout = get_rollout(cfg, p, device=device)
+    a0 = initial_actions(cfg, p, s.init)
+    actions = torch.tensor(a0, dtype=rollout.dtype, requires_grad=True)
+    opt = torch.optim.Adam([actions], lr=s.lr)
+    best_loss, best_it, best = float("inf"), -1, a0.copy()
+    curve: list[float] = []
+    scores: list[tuple[int, float]] = []
+    init_score = env_score(cfg, a0, p)
+    for it in range(s.iterations + 1):
+        opt.zero_grad()
+        loss = rollout.loss(actions)
+        value = float(loss.detach())
+        if not np.isfinite(value):
+            raise FloatingPointError(f"expert loss became {value} at iteration {it} for {cfg.name}")
+        curve.append(value)
+        if value < best_loss:
+            best_loss, best_it, best = value, it, actions.detach().cpu().numpy().copy()
+        if callback:
+            callback(it, value)
+        if s.score_every and it % s.score_every == 0 and it > 0:
+            scores.append((it, env_score(cfg, best, p)))
+        if it == s.iterations:
+            break
+        loss.backward()
+        if not torch.isfinite(actions.grad).all():
+            raise FloatingPointError(f"expert gradient is not finite at iteration {it} for {cfg.name}")
+        if s.grad_clip:
+            torch.nn.utils.clip_grad_norm_([actions], s.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            actions.clamp_(-1.0, 1.0)
+    score = env_score(cfg, best, p) if final_score else float("nan")
+    if final_score:
+        scores.append((s.iterations, score))
+    return ExpertResult(actions=best.astype(np.float32), loss_curve=curve, best_loss=best_loss, best_iteration=best_it,
+                        score=score, init_score=init_score, score_curve=scores, seconds=time.perf_counter() - t0)

@@ -1,0 +1,171 @@
+"""Toy studies: train every policy kind on the same toy data, measure, plot.
+
+``run_study(task)`` trains ``bc``, ``bc-gaussian``, ``ibc-dfo`` and ``ibc-langevin`` on one
+:func:`doughlab.toy.tasks.make_task` instance with :class:`ToySettings` (same data, same optimiser, the
+same widths for the explicit head and the energy MLP) and returns ``{method: metrics}`` (see
+``tasks.evaluate_predictions``) plus the predictions for :func:`plot_study`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from doughlab.policies import (
+    KINDS,
+    ArrayDataset,
+    EnergyConfig,
+    LangevinConfig,
+    Policy,
+    TrainConfig,
+    build_policy,
+    default_config,
+    train,
+)
+from doughlab.policies.samplers import DFOConfig
+from doughlab.toy.tasks import ToyData, evaluate_predictions, make_task
+
+
+@dataclass
+class ToySettings:
+    """Training/model settings shared by all methods of a toy study (CPU-sized defaults).
+
+    ``hidden`` is used both for the explicit BC head and the energy MLP.
+    """
+
+    steps: int = 2000
+    batch_size: int = 100
+    lr: float = 1e-3
+    hidden: tuple[int, ...] = (128, 128, 128)
+    dfo_negatives: int = 64
+    dfo_samples: int = 1024
+    dfo_iters: int = 3
+    langevin_negatives: int = 8
+    langevin_steps: int = 30
+    langevin_chains: int = 64
+    langevin_noise: str = "paper"
+    n_train: int | None = None
+    n_test: int | None = None
+    dim: int = 2
+    seed: int = 0
+    methods: tuple[str, ...] = KINDS
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # kind → config field overrides
+
+
+def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
+    """A fresh policy of ``kind`` for the toy data under settings ``s``."""
+    ds = ArrayDataset(data.train_obs, data.train_actions)
+    cfg = default_config(kind, "quick")
+    if kind in ("bc", "bc-gaussian"):
+        cfg = dataclasses.replace(cfg, hidden=s.hidden)
+    elif kind == "ibc-dfo":
+        cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.dfo_negatives,
+                                  dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
+    else:
+        cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
+                                  inference_samples=s.langevin_chains,
+                                  langevin=LangevinConfig(n_steps=s.langevin_steps, noise_mode=s.langevin_noise))
+    if kind in s.overrides:
+        cfg = dataclasses.replace(cfg, **s.overrides[kind])
+    return build_policy(kind, ds, config=cfg)
+
+
+def fit_toy_policy(kind: str, data: ToyData, s: ToySettings, out_dir: str | Path | None = None) -> tuple[Policy, dict]:
+    """Train one method on ``data``; returns the final policy and its training log."""
+    policy = toy_policy(kind, data, s)
+    tcfg = TrainConfig(steps=s.steps, batch_size=s.batch_size, lr=s.lr, noise_std=0.0, seed=s.seed,
+                       ckpt_every=s.steps, warmup_steps=min(100, s.steps // 10), log_every=max(1, s.steps // 20),
+                       tensorboard=False, progress=False, resume=False)
+    ds = ArrayDataset(data.train_obs, data.train_actions)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = train(policy, ds, None, out_dir or tmp, tcfg)
+    return policy, log
+
+
+def run_study(task: str, settings: ToySettings | None = None, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Train every method in ``settings.methods`` on toy task ``task``.
+
+    Returns ``{"task", "settings", "results": {method: metrics}, "predictions": {method: (n_test, A)}}``;
+    metrics hold ``test_mse`` (error to the nearest valid action), ``near_discontinuity_mse`` (step,
+    particle), ``mode_hit_rate``, ``train_seconds``.
+    """
+    s = settings or ToySettings()
+    data = make_task(task, s.n_train, s.n_test, s.seed, s.dim)
+    results, preds = {}, {}
+    for kind in s.methods:
+        t0 = time.perf_counter()
+        policy, log = fit_toy_policy(kind, data, s, None if out_dir is None else Path(out_dir) / kind)
+        seconds = time.perf_counter() - t0
+        pred = policy.predict(data.test_obs, generator=torch.Generator().manual_seed(s.seed))
+        metrics = evaluate_predictions(data, pred)
+        metrics["train_seconds"] = seconds
+        metrics["final_loss"] = log["history"][-1]["loss"]
+        results[kind] = metrics
+        preds[kind] = pred
+    return {"task": task, "settings": dataclasses.asdict(s), "results": results, "predictions": preds,
+            "data": data}
+
+
+def write_json(study: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """Write ``{method: metrics}`` plus ``_meta`` (task, settings) as JSON; returns what was written."""
+    doc: dict[str, Any] = dict(study["results"])
+    doc["_meta"] = {"task": study["task"], "settings": study["settings"]}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(doc, indent=2))
+    return doc
+
+
+def plot_study(study: dict[str, Any], path: str | Path) -> None:
+    """Plot the fitted functions (1-D tasks: training data + each method's predictions; particle task:
+    each method's error map over the particle position for one fixed pair of goals)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data: ToyData = study["data"]
+    methods = list(study["results"])
+    if study["task"] in ("step", "multimodal"):
+        fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods), 3.2), sharey=True, squeeze=False)
+        x = data.test_obs[:, 0]
+        for ax, m in zip(axes[0], methods, strict=True):
+            ax.scatter(data.train_obs[:, 0], data.train_actions[:, 0], s=4, c="0.7", label="train")
+            ax.plot(x, study["predictions"][m][:, 0], ".", ms=2, c="C3", label="prediction")
+            r = study["results"][m]
+            extra = (f"near-disc MSE {r['near_discontinuity_mse']:.2e}" if "near_discontinuity_mse" in r
+                     else f"mode hits {r['mode_hit_rate']:.2f}")
+            ax.set_title(f"{m}\nMSE {r['test_mse']:.2e}, {extra}", fontsize=9)
+            ax.set_xlabel("observation")
+        axes[0][0].set_ylabel("action")
+        axes[0][0].legend(fontsize=7, loc="best")
+    else:
+        fig = _plot_particle(study, methods, plt)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_particle(study: dict[str, Any], methods: list[str], plt):
+    from doughlab.policies import load_policy  # noqa: F401  (policies were not kept; use predictions)
+
+    data: ToyData = study["data"]
+    dim = data.test_obs.shape[1] // 3
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.4 * len(methods), 3.2), squeeze=False)
+    p = data.test_obs[:, :2] if dim >= 2 else torch.cat([data.test_obs[:, :1], torch.zeros_like(data.test_obs[:, :1])], 1)
+    for ax, m in zip(axes[0], methods, strict=True):
+        err = (study["predictions"][m] - data.modes[:, 0]).square().mean(-1)
+        sc = ax.scatter(p[:, 0], data.disc_dist, c=err.clamp_min(1e-6).log10(), s=3, cmap="viridis",
+                        vmin=-6, vmax=0)
+        r = study["results"][m]
+        ax.set_title(f"{m}\nMSE {r['test_mse']:.2e}, near {r['near_discontinuity_mse']:.2e}", fontsize=9)
+        ax.set_xlabel("particle x₀")
+        ax.set_ylabel("distance to the switching plane")
+        fig.colorbar(sc, ax=ax, label="log10 squared error")
+    return fig
