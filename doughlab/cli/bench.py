@@ -34,3 +34,25 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
 
     result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
     print_table("doughlab bench sim", result)
+
+
+@app.command("expert")
+def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, help="training configurations"),
+           iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
+           lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
+           score_every: int = typer.Option(None, help="score the plan every N iterations"),
+           json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init."""
+    import json
+
+    from doughlab.bench.expert import run_expert_bench
+
+    result = run_expert_bench(preset, configs, iterations, score_every, lr)
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2))
+    print_table("doughlab bench expert", {k: v for k, v in result.items() if k != "rows"})
+    for row in result["rows"]:
+        Console().print(f"{row['config']}: warm {row['scripted']['init_score']:.3f}→{row['scripted']['score']:.3f}, "
+                        f"zero →{row['zero']['score']:.3f}; iterations to reach warm final: "
+                        f"{row['iterations_to_warm_final']}")

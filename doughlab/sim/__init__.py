@@ -9,10 +9,6 @@ Knows nothing of dough rolling. Typical use::
     xs = simulate(sim, state0, pos[:, :, None], quat[:, :, None])   # (T+1,B,N,3), differentiable
 """
 
-import warp as _wp
-
-_wp.config.log_level = _wp.LOG_WARNING  # no banner or module-load lines; warnings still print
-
 from doughlab.sim.autograd import simulate
 from doughlab.sim.config import Material, SimConfig, SimConfigError, ToolSpec
 from doughlab.sim.engine import MPMSim, SimState, SimulationError, default_device

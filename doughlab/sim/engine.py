@@ -19,6 +19,8 @@ import warp as wp
 from doughlab.sim.config import SimConfig, SimConfigError, ToolSpec
 from doughlab.sim.kernels import build_kernels
 
+wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines; warnings still print
+
 
 class SimulationError(RuntimeError):
     """The simulation diverged (NaN/inf) or particles left the grid; the message says where."""

@@ -153,19 +153,16 @@ def plot_study(study: dict[str, Any], path: str | Path) -> None:
 
 
 def _plot_particle(study: dict[str, Any], methods: list[str], plt):
-    from doughlab.policies import load_policy  # noqa: F401  (policies were not kept; use predictions)
-
+    """Squared error of each test prediction against its distance to the switching (bisector) plane."""
     data: ToyData = study["data"]
-    dim = data.test_obs.shape[1] // 3
-    fig, axes = plt.subplots(1, len(methods), figsize=(3.4 * len(methods), 3.2), squeeze=False)
-    p = data.test_obs[:, :2] if dim >= 2 else torch.cat([data.test_obs[:, :1], torch.zeros_like(data.test_obs[:, :1])], 1)
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.4 * len(methods), 3.2), sharey=True, squeeze=False)
     for ax, m in zip(axes[0], methods, strict=True):
-        err = (study["predictions"][m] - data.modes[:, 0]).square().mean(-1)
-        sc = ax.scatter(p[:, 0], data.disc_dist, c=err.clamp_min(1e-6).log10(), s=3, cmap="viridis",
-                        vmin=-6, vmax=0)
+        err = (study["predictions"][m] - data.modes[:, 0]).square().mean(-1).clamp_min(1e-8)
+        ax.scatter(data.disc_dist, err, s=3, c="C0")
+        ax.axvline(data.near_threshold, c="0.5", ls="--", lw=0.8)
+        ax.set_yscale("log")
         r = study["results"][m]
         ax.set_title(f"{m}\nMSE {r['test_mse']:.2e}, near {r['near_discontinuity_mse']:.2e}", fontsize=9)
-        ax.set_xlabel("particle x₀")
-        ax.set_ylabel("distance to the switching plane")
-        fig.colorbar(sc, ax=ax, label="log10 squared error")
+        ax.set_xlabel("distance to the switching plane")
+    axes[0][0].set_ylabel("squared error (nearest goal)")
     return fig

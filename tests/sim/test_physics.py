@@ -130,7 +130,7 @@ def test_no_nan_under_maximal_actions():
     g = torch.Generator().manual_seed(1)
     center, yaw, roll = torch.tensor([[0.5, floor + 0.16, 0.5]]), torch.zeros(1), torch.zeros(1)
     lo, hi = torch.tensor([0.3, floor + 0.02, 0.3]), torch.tensor([0.7, 0.35, 0.7])
-    for step in range(1000):  # 10,000 substeps
+    for _ in range(1000):  # 10,000 substeps
         a = torch.where(torch.rand(1, 1, 3, generator=g) < 0.5, -1.0, 1.0)
         pos, quat, c, y, r = rolling_pin_poses(center, yaw, a, (0.03, 0.2, 0.03), cfg.substeps, 0.03, roll)
         if ((c[-1] < lo) | (c[-1] > hi)).any():  # bounce back into the workspace: reverse the move

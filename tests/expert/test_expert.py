@@ -1,0 +1,50 @@
+"""The trajectory-optimisation expert and its demonstrations."""
+
+import numpy as np
+import pytest
+
+from doughlab.expert import ExpertSettings, env_score, make_demo, optimize_actions
+from doughlab.expert.demo import DemoSpec
+from doughlab.tasks import get_preset, scripted_actions, train_configs
+
+CFG = train_configs()[62]
+
+
+@pytest.fixture(scope="module")
+def tiny_expert():
+    return optimize_actions(CFG, "tiny", ExpertSettings(iterations=12, lr=0.1))
+
+
+def test_expert_beats_scripted_and_zero(tiny_expert):
+    r = tiny_expert
+    zero = env_score(CFG, np.zeros((get_preset("tiny").horizon, 3)), "tiny")
+    scripted = env_score(CFG, scripted_actions(CFG, "tiny"), "tiny")
+    assert abs(zero) < 0.05                  # the no-op leaves the dough where it was
+    assert r.init_score == pytest.approx(scripted)
+    assert r.score > scripted + 0.05, (r.score, scripted)
+    assert r.score > zero + 0.4
+    assert r.best_loss < r.loss_curve[0] - 1.0   # the optimiser lowered the loss
+    assert len(r.loss_curve) == 13 and r.best_loss == min(r.loss_curve)
+    assert np.abs(r.actions).max() <= 1.0 and r.actions.shape == (get_preset("tiny").horizon, 3)
+
+
+def test_demo_records_what_the_env_observes(tiny_expert):
+    p = get_preset("tiny")
+    spec = DemoSpec("tiny", CFG.to_dict(), seed=3, settings=ExpertSettings(iterations=2, lr=0.1))
+    arrays, meta = make_demo(spec)
+    T = p.horizon
+    assert arrays["points"].shape == (T, p.n_obs, 3) and arrays["goal"].shape == (T, p.n_goal, 3)
+    assert arrays["tool"].shape == (T, 7) and arrays["action"].shape == (T, 3)
+    assert all(np.isfinite(a).all() for a in arrays.values())
+    # the first observation is the reset observation; the first tool pose is the configured start
+    assert np.allclose(arrays["tool"][0, :3], CFG.roller_pos, atol=1e-6)
+    assert meta["config"] == CFG.to_dict() and len(meta["loss_curve"]) == 3
+    assert meta["expert_score"] == pytest.approx(env_score(CFG, arrays["action"], "tiny"), abs=1e-9)
+    again, _ = make_demo(spec)
+    for k in arrays:
+        assert np.array_equal(arrays[k], again[k])  # deterministic
+
+
+def test_bad_init_is_rejected():
+    with pytest.raises(ValueError, match="init must be"):
+        optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, init="random"))
