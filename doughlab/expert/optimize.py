@@ -26,22 +26,25 @@ class ExpertSettings:
     """Trajectory-optimisation settings.
 
     iterations: Adam steps; lr: Adam learning rate (actions live in [−1, 1]); init: ``scripted`` warm
-    start or ``zero``; score_every: compute the env score of the current best plan every this many
-    iterations (0: only at the end) for the score curve; grad_clip: max gradient norm (0 = off).
+    start or ``zero``; score_every: score in the env the plan every this many iterations (0: only at
+    the end) for the score curve; select: keep the best iterate by ``loss`` (PlasticineLab) or by env
+    ``score`` among the scored iterates (the soft-contact loss and the hard-contact score disagree
+    in places; see README "Expert"); grad_clip: max gradient norm (0 = off).
     """
 
     iterations: int = 1000
     lr: float = 0.005
     init: Literal["scripted", "zero"] = "scripted"
     score_every: int = 0
+    select: Literal["loss", "score"] = "loss"
     grad_clip: float = 0.0
 
 
 # The seed's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
 EXPERT_SETTINGS: dict[str, ExpertSettings] = {
     "paper": ExpertSettings(iterations=1000, lr=0.005),
-    "quick": ExpertSettings(iterations=40, lr=0.05),
-    "tiny": ExpertSettings(iterations=12, lr=0.1),
+    "quick": ExpertSettings(iterations=40, lr=0.05, score_every=5, select="score"),
+    "tiny": ExpertSettings(iterations=12, lr=0.1, score_every=3, select="score"),
 }
 
 
@@ -109,10 +112,13 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
     a0 = initial_actions(cfg, p, s.init)
     actions = torch.tensor(a0, dtype=rollout.dtype, requires_grad=True)
     opt = torch.optim.Adam([actions], lr=s.lr)
+    if s.select not in ("loss", "score"):
+        raise ValueError(f"select must be 'loss' or 'score', got {s.select!r}")
     best_loss, best_it, best = float("inf"), -1, a0.copy()
     curve: list[float] = []
-    scores: list[tuple[int, float]] = []
     init_score = env_score(cfg, a0, p)
+    scores: list[tuple[int, float]] = []
+    best_score, best_score_it, best_by_score = init_score, 0, a0.copy()
     for it in range(s.iterations + 1):
         opt.zero_grad()
         loss = rollout.loss(actions)
@@ -120,12 +126,15 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
         if not np.isfinite(value):
             raise FloatingPointError(f"expert loss became {value} at iteration {it} for {cfg.name}")
         curve.append(value)
+        current = actions.detach().cpu().numpy().copy()
         if value < best_loss:
-            best_loss, best_it, best = value, it, actions.detach().cpu().numpy().copy()
+            best_loss, best_it, best = value, it, current
         if callback:
             callback(it, value)
-        if s.score_every and it % s.score_every == 0 and it > 0:
-            scores.append((it, env_score(cfg, best, p)))
+        if s.score_every and it > 0 and (it % s.score_every == 0 or it == s.iterations):
+            scores.append((it, env_score(cfg, current if s.select == "score" else best, p)))
+            if s.select == "score" and scores[-1][1] > best_score:
+                best_score, best_score_it, best_by_score = scores[-1][1], it, current
         if it == s.iterations:
             break
         loss.backward()
@@ -136,8 +145,12 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
         opt.step()
         with torch.no_grad():
             actions.clamp_(-1.0, 1.0)
-    score = env_score(cfg, best, p) if final_score else float("nan")
-    if final_score:
-        scores.append((s.iterations, score))
+    if s.select == "score" and s.score_every:
+        best, best_it, score = best_by_score, best_score_it, best_score
+        best_loss = curve[best_it]
+    else:
+        score = env_score(cfg, best, p) if final_score else float("nan")
+        if final_score:
+            scores.append((s.iterations, score))
     return ExpertResult(actions=best.astype(np.float32), loss_curve=curve, best_loss=best_loss, best_iteration=best_it,
                         score=score, init_score=init_score, score_curve=scores, seconds=time.perf_counter() - t0)

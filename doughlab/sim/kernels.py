@@ -36,19 +36,6 @@ def build_kernels(dtype_name: str, n_tools: int):
         return dtype(0.5) * wp.cw_mul(t, t)
 
     @wp.func
-    def pick(w0: vec3, w1: vec3, w2: vec3, a: int, axis: int):
-        if a == 0:
-            return w0[axis]
-        if a == 1:
-            return w1[axis]
-        return w2[axis]
-
-    @wp.func
-    def stencil_weight(w0: vec3, w1: vec3, w2: vec3, a: int, c: int, e: int):
-        # weight of stencil node (a, c, e) ∈ {0,1,2}³
-        return pick(w0, w1, w2, a, 0) * pick(w0, w1, w2, c, 1) * pick(w0, w1, w2, e, 2)
-
-    @wp.func
     def stencil_offset(fx: vec3, a: int, c: int, e: int):
         # node (a, c, e) minus particle, in cells
         return vec3(dtype(a) - fx[0], dtype(c) - fx[1], dtype(e) - fx[2])
@@ -107,6 +94,9 @@ def build_kernels(dtype_name: str, n_tools: int):
         w0 = bspline(fx, 0)
         w1 = bspline(fx, 1)
         w2 = bspline(fx, 2)
+        wx = vec3(w0[0], w1[0], w2[0])  # weights of the 3 nodes along x, y, z
+        wy = vec3(w0[1], w1[1], w2[1])
+        wz = vec3(w0[2], w1[2], w2[2])
 
         # deformation update, then von Mises return mapping in log strain (PlasticineLab)
         I = wp.identity(n=3, dtype=dtype)
@@ -137,7 +127,7 @@ def build_kernels(dtype_name: str, n_tools: int):
         for a in range(3):
             for c in range(3):
                 for e in range(3):
-                    weight = stencil_weight(w0, w1, w2, a, c, e)
+                    weight = wx[a] * wy[c] * wz[e]
                     idx = base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)
                     dpos = stencil_offset(fx, a, c, e) * dx
                     wp.atomic_add(grid_mv, s, idx, weight * (mv + affine * dpos))
@@ -217,13 +207,16 @@ def build_kernels(dtype_name: str, n_tools: int):
         w0 = bspline(fx, 0)
         w1 = bspline(fx, 1)
         w2 = bspline(fx, 2)
+        wx = vec3(w0[0], w1[0], w2[0])  # weights of the 3 nodes along x, y, z
+        wy = vec3(w0[1], w1[1], w2[1])
+        wz = vec3(w0[2], w1[2], w2[2])
         new_v = vec3()
         new_C = mat33()
         base = b * nx * ny * nz
         for a in range(3):
             for c in range(3):
                 for e in range(3):
-                    weight = stencil_weight(w0, w1, w2, a, c, e)
+                    weight = wx[a] * wy[c] * wz[e]
                     gv = grid_v[s, base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)]
                     dpos = stencil_offset(fx, a, c, e)
                     new_v = new_v + weight * gv

@@ -12,7 +12,7 @@ CFG = train_configs()[62]
 
 @pytest.fixture(scope="module")
 def tiny_expert():
-    return optimize_actions(CFG, "tiny", ExpertSettings(iterations=12, lr=0.1))
+    return optimize_actions(CFG, "tiny", ExpertSettings(iterations=12, lr=0.1, score_every=3, select="score"))
 
 
 def test_expert_beats_scripted_and_zero(tiny_expert):
@@ -23,8 +23,9 @@ def test_expert_beats_scripted_and_zero(tiny_expert):
     assert r.init_score == pytest.approx(scripted)
     assert r.score > scripted + 0.05, (r.score, scripted)
     assert r.score > zero + 0.4
-    assert r.best_loss < r.loss_curve[0] - 1.0   # the optimiser lowered the loss
-    assert len(r.loss_curve) == 13 and r.best_loss == min(r.loss_curve)
+    assert min(r.loss_curve) < r.loss_curve[0] - 1.0   # the optimiser lowered the loss
+    assert len(r.loss_curve) == 13 and r.best_loss == r.loss_curve[r.best_iteration]
+    assert r.score == max(s for _, s in [(0, r.init_score), *r.score_curve])  # best scored iterate kept
     assert np.abs(r.actions).max() <= 1.0 and r.actions.shape == (get_preset("tiny").horizon, 3)
 
 
@@ -48,3 +49,9 @@ def test_demo_records_what_the_env_observes(tiny_expert):
 def test_bad_init_is_rejected():
     with pytest.raises(ValueError, match="init must be"):
         optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, init="random"))
+
+
+def test_select_by_loss_keeps_the_lowest_loss():
+    r = optimize_actions(CFG, "tiny", ExpertSettings(iterations=4, lr=0.1))
+    assert r.best_loss == min(r.loss_curve) and r.loss_curve[r.best_iteration] == r.best_loss
+    assert r.score == pytest.approx(env_score(CFG, r.actions, "tiny"), abs=1e-6)
