@@ -1,0 +1,294 @@
+"""What can be evaluated: a policy checkpoint, or the special agents ``expert``, ``scripted``, ``noop``,
+``oracle``.
+
+- checkpoint: a directory written by ``Policy.save`` (or a training run's directory holding ``best/``,
+  ``final/``, ``policy/`` or ``last/``); closed loop, one observation per step, batched with a leading
+  dimension of 1 (``policy.predict({k: v[None]})``); SAC checkpoints (kind ``sac``) load the same way.
+- ``expert``: per configuration, trajectory optimisation (:func:`doughlab.expert.optimize_actions`) and
+  open-loop replay of its plan. With ``plan_cache`` (a demo store), a configuration that was demonstrated
+  with the same preset and expert settings replays the stored plan instead of re-optimising (the
+  optimiser is deterministic, so this is the same plan).
+- ``scripted``: the press-and-roll warm start (:func:`doughlab.tasks.scripted_actions`), open loop.
+- ``noop``: zero actions (scores ≈ 0).
+- ``oracle``: a test agent whose final-state hook replaces the final dough by the target particles, so its
+  score through the common scoring path must be exactly 1.
+
+Agents are built in the worker process from a picklable :class:`AgentSpec` and cached there.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doughlab.tasks import Preset, TaskConfig, get_preset, scripted_actions
+
+SPECIAL_AGENTS = ("expert", "scripted", "noop", "oracle")
+CHECKPOINT_SUBDIRS = ("best", "final", "policy", "last")
+
+
+class AgentError(ValueError):
+    """An agent name or checkpoint that cannot be evaluated."""
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """A picklable description of an agent.
+
+    kind: ``checkpoint`` or one of :data:`SPECIAL_AGENTS`; path: the checkpoint directory (resolved);
+    expert: expert settings (dict of :class:`doughlab.expert.ExpertSettings` fields; None = the preset's);
+    plan_cache: demo store whose stored plans the expert may replay; label: display name.
+    """
+
+    kind: str
+    path: str | None = None
+    expert: dict | None = None
+    plan_cache: str | None = None
+    label: str = ""
+
+    @property
+    def closed_loop(self) -> bool:
+        return self.kind == "checkpoint"
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What an evaluation's results depend on (checked when an evaluation is resumed)."""
+        d: dict[str, Any] = {"kind": self.kind}
+        if self.kind == "checkpoint":
+            d["path"] = self.path
+            d["weights_sha256"] = _file_sha256(Path(self.path) / "model.safetensors")
+        if self.kind == "expert":
+            d["expert"] = self.expert
+        return d
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The policy checkpoint directory at ``path`` (itself, or its ``best/``, ``final/``, ``policy/``,
+    ``last/`` sub-directory, first found); raises :class:`AgentError` naming what is missing."""
+    p = Path(path)
+    if not p.exists():
+        raise AgentError(f"policy {str(path)!r} is neither a checkpoint directory nor one of {list(SPECIAL_AGENTS)}")
+    if (p / "config.json").is_file() and (p / "model.safetensors").is_file():
+        return p
+    for sub in CHECKPOINT_SUBDIRS:
+        q = p / sub
+        if (q / "config.json").is_file() and (q / "model.safetensors").is_file():
+            return q
+    raise AgentError(f"{p} holds no policy checkpoint (config.json + model.safetensors, itself or in "
+                     f"{'/, '.join(CHECKPOINT_SUBDIRS)}/)")
+
+
+def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str | Path | None = None,
+               label: str | None = None) -> AgentSpec:
+    """An :class:`AgentSpec` from a special name or a checkpoint path."""
+    name = str(policy)
+    if name in SPECIAL_AGENTS:
+        exp = None
+        if name == "expert" and expert_settings is not None:
+            exp = asdict(expert_settings) if not isinstance(expert_settings, dict) else dict(expert_settings)
+        return AgentSpec(kind=name, expert=exp, plan_cache=str(plan_cache) if plan_cache and name == "expert"
+                         else None, label=label or name)
+    ckpt = resolve_checkpoint(name)
+    return AgentSpec(kind="checkpoint", path=str(ckpt.resolve()), label=label or _checkpoint_kind(ckpt))
+
+
+def _checkpoint_kind(ckpt: Path) -> str:
+    try:
+        return str(json.loads((ckpt / "config.json").read_text()).get("kind", "policy"))
+    except (OSError, json.JSONDecodeError):
+        return "policy"
+
+
+# ----------------------------------------------------------------------------------------------------
+# agents (worker side)
+# ----------------------------------------------------------------------------------------------------
+class Agent:
+    """Base: ``reset(config, preset, seed)`` before an episode, ``act(obs) -> (3,)`` each step,
+    ``final_hook(final, config, preset)`` may replace the final particles before scoring."""
+
+    closed_loop = False
+    info: dict[str, Any]
+
+    def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
+        self.info = {}
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        raise NotImplementedError
+
+    def final_hook(self, final: np.ndarray, config: TaskConfig, preset: Preset) -> np.ndarray:
+        return final
+
+
+class PlanAgent(Agent):
+    """Open loop: plays the (T,3) plan made by :meth:`plan` at reset."""
+
+    def plan(self, config: TaskConfig, preset: Preset) -> np.ndarray:
+        raise NotImplementedError
+
+    def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
+        super().reset(config, preset, seed)
+        self._plan = np.asarray(self.plan(config, preset), dtype=np.float64)
+        if self._plan.shape != (preset.horizon, 3):
+            raise AgentError(f"plan of shape {self._plan.shape}, expected ({preset.horizon}, 3)")
+        self._t = 0
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        a = self._plan[self._t]
+        self._t += 1
+        return a
+
+
+class NoopAgent(PlanAgent):
+    def plan(self, config: TaskConfig, preset: Preset) -> np.ndarray:
+        return np.zeros((preset.horizon, 3))
+
+
+class OracleAgent(NoopAgent):
+    """Plays no-ops, then sets the final dough state to the target particles (test of the scoring path)."""
+
+    def final_hook(self, final: np.ndarray, config: TaskConfig, preset: Preset) -> np.ndarray:
+        from doughlab.evaluation.scoring import target_cloud
+
+        return target_cloud(config, preset).astype(np.float32)
+
+
+class ScriptedAgent(PlanAgent):
+    def plan(self, config: TaskConfig, preset: Preset) -> np.ndarray:
+        return scripted_actions(config, preset)
+
+
+def config_key(config: TaskConfig | dict) -> str:
+    """Canonical JSON of a configuration's defining fields (name and extras left out)."""
+    d = config.to_dict() if isinstance(config, TaskConfig) else dict(config)
+    d = {k: v for k, v in d.items() if k not in ("extras", "name")}
+    return json.dumps(d, sort_keys=True)
+
+
+_PLAN_FIELDS = ("iterations", "lr", "init", "grad_clip")  # what determines an expert's plan
+
+
+def load_plan_cache(store_path: str | Path, preset: str, settings: dict) -> dict[str, np.ndarray]:
+    """Stored expert plans of a demo store made with ``preset`` and the same plan-determining settings:
+    ``{config_key: actions (T,3)}``."""
+    from doughlab.data import DemoStore
+
+    out: dict[str, np.ndarray] = {}
+    want = {k: settings.get(k) for k in _PLAN_FIELDS}
+    with DemoStore(store_path, mode="r") as store:
+        for i in range(store.n_episodes):
+            meta = store.meta(i)
+            have = {k: (meta.get("settings") or {}).get(k) for k in _PLAN_FIELDS}
+            if meta.get("preset") != preset or have != want or "config" not in meta:
+                continue
+            key = config_key(meta["config"])
+            if key not in out:
+                b0, b1 = store.episode_range(i)
+                out[key] = np.asarray(store.read_steps("action", b0, b1), dtype=np.float32)
+    return out
+
+
+class ExpertAgent(PlanAgent):
+    """Trajectory optimisation per configuration (or its cached plan), replayed open loop."""
+
+    def __init__(self, spec: AgentSpec):
+        self.spec = spec
+        self._cache: dict[str, np.ndarray] | None = None
+
+    def _settings(self, preset: Preset):
+        from doughlab.expert import ExpertSettings, expert_settings
+
+        return ExpertSettings(**self.spec.expert) if self.spec.expert else expert_settings(preset)
+
+    def plan(self, config: TaskConfig, preset: Preset) -> np.ndarray:
+        from doughlab.expert import optimize_actions
+
+        settings = self._settings(preset)
+        if self.spec.plan_cache and self._cache is None:
+            self._cache = load_plan_cache(self.spec.plan_cache, preset.name, asdict(settings))
+        cached = (self._cache or {}).get(config_key(config))
+        if cached is not None:
+            self.info.update(plan_source="demos")
+            return cached
+        t0 = time.perf_counter()
+        result = optimize_actions(config, preset, settings, final_score=False)
+        self.info.update(plan_source="optimized", optimize_seconds=time.perf_counter() - t0,
+                         best_loss=result.best_loss)
+        return result.actions
+
+
+class PolicyAgent(Agent):
+    """A trained policy, closed loop: ``predict({k: v[None]})[0]`` per step (inference seeded per episode)."""
+
+    closed_loop = True
+
+    def __init__(self, spec: AgentSpec):
+        import torch
+
+        from doughlab.policies import load_policy
+
+        kind = _checkpoint_kind(Path(spec.path))
+        if kind == "sac":
+            import doughlab.rl  # noqa: F401  (registers the SAC policy kind)
+        self.policy = load_policy(spec.path, map_location="cpu")
+        self.policy.eval()
+        self._torch = torch
+        import inspect
+
+        self._takes_generator = "generator" in inspect.signature(self.policy.predict).parameters
+        self.kind = kind
+
+    def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
+        super().reset(config, preset, seed)
+        self._gen = self._torch.Generator().manual_seed(int(seed))
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        batch = {k: np.asarray(v)[None] for k, v in obs.items()}
+        if self._takes_generator:
+            a = self.policy.predict(batch, generator=self._gen)
+        else:
+            a = self.policy.predict(batch)
+        a = np.asarray(a, dtype=np.float64).reshape(-1)
+        if a.shape != (3,):
+            raise AgentError(f"policy {self.kind} returned an action of shape {a.shape}, expected (3,)")
+        return a
+
+
+@dataclass
+class _AgentCache:
+    agents: dict[AgentSpec, Agent] = field(default_factory=dict)
+
+
+_CACHE = _AgentCache()
+
+
+def build_agent(spec: AgentSpec) -> Agent:
+    """The agent of ``spec`` (cached per process: a worker loads each checkpoint once)."""
+    agent = _CACHE.agents.get(spec)
+    if agent is None:
+        if spec.kind == "checkpoint":
+            agent = PolicyAgent(spec)
+        elif spec.kind == "expert":
+            agent = ExpertAgent(spec)
+        elif spec.kind == "scripted":
+            agent = ScriptedAgent()
+        elif spec.kind == "noop":
+            agent = NoopAgent()
+        elif spec.kind == "oracle":
+            agent = OracleAgent()
+        else:
+            raise AgentError(f"unknown agent kind {spec.kind!r}")
+        _CACHE.agents[spec] = agent
+    return agent
