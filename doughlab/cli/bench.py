@@ -56,3 +56,20 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
         Console().print(f"{row['config']}: warm {row['scripted']['init_score']:.3f}→{row['scripted']['score']:.3f}, "
                         f"zero →{row['zero']['score']:.3f}; iterations to reach warm final: "
                         f"{row['iterations_to_warm_final']}")
+
+
+@app.command("policies")
+def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+             encoder: str = typer.Option("pointnet2", help="pointnet2 | pointnet"),
+             kinds: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated policy kinds"),
+             calls: int = typer.Option(50, help="timed predict calls per kind"),
+             train_steps: int = typer.Option(3, help="timed training steps per kind"),
+             threads: int = typer.Option(1, help="torch CPU threads"),
+             json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
+    from doughlab.bench.policies import run_policies_bench, write_result
+
+    result = write_result(run_policies_bench(preset, encoder, tuple(k.strip() for k in kinds.split(",")), calls=calls,
+                                             train_steps=train_steps, threads=threads), json_path)
+    for kind, row in result["methods"].items():
+        print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)

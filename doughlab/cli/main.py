@@ -2,13 +2,17 @@
 
 import typer
 
-from doughlab.cli import bench, demos, tasks
+from doughlab.cli import bench, demos, evaluation, policies, rl, tasks
 
 app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
                   no_args_is_help=True, pretty_exceptions_show_locals=False)
 app.add_typer(bench.app, name="bench")
 app.add_typer(demos.app, name="demos")
 tasks.register(app)  # configs ..., render
+policies.register(app)  # train ..., toy ...
+rl.register(app)  # train sac (after policies: makes `train` a group if it is one command)
+app.command("evaluate")(evaluation.evaluate_cmd)
+app.command("reproduce")(evaluation.reproduce_cmd)
 
 if __name__ == "__main__":
     app()

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.tasks import Preset, TaskConfig, get_preset, scripted_actions
+from doughlab.tasks import Preset, TaskConfig, scripted_actions
 
 SPECIAL_AGENTS = ("expert", "scripted", "noop", "oracle")
 CHECKPOINT_SUBDIRS = ("best", "final", "policy", "last")
@@ -60,7 +60,6 @@ class AgentSpec:
         """What an evaluation's results depend on (checked when an evaluation is resumed)."""
         d: dict[str, Any] = {"kind": self.kind}
         if self.kind == "checkpoint":
-            d["path"] = self.path
             d["weights_sha256"] = _file_sha256(Path(self.path) / "model.safetensors")
         if self.kind == "expert":
             d["expert"] = self.expert
@@ -121,6 +120,9 @@ class Agent:
 
     closed_loop = False
     info: dict[str, Any]
+
+    def prepare(self, preset: Preset) -> None:
+        """One-off set-up before the first episode at ``preset`` (not counted as inference time)."""
 
     def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
         self.info = {}
@@ -212,12 +214,15 @@ class ExpertAgent(PlanAgent):
 
         return ExpertSettings(**self.spec.expert) if self.spec.expert else expert_settings(preset)
 
+    def prepare(self, preset: Preset) -> None:
+        if self.spec.plan_cache and self._cache is None:
+            self._cache = load_plan_cache(self.spec.plan_cache, preset.name, asdict(self._settings(preset)))
+
     def plan(self, config: TaskConfig, preset: Preset) -> np.ndarray:
         from doughlab.expert import optimize_actions
 
         settings = self._settings(preset)
-        if self.spec.plan_cache and self._cache is None:
-            self._cache = load_plan_cache(self.spec.plan_cache, preset.name, asdict(settings))
+        self.prepare(preset)
         cached = (self._cache or {}).get(config_key(config))
         if cached is not None:
             self.info.update(plan_source="demos")
@@ -268,7 +273,7 @@ class PolicyAgent(Agent):
 
 @dataclass
 class _AgentCache:
-    agents: dict[AgentSpec, Agent] = field(default_factory=dict)
+    agents: dict[str, Agent] = field(default_factory=dict)
 
 
 _CACHE = _AgentCache()
@@ -276,7 +281,8 @@ _CACHE = _AgentCache()
 
 def build_agent(spec: AgentSpec) -> Agent:
     """The agent of ``spec`` (cached per process: a worker loads each checkpoint once)."""
-    agent = _CACHE.agents.get(spec)
+    key = json.dumps(asdict(spec), sort_keys=True)
+    agent = _CACHE.agents.get(key)
     if agent is None:
         if spec.kind == "checkpoint":
             agent = PolicyAgent(spec)
@@ -290,5 +296,5 @@ def build_agent(spec: AgentSpec) -> Agent:
             agent = OracleAgent()
         else:
             raise AgentError(f"unknown agent kind {spec.kind!r}")
-        _CACHE.agents[spec] = agent
+        _CACHE.agents[key] = agent
     return agent

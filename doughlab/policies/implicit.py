@@ -35,6 +35,8 @@ from doughlab.policies.samplers import (
     uniform_actions,
 )
 
+CANDIDATE_BUDGET = 1 << 18  # inference: at most this many (observation, candidate) pairs at once
+
 
 def info_nce_loss(energies: Tensor, positive_index: int = 0, temperature: float = 1.0) -> Tensor:
     """InfoNCE over ``energies (B, 1+N)`` whose column ``positive_index`` is the expert action."""
@@ -127,9 +129,12 @@ class DFOPolicy(ImplicitPolicy):
         return uniform_actions(batch, self.config.n_negatives, self.action_dim, generator, self.device)
 
     def _act(self, feats: Tensor, generator=None) -> Tensor:
-        best, _, _ = dfo_optimize(self.energy_fn(feats), feats.shape[0], self.action_dim, self.config.dfo,
-                                  generator, feats.device)
-        return best
+        out = []
+        for f in feats.split(max(1, CANDIDATE_BUDGET // self.config.dfo.n_samples)):
+            best, _, _ = dfo_optimize(self.energy_fn(f), f.shape[0], self.action_dim, self.config.dfo,
+                                      generator, f.device)
+            out.append(best)
+        return torch.cat(out)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -196,13 +201,16 @@ class LangevinPolicy(ImplicitPolicy):
 
     def _act(self, feats: Tensor, generator=None) -> Tensor:
         cfg = self.config
-        init = uniform_actions(feats.shape[0], cfg.inference_samples, self.action_dim, generator, feats.device)
-        e_fn = self.energy_fn(feats)
         steps = max(1, round(cfg.langevin.n_steps * cfg.inference_steps_factor))
-        final = langevin_sample(e_fn, init, cfg.langevin, n_steps=steps, generator=generator)
-        with torch.no_grad():
-            e = e_fn(final)
-        return torch.gather(final, 1, e.argmin(-1)[:, None, None].expand(-1, 1, self.action_dim))[:, 0]
+        out = []
+        for f in feats.split(max(1, CANDIDATE_BUDGET // cfg.inference_samples)):
+            init = uniform_actions(f.shape[0], cfg.inference_samples, self.action_dim, generator, f.device)
+            e_fn = self.energy_fn(f)
+            final = langevin_sample(e_fn, init, cfg.langevin, n_steps=steps, generator=generator)
+            with torch.no_grad():
+                e = e_fn(final)
+            out.append(torch.gather(final, 1, e.argmin(-1)[:, None, None].expand(-1, 1, self.action_dim))[:, 0])
+        return torch.cat(out)
 
     # training state kept with "last/" checkpoints
     def train_state(self) -> dict:

@@ -82,7 +82,8 @@ def fit_gmm(x: Tensor, w: Tensor, n_components: int, n_iters: int, min_var: floa
     for _ in range(n_iters):
         # E-step: responsibilities r (B,K,M)
         diff = x.unsqueeze(2) - mu.unsqueeze(1)  # (B,K,M,A)
-        logp = -0.5 * (diff.square() / var.unsqueeze(1) + var.unsqueeze(1).log()).sum(-1) + pi.clamp_min(1e-12).log().unsqueeze(1)
+        logp = -0.5 * (diff.square() / var.unsqueeze(1) + var.unsqueeze(1).log()).sum(-1)
+        logp = logp + pi.clamp_min(1e-12).log().unsqueeze(1)
         r = torch.softmax(logp, dim=-1) * w.unsqueeze(-1)  # weighted responsibilities
         # M-step
         nk = r.sum(1).clamp_min(1e-12)  # (B,M)

@@ -62,6 +62,7 @@ class TrainConfig:
     tensorboard: bool = True
     progress: bool = True
     resume: bool = True
+    stop_after: int = 0  # stop this invocation after this many steps (0: run to ``steps``); resume later
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -92,6 +93,22 @@ class ArrayDataset(Dataset):
 
     def subset(self, idx: Tensor) -> ArrayDataset:
         return ArrayDataset(*self.take(torch.as_tensor(idx)))
+
+
+def as_arrays(dataset: Dataset) -> ArrayDataset | None:
+    """An :class:`ArrayDataset` view of ``dataset`` if it holds its samples as tensors (``obs`` and
+    ``actions`` attributes, no per-access noise — e.g. ``doughlab.data.DemoDataset``), else ``None``."""
+    if isinstance(dataset, ArrayDataset):
+        return dataset
+    obs, actions = getattr(dataset, "obs", None), getattr(dataset, "actions", None)
+    if getattr(dataset, "noise_std", 0.0) or not isinstance(actions, Tensor):
+        return None
+    if isinstance(obs, Tensor) or (isinstance(obs, dict) and all(isinstance(v, Tensor) for v in obs.values())):
+        try:
+            return ArrayDataset(obs, actions)
+        except TrainDataError:
+            return None
+    return None
 
 
 def split_dataset(dataset: Dataset, val_fraction: float, seed: int = 0) -> tuple[Dataset, Dataset | None]:
@@ -139,9 +156,12 @@ def check_dataset(dataset: Dataset, spec: ObsSpec, action_dim: int, name: str = 
 def dataset_arrays(dataset: Dataset, max_obs: int = 2000, seed: int = 0
                    ) -> tuple[Tensor, Tensor | dict[str, Tensor]]:
     """All actions ``(N, A)`` and up to ``max_obs`` observations (stacked) for normalization statistics."""
-    if isinstance(dataset, ArrayDataset):
-        idx = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:max_obs]
-        return dataset.actions, dataset.take(idx)[0]
+    arrays = as_arrays(dataset)
+    if arrays is not None:
+        if not torch.isfinite(arrays.actions).all():
+            raise TrainDataError("the training actions contain NaN or infinite values")
+        idx = torch.randperm(len(arrays), generator=torch.Generator().manual_seed(seed))[:max_obs]
+        return arrays.actions, arrays.take(idx)[0]
     n = len(dataset)
     keep = set(torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:max_obs].tolist())
     actions, obs_list = [], []
@@ -169,17 +189,24 @@ def build_policy(kind: str, dataset: Dataset, preset: str = "quick", encoder: st
     return make_policy(kind, spec, action_dim, Normalizer.compute(actions, obs), config, preset, encoder, **overrides)
 
 
-def iterate_batches(dataset: Dataset, batch_size: int, generator: torch.Generator) -> Iterator[tuple[Any, Tensor]]:
-    """Endless shuffled batches (epochs of a seeded permutation)."""
-    bs = min(batch_size, len(dataset))
-    if isinstance(dataset, ArrayDataset):
-        while True:
-            perm = torch.randperm(len(dataset), generator=generator)
-            for s in range(0, len(perm) - bs + 1, bs):
-                yield dataset.take(perm[s:s + bs])
-    loader = DataLoader(dataset, batch_size=bs, shuffle=True, drop_last=True, generator=generator, num_workers=0)
+def iterate_batches(dataset: Dataset, batch_size: int, seed: int, start_step: int = 0
+                    ) -> Iterator[tuple[Any, Tensor]]:
+    """Endless shuffled batches from step ``start_step`` on; epoch e is the permutation seeded by
+    (seed, e), so a resumed run sees exactly the batches an uninterrupted one would."""
+    n = len(dataset)
+    bs = min(batch_size, n)
+    per_epoch = n // bs
+    dataset = as_arrays(dataset) or dataset
+    epoch, offset = divmod(start_step, per_epoch)
     while True:
-        yield from loader
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+        batches = [perm[s * bs:(s + 1) * bs] for s in range(offset, per_epoch)]
+        if isinstance(dataset, ArrayDataset):
+            for idx in batches:
+                yield dataset.take(idx)
+        else:
+            yield from DataLoader(dataset, batch_sampler=[b.tolist() for b in batches], num_workers=0)
+        epoch, offset = epoch + 1, 0
 
 
 def _to_device(obs: Any, device: torch.device) -> Any:
@@ -198,6 +225,7 @@ def val_action_mse(policy: Policy, dataset: Dataset, max_samples: int = 256, see
     n = min(len(dataset), max_samples)
     idx = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:n].sort().values
     gen = torch.Generator(device=policy.device).manual_seed(seed)
+    dataset = as_arrays(dataset) or dataset
     total = 0.0
     for s in range(0, n, batch_size):
         chunk = idx[s:s + batch_size]
@@ -232,17 +260,19 @@ def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
 
 def _seed_all(seed: int) -> None:
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002  (legacy global RNG, for any code that still uses it)
     torch.manual_seed(seed)
 
 
 def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: str | Path,
-          cfg: TrainConfig, val_metric: Callable[[Policy], float] | None = None) -> dict[str, Any]:
+          cfg: TrainConfig, val_metric: Callable[[Policy], float] | None = None,
+          log_extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train ``policy`` in place; returns the log written to ``out_dir/train_log.json``.
 
     ``val_metric(policy) -> float`` (lower is better) overrides the default validation (action MSE on
     ``val_set``); with neither, ``best/`` is the last evaluated checkpoint. If ``cfg.resume`` and
-    ``out_dir/last`` holds a training state of the same kind, training continues from it.
+    ``out_dir/last`` holds a training state of the same kind, training continues from it. ``log_extra``
+    is merged into the log (e.g. which episodes were held out).
     """
     out = Path(out_dir)
     check_dataset(train_set, policy.spec, policy.action_dim, "training")
@@ -253,7 +283,6 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     _seed_all(cfg.seed)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg))
-    gen = torch.Generator().manual_seed(cfg.seed)  # data order
     dgen = torch.Generator(device=device).manual_seed(cfg.seed + 1)  # negatives / chains / noise
     log: dict[str, Any] = {"kind": policy.kind, "train_config": asdict(cfg), "n_train": len(train_set),
                            "n_val": len(val_set) if val_set is not None else 0, "history": [], "val": [],
@@ -261,7 +290,8 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     step, best = 0, math.inf
     state_path = out / "last" / "train_state.pt"
     if cfg.resume and state_path.is_file():
-        step, best, log = _resume(policy, opt, sched, gen, dgen, out, log)
+        step, best, log = _resume(policy, opt, sched, dgen, out, log)
+    log.update(log_extra or {})
     out.mkdir(parents=True, exist_ok=True)
     eval_every = cfg.eval_every or cfg.ckpt_every
     if val_metric is None and val_set is not None:
@@ -277,9 +307,10 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.steps, initial=step, desc=f"train {policy.kind}", unit="step", dynamic_ncols=True)
 
-    batches = iterate_batches(train_set, cfg.batch_size, gen)
+    batches = iterate_batches(train_set, cfg.batch_size, cfg.seed, step)
     t0, seen, ema = time.perf_counter(), 0, None
-    while step < cfg.steps:
+    stop = min(cfg.steps, step + cfg.stop_after) if cfg.stop_after > 0 else cfg.steps
+    while step < stop:
         policy.train()
         obs, action = next(batches)
         obs, action = _to_device(obs, device), torch.as_tensor(action, dtype=torch.float32).to(device)
@@ -310,7 +341,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
                 bar.set_postfix(loss=f"{ema:.4f}", samples_s=f"{rate:.0f}")
         if bar is not None:
             bar.update(1)
-        final = step == cfg.steps
+        final = step == stop
         if step % eval_every == 0 or final:
             value = float(val_metric(policy)) if val_metric is not None else math.nan
             log["val"].append({"step": step, "metric": value})
@@ -321,7 +352,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
                 log["best"] = {"step": step, "metric": value}
                 policy.save(out / "best")
         if step % cfg.ckpt_every == 0 or final:
-            _save_last(policy, opt, sched, gen, dgen, step, best, log, out)
+            _save_last(policy, opt, sched, dgen, step, best, log, out)
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -332,10 +363,10 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     return log
 
 
-def _save_last(policy, opt, sched, gen, dgen, step, best, log, out: Path) -> None:
+def _save_last(policy, opt, sched, dgen, step, best, log, out: Path) -> None:
     policy.save(out / "last")
     state = {"step": step, "best": best, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-             "gen": gen.get_state(), "dgen": dgen.get_state(), "torch_rng": torch.get_rng_state(),
+             "dgen": dgen.get_state(), "torch_rng": torch.get_rng_state(),
              "log": json.dumps(log)}
     if hasattr(policy, "train_state"):
         state["policy"] = policy.train_state()
@@ -345,7 +376,7 @@ def _save_last(policy, opt, sched, gen, dgen, step, best, log, out: Path) -> Non
     (out / "train_log.json").write_text(json.dumps(log, indent=2))
 
 
-def _resume(policy, opt, sched, gen, dgen, out: Path, log):
+def _resume(policy, opt, sched, dgen, out: Path, log):
     last = out / "last"
     meta = read_checkpoint_meta(last)
     if meta["kind"] != policy.kind:
@@ -362,7 +393,6 @@ def _resume(policy, opt, sched, gen, dgen, out: Path, log):
     state = torch.load(last / "train_state.pt", map_location="cpu", weights_only=True)
     opt.load_state_dict(state["optimizer"])
     sched.load_state_dict(state["scheduler"])
-    gen.set_state(state["gen"])
     dgen.set_state(state["dgen"])
     torch.set_rng_state(state["torch_rng"])
     if hasattr(policy, "load_train_state") and "policy" in state:

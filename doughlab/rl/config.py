@@ -21,7 +21,7 @@ PRESETS = ("tiny", "quick", "paper")
 ENCODERS = ("pointnet2", "pointnet")
 
 # environment steps of one training run (all parallel envs together)
-BUDGETS = {"tiny": 600, "quick": 6000, "paper": 1_000_000}
+BUDGETS = {"tiny": 500, "quick": 5000, "paper": 1_000_000}
 
 
 def sac_budget(preset: str) -> int:
@@ -46,7 +46,8 @@ class SACConfig:
     update per vectorised step); buffer_size: transitions kept; buffer_dtype: storage of the clouds
     (``float32`` or ``float16``: half the memory, 1e-3 relative rounding); eval_every/ckpt_every:
     environment steps between held-out evaluations / checkpoints; eval_configs: how many of the 10
-    held-out configurations each evaluation runs (0 = all); torch_threads: per process.
+    held-out configurations each evaluation runs (0 = all); torch_threads: per process; device: of the
+    networks (``auto``: CUDA if present); env_device: of each env's simulator.
     """
 
     preset: str = "quick"
@@ -75,6 +76,7 @@ class SACConfig:
     keep_checkpoints: int = 2
     torch_threads: int = 1
     device: str = "cpu"
+    env_device: str = "cpu"
 
     def validate(self) -> SACConfig:
         """Raise ValueError naming the first bad field."""
@@ -135,7 +137,8 @@ class SACConfig:
 
 def sac_encoder_config(preset: str, kind: str = "pointnet2") -> EncoderConfig:
     """The point-cloud encoder of SAC at ``preset``: the policies' own preset encoder at ``paper``, the
-    ``tiny`` widths (256-d state) on ``quick`` (the quick encoder costs ~8 s per batch-256 update here)."""
+    ``tiny`` widths with a 256-d state on ``quick`` (the policies' quick encoder takes ~8 s for one
+    forward + backward pass on a batch of 256 here, and a SAC update makes five passes)."""
     _check_preset(preset)
     if kind not in ENCODERS:
         raise ValueError(f"unknown encoder {kind!r}; choose one of {list(ENCODERS)}")
@@ -148,21 +151,24 @@ def sac_encoder_config(preset: str, kind: str = "pointnet2") -> EncoderConfig:
 def sac_config(preset: str = "quick", encoder: str = "pointnet2", **overrides: Any) -> SACConfig:
     """The default :class:`SACConfig` of ``preset`` with top-level fields replaced by ``overrides``.
 
-    ``tiny``: 1 env in-process, batch 64, 200 warm-up steps, all 125 training configurations, budget 600
-    steps; ``quick``: 2 subprocess envs, clouds subsampled to 256 + 256 points, batch 128, 0.5 updates
-    per step, 500 warm-up steps; ``paper``: PL's values (batch 256, 2,500 warm-up, 1 update per step),
-    1M steps, a 1M-transition buffer stored as float16.
+    ``tiny``: 1 env in-process, clouds subsampled to 64 + 64 points, batch 64, lr 1e-3, 200 warm-up
+    steps, 0.5 updates per step, initial entropy coefficient 0.1, budget 500 steps; ``quick``: 2
+    subprocess envs, clouds subsampled to 256 + 256 points, batch 64, 0.5 updates per step, 500 warm-up
+    steps, initial entropy coefficient 0.1, budget 5,000 steps; ``paper``: PL's values (batch 256, 2,500
+    warm-up, 1 update per step, SB3's automatic entropy from 1.0), 8 envs, 1M steps, a 1M-transition
+    buffer stored as float16 (18.5 GB). Every preset trains on all 125 training configurations.
     """
     _check_preset(preset)
     base: dict[str, Any] = {"preset": preset, "steps": sac_budget(preset),
                             "encoder": sac_encoder_config(preset, encoder)}
     if preset == "tiny":
-        base.update(n_envs=1, vec_env="dummy", batch_size=64, learning_starts=200, updates_per_step=0.5,
-                    buffer_size=10_000, eval_every=0, eval_configs=2, ckpt_every=300, learning_rate=1e-3)
+        base.update(n_envs=1, vec_env="dummy", obs_points=64, obs_goal=64, batch_size=64, learning_starts=200,
+                    updates_per_step=0.5, buffer_size=10_000, eval_every=0, eval_configs=2, ckpt_every=250,
+                    learning_rate=1e-3, ent_coef="auto_0.1")
     elif preset == "quick":
-        base.update(n_envs=2, vec_env="subproc", obs_points=256, obs_goal=256, batch_size=128,
-                    learning_starts=500, updates_per_step=0.5, buffer_size=100_000, eval_every=2000,
-                    ckpt_every=1000)
+        base.update(n_envs=2, vec_env="subproc", obs_points=256, obs_goal=256, batch_size=64,
+                    learning_starts=500, updates_per_step=0.5, buffer_size=100_000, eval_every=2500,
+                    ckpt_every=1000, ent_coef="auto_0.1")
     else:
         base.update(n_envs=8, vec_env="subproc", batch_size=256, learning_starts=2500, updates_per_step=1.0,
                     buffer_size=1_000_000, buffer_dtype="float16", eval_every=50_000, ckpt_every=50_000,

@@ -40,7 +40,8 @@ def make_train_vec_env(cfg: SACConfig):
     episode return, length and the final normalized EMD."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    fn = functools.partial(make_env, cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads)
+    fn = functools.partial(make_env, cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads,
+                           device=cfg.env_device)
     fns = [fn] * cfg.n_envs
     if cfg.vec_env == "subproc" and cfg.n_envs > 1:
         venv = SubprocVecEnv(fns, start_method="forkserver")
@@ -53,7 +54,7 @@ def sample_observations(cfg: SACConfig, n: int = 16, seed: int = 0) -> list[dict
     """Initial observations of ``n`` training configurations (for the normalization statistics)."""
     from doughlab.tasks.configs import train_configs
 
-    env = make_env(cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads)
+    env = make_env(cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads, device=cfg.env_device)
     cfgs = train_configs()
     rng = np.random.default_rng(seed)
     out = []

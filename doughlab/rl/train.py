@@ -42,7 +42,7 @@ from doughlab.rl.envs import env_cloud_sizes, make_env, make_train_vec_env, samp
 
 # settings that may change between a run and its resumption
 RESUMABLE_CHANGES = {"steps", "eval_every", "eval_configs", "ckpt_every", "keep_checkpoints", "save_replay_buffer",
-                     "vec_env", "torch_threads", "device"}
+                     "vec_env", "torch_threads", "device", "env_device"}
 
 
 class RunConfigError(ValueError):
@@ -82,7 +82,7 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
 
     # -- memory, before anything is started --------------------------------------------------------------
     buffer_size = min(cfg.buffer_size, cfg.steps)
-    probe = make_env(cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads)
+    probe = make_env(cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads, device=cfg.env_device)
     est = estimate_buffer(probe.observation_space, probe.action_space, buffer_size, cfg.buffer_dtype)
     probe.close()
     log(est.describe() + (f" (buffer_size {cfg.buffer_size:,} capped at the {cfg.steps:,}-step budget)"
@@ -96,7 +96,8 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
     episodes = (json.loads((out / "train_log.json").read_text()).get("episodes", [])
                 if latest and (out / "train_log.json").is_file() else [])
     venv = make_train_vec_env(cfg)
-    eval_env = make_env(cfg.preset, "heldout", cfg.obs_points, cfg.obs_goal, cfg.torch_threads)
+    eval_env = make_env(cfg.preset, "heldout", cfg.obs_points, cfg.obs_goal, cfg.torch_threads,
+                        device=cfg.env_device)
     try:
         if latest is not None:
             model = SAC.load(latest["model_path"], env=venv, device=cfg.device)

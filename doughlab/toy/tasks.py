@@ -41,6 +41,7 @@ class ToyData:
     disc_dist: Tensor
     near_threshold: float  # test observations with disc_dist < this count as "near a discontinuity"
     mode_tolerance: float  # a prediction within this (max-abs) distance of a valid action "hits" it
+    bracket: Tensor | None = None  # (n_test,) bool: between the two training inputs that bracket a jump
 
 
 def step_function(x: Tensor) -> Tensor:
@@ -79,8 +80,14 @@ def make_task(name: str, n_train: int | None = None, n_test: int | None = None, 
         xt = torch.linspace(0, 1, n_test)
         edges = torch.tensor(STEP_EDGES)
         dist = (xt[:, None] - edges).abs().amin(-1)
+        bracket = torch.zeros(n_test, dtype=torch.bool)
+        for e in STEP_EDGES:  # no data says on which side of the jump these test inputs lie
+            left, right = x[x < e], x[x >= e]
+            lo = left.max() if len(left) else torch.tensor(0.0)
+            hi = right.min() if len(right) else torch.tensor(1.0)
+            bracket |= (xt > lo) & (xt < hi)
         return ToyData(name, x[:, None], step_function(x)[:, None], xt[:, None], step_function(xt)[:, None, None],
-                       dist, near_threshold=0.02, mode_tolerance=0.1)
+                       dist, near_threshold=0.02, mode_tolerance=0.1, bracket=bracket)
     if name == "multimodal":
         n_train, n_test = n_train or 400, n_test or 1000
         x = torch.rand(n_train, generator=g) * 2 - 1
@@ -105,9 +112,11 @@ def evaluate_predictions(data: ToyData, pred: Tensor) -> dict[str, float]:
 
     ``test_mse``: mean over test points of the squared error (mean over action dims) to the nearest
     valid action; ``near_discontinuity_mse``: the same over points nearer than ``near_threshold`` to a
-    discontinuity (tasks with discontinuities); ``far_mse``: the rest; ``mode_hit_rate``: fraction
-    within ``mode_tolerance`` (max-abs) of a valid action; ``between_modes_rate`` (multimodal): fraction
-    closer to the mean of the modes than to any mode.
+    discontinuity — for ``step`` leaving out the points between the two training inputs that bracket
+    a jump (no data tells on which side of the jump they lie; ``near_discontinuity_mse_with_bracket``
+    keeps them); ``far_mse``: points farther than ``near_threshold``; ``mode_hit_rate``: fraction within
+    ``mode_tolerance`` (max-abs) of a valid action; ``between_modes_rate`` (multimodal): fraction closer
+    to the mean of the modes than to any mode.
     """
     err = (pred[:, None, :] - data.modes).square().mean(-1)  # (n, M)
     nearest = err.amin(-1)
@@ -116,7 +125,12 @@ def evaluate_predictions(data: ToyData, pred: Tensor) -> dict[str, float]:
                                    <= data.mode_tolerance).float().mean())}
     if data.near_threshold > 0:
         near = data.disc_dist < data.near_threshold
-        out["near_discontinuity_mse"] = float(nearest[near].mean())
+        if data.bracket is not None:
+            out["near_discontinuity_mse"] = float(nearest[near & ~data.bracket].mean())
+            out["near_discontinuity_mse_with_bracket"] = float(nearest[near].mean())
+            out["bracket_fraction"] = float(data.bracket.float().mean())
+        else:
+            out["near_discontinuity_mse"] = float(nearest[near].mean())
         out["far_mse"] = float(nearest[~near].mean())
         out["near_fraction"] = float(near.float().mean())
     if data.modes.shape[1] > 1:

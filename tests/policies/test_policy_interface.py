@@ -86,8 +86,9 @@ def test_predict_numpy_batched_and_unbatched():
     assert single.shape == (3,)
     assert np.allclose(single, out[0], atol=1e-5)
     # clouds of another size than the training data work (encoders take any N)
-    other = {"points": np.random.rand(2, 100, 3).astype(np.float32), "goal": np.random.rand(2, 10, 3).astype(np.float32),
-             "tool": np.random.rand(2, 7).astype(np.float32)}
+    rng = np.random.default_rng(0)
+    other = {"points": rng.random((2, 100, 3), dtype=np.float32), "goal": rng.random((2, 10, 3), dtype=np.float32),
+             "tool": rng.random((2, 7), dtype=np.float32)}
     assert policy.predict(other).shape == (2, 3)
 
 

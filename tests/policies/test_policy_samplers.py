@@ -57,7 +57,8 @@ def test_dfo_multimodal_energy_keeps_a_mode():
 
 def test_gmm_em_recovers_two_weighted_clusters():
     g = torch.Generator().manual_seed(0)
-    x = torch.cat([torch.randn(1, 400, 2, generator=g) * 0.05 + 0.5, torch.randn(1, 400, 2, generator=g) * 0.05 - 0.5], 1)
+    x = torch.cat([torch.randn(1, 400, 2, generator=g) * 0.05 + 0.5,
+                   torch.randn(1, 400, 2, generator=g) * 0.05 - 0.5], 1)
     w = torch.cat([torch.full((1, 400), 3.0), torch.full((1, 400), 1.0)], 1)
     w = w / w.sum()
     pi, mu, var = fit_gmm(x, w, 2, 20, 1e-6, g)

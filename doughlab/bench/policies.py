@@ -1,0 +1,102 @@
+"""``doughlab bench policies``: action-selection latency and training throughput of every policy kind.
+
+Latency: one observation per call (512 observed + 256 goal points + tool pose), point-cloud encoding
+included, torch on one CPU thread, median over ``calls`` after warm-up. Throughput: training samples/s
+of the full loss + backward + AdamW step at the seed's batch size (100). Synthetic clouds (a flattened
+blob and a disc), so the numbers do not depend on the data layer.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from doughlab.policies import KINDS, ArrayDataset, build_policy
+
+TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0}
+
+
+def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int = 0) -> ArrayDataset:
+    """``n`` dough-like observations (blob, goal disc, tool pose) with random actions in [−1, 1]³."""
+    g = torch.Generator().manual_seed(seed)
+    centre = torch.rand(n, 1, 3, generator=g) * torch.tensor([0.4, 0.0, 0.4]) + torch.tensor([0.3, 0.05, 0.3])
+    pts = centre + torch.randn(n, n_points, 3, generator=g) * torch.tensor([0.06, 0.02, 0.06])
+    ang = torch.rand(n, n_goal, generator=g) * 6.2832
+    rad = torch.rand(n, n_goal, generator=g).sqrt() * 0.1
+    goal_c = torch.rand(n, 1, 3, generator=g) * torch.tensor([0.4, 0.0, 0.4]) + torch.tensor([0.3, 0.01, 0.3])
+    goal = goal_c + torch.stack([rad * ang.cos(), torch.zeros_like(rad), rad * ang.sin()], -1)
+    yaw = torch.rand(n, generator=g) * 6.2832
+    tool = torch.cat([torch.rand(n, 3, generator=g) * 0.5 + 0.25, torch.zeros(n, 1), (yaw / 2).sin()[:, None],
+                      torch.zeros(n, 1), (yaw / 2).cos()[:, None]], -1)
+    actions = torch.rand(n, 3, generator=g) * 2 - 1
+    return ArrayDataset({"points": pts, "goal": goal, "tool": tool}, actions)
+
+
+def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> list[float]:
+    gen = torch.Generator().manual_seed(0)
+    obs_np = [{k: v[i:i + 1].numpy() for k, v in data.obs.items()} for i in range(len(data))]
+    for i in range(warmup):
+        policy.predict(obs_np[i % len(obs_np)], generator=gen)
+    times = []
+    for i in range(calls):
+        t0 = time.perf_counter()
+        policy.predict(obs_np[i % len(obs_np)], generator=gen)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    gen = torch.Generator().manual_seed(0)
+    policy.train()
+
+    def one(i: int) -> None:
+        idx = torch.arange(i * batch_size, (i + 1) * batch_size) % len(data)
+        obs, act = data.take(idx)
+        loss, _ = policy.loss(obs, act, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    one(0)  # warm-up
+    t0 = time.perf_counter()
+    for i in range(steps):
+        one(i + 1)
+    return steps * batch_size / (time.perf_counter() - t0)
+
+
+def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds: tuple[str, ...] = KINDS,
+                       n_points: int = 512, n_goal: int = 256, calls: int = 50, warmup: int = 5,
+                       train_steps: int = 3, batch_size: int = 100, threads: int = 1) -> dict[str, Any]:
+    """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s)."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal)
+    out: dict[str, Any] = {"preset": preset, "encoder": encoder, "n_points": n_points, "n_goal": n_goal,
+                           "obs_per_call": 1, "threads": threads, "torch": torch.__version__,
+                           "machine": platform.processor() or platform.machine(), "methods": {}}
+    for kind in kinds:
+        policy = build_policy(kind, data, preset=preset, encoder=encoder)
+        ms = _latency(policy, data, calls, warmup)
+        row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
+                               "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],
+                               "target_ms": TARGET_MS.get(kind)}
+        row["meets_target"] = row["target_ms"] is None or row["latency_ms_median"] <= row["target_ms"]
+        row["train_samples_per_s"] = _throughput(policy, data, batch_size, train_steps)
+        row["train_batch_size"] = batch_size
+        row["parameters"] = sum(p.numel() for p in policy.parameters())
+        out["methods"][kind] = row
+    return out
+
+
+def write_result(result: dict[str, Any], path: str | Path | None) -> dict[str, Any]:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(result, indent=2))
+    return result

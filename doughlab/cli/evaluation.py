@@ -1,0 +1,88 @@
+"""``doughlab evaluate`` (one policy on a split) and ``doughlab reproduce`` (the whole study)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def evaluate_cmd(
+    policy: str = typer.Option(..., help="policy checkpoint directory (or a training run's directory), or "
+                                         "expert | scripted | noop | oracle"),
+    out: Path = typer.Option(..., help="evaluation directory (resumed if it exists)"),
+    preset: str = typer.Option("quick", help="tiny | quick | paper (the preset the policy was trained at)"),
+    split: str = typer.Option("heldout", help="heldout | train"),
+    episodes: int = typer.Option(None, help="evaluate a spread of this many configurations (default: all)"),
+    configs: str = typer.Option(None, help="comma-separated configuration names instead (e.g. heldout-00,heldout-03)"),
+    seed: int = typer.Option(0, help="observation-sampling and inference seed"),
+    videos: int = typer.Option(3, help="record a video of the first N configurations"),
+    workers: int = typer.Option(2, help="parallel worker processes"),
+    executor: str = typer.Option("local", help="local | ray"),
+    address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
+    demos: Path = typer.Option(None, help="expert only: a demo store whose plans are replayed where they match"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+) -> None:
+    """Roll a policy on each configuration of a split: per-configuration normalized EMD, mean ± std,
+    inference time per step, videos (OUT/per_config.json, OUT/summary.json, OUT/videos/)."""
+    from doughlab.evaluation import AgentError, EvaluationError, evaluate
+
+    names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
+    try:
+        summary = evaluate(policy, out, preset=preset, split=split, episodes=episodes, configs=names, seed=seed,
+                           videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos)
+    except (AgentError, EvaluationError, ValueError) as e:
+        _fail(str(e))
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    typer.echo(f"{summary['label']} on {summary['n']} {split} configurations ({preset}): normalized EMD "
+               f"{summary['score_mean']:.3f} ± {summary['score_std']:.3f} (min {summary['score_min']:.3f}, max "
+               f"{summary['score_max']:.3f}), {summary['inference_ms_per_step']:.2f} ms/step; "
+               f"{summary['n_failed']} failed → {out}")
+
+
+def _parse_sets(items: list[str] | None) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            _fail(f"--set expects key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def reproduce_cmd(
+    preset: str = typer.Option("quick", help="tiny (minutes, CI) | quick (CPU default, ≤ 1 h on 2 cores) | paper"),
+    seeds: int = typer.Option(1, help="training seeds per learned method"),
+    out: Path = typer.Option(None, help="run directory (default runs/reproduce-PRESET); rerun to resume"),
+    workers: int = typer.Option(None, help="parallel worker processes (default: the preset's)"),
+    executor: str = typer.Option("local", help="local | ray"),
+    address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
+    set_: list[str] = typer.Option(None, "--set", help="override a setting, e.g. --set demo_episodes=4 "
+                                                       "(see docs: ReproduceSettings)"),
+    stages: str = typer.Option("demos,train,evaluate,report", help="comma-separated stages to run"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress display"),
+) -> None:
+    """Generate demonstrations, train every method, evaluate all plus the expert, and write the table,
+    heatmap, rollouts, contact sheet and report.html into OUT (resumable: rerun to continue)."""
+    from doughlab.evaluation import ReproduceError, reproduce
+
+    overrides = _parse_sets(set_)
+    if workers is not None:
+        overrides["workers"] = str(workers)
+    out = out or Path(f"runs/reproduce-{preset}")
+    try:
+        results = reproduce(out, preset=preset, seeds=seeds, overrides=overrides, executor=executor, address=address,
+                            progress=not quiet, stages=[s.strip() for s in stages.split(",") if s.strip()])
+    except (ReproduceError, ValueError) as e:
+        _fail(str(e))
+    if results and (out / "results.md").is_file():
+        typer.echo((out / "results.md").read_text())
+        typer.echo(f"report: {out / 'report.html'}")

@@ -1,0 +1,110 @@
+"""`doughlab train ...` and `doughlab toy ...`: policy training on demonstrations, toy studies (wiring only)."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+
+class Kind(StrEnum):
+    bc = "bc"
+    bc_gaussian = "bc-gaussian"
+    ibc_dfo = "ibc-dfo"
+    ibc_langevin = "ibc-langevin"
+
+
+class Encoder(StrEnum):
+    pointnet = "pointnet"
+    pointnet2 = "pointnet2"
+
+
+class Preset(StrEnum):
+    tiny = "tiny"
+    quick = "quick"
+    paper = "paper"
+
+
+class ToyTask(StrEnum):
+    step = "step"
+    multimodal = "multimodal"
+    particle = "particle"
+
+
+def train_cmd(
+    kind: Kind = typer.Argument(..., help="policy kind"),
+    data: Path = typer.Option(..., "--data", help="demonstration store (doughlab demos ...)"),
+    out: Path = typer.Option(..., "--out", help="run directory: best/, last/, train_log.json, tb/"),
+    steps: int = typer.Option(5000, help="optimizer steps"),
+    batch_size: int = typer.Option(100, help="batch size (seed: 100)"),
+    lr: float = typer.Option(1e-3, help="AdamW learning rate (cosine decay after warm-up)"),
+    seed: int = typer.Option(0, help="seed (split, init, data order, negatives)"),
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+    encoder: Encoder = typer.Option(Encoder.pointnet2, help="point-cloud encoder"),
+    preset: Preset = typer.Option(Preset.quick, help="model sizes / sampler budgets"),
+    val_fraction: float = typer.Option(0.1, help="fraction of episodes held out for validation"),
+    ckpt_every: int = typer.Option(500, help="save last/ and evaluate for best/ every N steps"),
+    noise_std: float = typer.Option(0.01, help="std of the Gaussian noise added to actions (seed: 0.01)"),
+    resume: bool = typer.Option(True, help="continue from OUT/last if it holds a run of this kind"),
+    threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
+) -> None:
+    """Train a policy on a demonstration store; keeps the best checkpoint by held-out action MSE."""
+    import torch
+
+    from doughlab.policies.data import train_from_store
+    from doughlab.policies.train import TrainConfig
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, ckpt_every=ckpt_every,
+                      noise_std=noise_std, resume=resume)
+    _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value)
+    best = log.get("best") or {}
+    Console().print(f"[bold]{kind.value}[/]: {log['n_train']} training / {log['n_val']} validation samples; "
+                    f"best step {best.get('step')} (val action MSE {best.get('metric')}); "
+                    f"{log.get('samples_per_s') or 0:.0f} samples/s → {out}")
+
+
+def toy_cmd(
+    task: ToyTask = typer.Option(..., "--task", help="step | multimodal | particle"),
+    json_path: Path = typer.Option(..., "--json", help="write {method: metrics} here"),
+    plot: Path = typer.Option(None, "--plot", help="write a PNG of the fitted functions here"),
+    steps: int = typer.Option(2000, help="training steps per method"),
+    dim: int = typer.Option(2, help="particle task: dimension N"),
+    seed: int = typer.Option(0, help="seed (data and training)"),
+    methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated methods"),
+    langevin_noise: str = typer.Option("paper", help="paper | true: Langevin noise scaling"),
+    threads: int = typer.Option(1, help="torch CPU threads"),
+) -> None:
+    """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
+    import torch
+
+    from doughlab.toy.study import ToySettings, plot_study, run_study, write_json
+
+    torch.set_num_threads(threads)
+    s = ToySettings(steps=steps, dim=dim, seed=seed, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+                    langevin_noise=langevin_noise)
+    study = run_study(task.value, s)
+    write_json(study, json_path)
+    if plot is not None:
+        plot_study(study, plot)
+    table = Table(title=f"doughlab toy --task {task.value}")
+    keys = [k for k in ("test_mse", "near_discontinuity_mse", "mode_hit_rate", "train_seconds")
+            if any(k in r for r in study["results"].values())]
+    table.add_column("method")
+    for k in keys:
+        table.add_column(k, justify="right")
+    for m, r in study["results"].items():
+        table.add_row(m, *[f"{r[k]:.4g}" if k in r else "-" for k in keys])
+    Console().print(table)
+    Console().print(f"wrote {json_path}" + (f" and {plot}" if plot else ""))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``train`` and ``toy`` to the top-level app."""
+    app.command("train")(train_cmd)
+    app.command("toy")(toy_cmd)
+

@@ -1,0 +1,107 @@
+"""``doughlab train sac``: SAC baseline training (wiring only; the logic is :func:`doughlab.rl.train_sac`)."""
+
+from __future__ import annotations
+
+import inspect
+import typing
+from enum import Enum, StrEnum
+from pathlib import Path
+
+import typer
+
+
+class Preset(StrEnum):
+    tiny = "tiny"
+    quick = "quick"
+    paper = "paper"
+
+
+class Encoder(StrEnum):
+    pointnet2 = "pointnet2"
+    pointnet = "pointnet"
+
+
+class BufferDtype(StrEnum):
+    float32 = "float32"
+    float16 = "float16"
+
+
+def sac(
+    preset: Preset = typer.Option(Preset.quick, help="task resolution and SAC defaults"),
+    steps: int = typer.Option(0, help="environment steps in total (0: the preset's budget, doughlab.rl.sac_budget)"),
+    seed: int = typer.Option(0, help="seed of SB3, the networks and the envs"),
+    out: Path = typer.Option(..., "--out", help="run directory: policy/, checkpoints/, tb/, eval.json, summary.json"),
+    n_envs: int = typer.Option(0, help="parallel training envs (0: the preset's; quick: 2, one process each)"),
+    encoder: Encoder = typer.Option(Encoder.pointnet2, help="point-cloud encoder of actor and critic"),
+    buffer_size: int = typer.Option(0, help="replay buffer transitions (0: the preset's, capped at --steps)"),
+    buffer_dtype: BufferDtype = typer.Option(None, help="storage of the clouds in the buffer (default: preset's)"),
+    obs_points: int = typer.Option(-1, help="subsample the observed cloud to N points (0: all; -1: preset's)"),
+    obs_goal: int = typer.Option(-1, help="subsample the goal cloud to N points (0: all; -1: preset's)"),
+    batch_size: int = typer.Option(0, help="SAC batch size (0: the preset's)"),
+    eval_every: int = typer.Option(-1, help="held-out evaluation every N env steps (0: only at the end; -1: preset's)"),
+    ckpt_every: int = typer.Option(-1, help="checkpoint every N env steps (0: only at the end; -1: preset's)"),
+    resume: bool = typer.Option(True, help="continue from OUT's last checkpoint (--no-resume: refuse one)"),
+    progress: bool = typer.Option(True, help="show a progress bar"),
+    device: str = typer.Option("", help="torch device of the networks (default: preset's; cpu | cuda | auto)"),
+    env_device: str = typer.Option("", help="simulator device of every env (default: cpu)"),
+    threads: int = typer.Option(1, help="torch threads per process"),
+) -> None:
+    """Train the SAC baseline on random training configurations; evaluate on held-out ones; resumable."""
+    from doughlab.rl import BufferTooLargeError, RunConfigError, train_sac
+
+    overrides = {"buffer_size": buffer_size or None, "buffer_dtype": buffer_dtype.value if buffer_dtype else None,
+                 "obs_points": None if obs_points < 0 else obs_points, "obs_goal": None if obs_goal < 0 else obs_goal,
+                 "batch_size": batch_size or None, "eval_every": None if eval_every < 0 else eval_every,
+                 "ckpt_every": None if ckpt_every < 0 else ckpt_every, "device": device or None,
+                 "env_device": env_device or None, "torch_threads": threads}
+    try:
+        path = train_sac(preset.value, steps=steps or None, seed=seed, out=out, n_envs=n_envs or None,
+                         encoder=encoder.value, resume=resume, progress=progress, log=typer.echo, **overrides)
+    except (ValueError, BufferTooLargeError, RunConfigError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"policy checkpoint: {path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``sac`` under ``train``.
+
+    If ``train`` is a group, ``sac`` joins it. If it is a single command ``train KIND ...`` (the
+    imitation policies'), it becomes a group with one sub-command per kind taking the same options
+    (``doughlab train bc --data ...`` parses as before) plus ``sac``. Otherwise a ``train`` group is made.
+    """
+    for group in app.registered_groups:
+        if group.name == "train" and group.typer_instance is not None:
+            group.typer_instance.command("sac")(sac)
+            return
+    train_app = typer.Typer(help="Train a policy: imitation (on demonstrations) or SAC (in the env).",
+                            no_args_is_help=True)
+    for i, cmd in enumerate(list(app.registered_commands)):
+        if cmd.name == "train" and cmd.callback is not None:
+            del app.registered_commands[i]
+            for kind, fn in _per_kind_commands(cmd.callback):
+                train_app.command(kind)(fn)
+            break
+    train_app.command("sac")(sac)
+    app.add_typer(train_app, name="train")
+
+
+def _per_kind_commands(train_cmd):
+    """``train_cmd(kind: Enum, ...)`` → one command per enum value with ``kind`` bound."""
+    sig = inspect.signature(train_cmd, eval_str=True)
+    hints = typing.get_type_hints(train_cmd)
+    params = list(sig.parameters.values())
+    kinds = params[0].annotation
+    if not (isinstance(kinds, type) and issubclass(kinds, Enum)):
+        raise TypeError(f"cannot split {train_cmd.__name__}: its first parameter is not an Enum")
+    out = []
+    for kind in kinds:
+        def fn(*args, _kind=kind, **kwargs):
+            return train_cmd(_kind, *args, **kwargs)
+
+        fn.__signature__ = sig.replace(parameters=params[1:])
+        fn.__annotations__ = {k: v for k, v in hints.items() if k != params[0].name}
+        fn.__doc__ = f"{(train_cmd.__doc__ or '').strip()} (kind {kind.value})"
+        fn.__name__ = f"train_{kind.name}"
+        out.append((kind.value, fn))
+    return out

@@ -1,0 +1,347 @@
+"""Roll an agent in the env on each configuration of a split; per-configuration records, resumable.
+
+An evaluation directory ``DIR`` holds
+
+- ``eval.json``: what is evaluated (agent fingerprint, preset, split, seed, configuration names);
+- ``per_config.json``: a list of records, one per finished configuration, in configuration order:
+  ``config``, ``split``, ``index``, ``volume``, ``radius``, ``target_distance``, ``roller_index``,
+  ``score`` (normalised EMD, :mod:`doughlab.evaluation.scoring`), ``emd``, ``emd_initial``,
+  ``inference_ms_per_step`` (agent time per env step, planning included: the expert's optimisation is
+  spread over the T steps), ``act_ms_per_step`` (``act`` calls only), ``plan_seconds``, ``steps``,
+  ``episode_seconds``, ``clipped_fraction`` (actions outside [−1, 1] clipped), ``sim_error``,
+  ``final`` (relative path of the final particles) and ``video``;
+- ``final/<config>.npz`` (``x``: final particles (N,3) float32), ``videos/<config>.mp4`` (or .gif);
+- ``summary.json``: written last, when every configuration is done (``complete: true``).
+
+Rerunning with the same ``DIR`` skips the configurations already recorded; every file is written to a
+temporary name then moved into place. Configurations run in parallel as tasks of
+:func:`doughlab.parallel.make_executor` (local processes or Ray); many evaluations can share one pool
+(:func:`run_evaluations`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doughlab.evaluation.agents import AgentSpec, agent_spec, build_agent
+from doughlab.evaluation.io import clean_partials, read_json, save_npz, write_json
+from doughlab.evaluation.scoring import score_final
+from doughlab.evaluation.subsets import resolve_configs
+from doughlab.tasks import get_preset, load_config
+
+EVAL_FORMAT = 1
+
+
+class EvaluationError(RuntimeError):
+    """An evaluation directory holds results of another evaluation, or an episode failed."""
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One configuration to roll out (picklable; run by :func:`run_episode` in a worker)."""
+
+    agent: AgentSpec
+    preset: str
+    config: str  # canonical configuration name
+    seed: int
+    video: str | None = None  # where to write the video (None: no video)
+    video_size: int = 256
+
+
+@dataclass
+class EvalSpec:
+    """One evaluation: an agent on some configurations of a split, results in ``out``.
+
+    configs: canonical names (default: the whole split); videos: how many configurations (the first
+    ones) get a video; seed: env observation RNG and policy inference seed.
+    """
+
+    out: Path
+    agent: AgentSpec
+    preset: str
+    split: str
+    configs: list[str] = field(default_factory=list)
+    seed: int = 0
+    videos: int = 0
+    video_size: int = 256
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.split not in ("train", "heldout"):
+            raise ValueError(f"split must be 'train' or 'heldout', got {self.split!r}")
+        get_preset(self.preset)
+        if not self.configs:
+            self.configs = [c.name for c in resolve_configs(self.split)]
+
+    def identity(self) -> dict[str, Any]:
+        return {"format": EVAL_FORMAT, "agent": self.agent.fingerprint(), "preset": get_preset(self.preset).name,
+                "split": self.split, "seed": self.seed, "configs": list(self.configs)}
+
+
+# ----------------------------------------------------------------------------------------------------
+# worker side
+# ----------------------------------------------------------------------------------------------------
+_ENVS: dict[tuple, Any] = {}
+
+
+def _env(preset: str, render: bool, size: int):
+    from doughlab.tasks import RollDoughEnv
+
+    key = (preset, render, size)
+    if key not in _ENVS:
+        _ENVS[key] = RollDoughEnv(preset, render_mode="rgb_array" if render else None, render_size=size)
+    return _ENVS[key]
+
+
+def run_episode(job: EpisodeJob) -> dict[str, Any]:
+    """Roll ``job.agent`` on one configuration; returns the record plus ``_final`` particles (N,3)."""
+    p = get_preset(job.preset)
+    cfg = load_config(job.config)
+    agent = build_agent(job.agent)
+    env = _env(p.name, job.video is not None, job.video_size)
+    t_start = time.perf_counter()
+    obs, _ = env.reset(seed=int(job.seed), options={"config": cfg})
+    agent.prepare(p)
+    t0 = time.perf_counter()
+    agent.reset(cfg, p, int(job.seed))
+    plan_s = time.perf_counter() - t0
+    frames = [env.render()] if job.video else []
+    act_s, clipped, steps, sim_error, info = 0.0, 0, 0, None, {}
+    for _ in range(p.horizon):
+        t0 = time.perf_counter()
+        a = np.asarray(agent.act(obs), dtype=np.float64)
+        act_s += time.perf_counter() - t0
+        if not np.isfinite(a).all():
+            raise EvaluationError(f"{job.agent.label}: non-finite action {a.tolist()} at step {steps} of {cfg.name}")
+        if np.abs(a).max() > 1.0:
+            clipped += 1
+            a = np.clip(a, -1.0, 1.0)
+        obs, _, terminated, truncated, info = env.step(a)
+        steps += 1
+        if job.video:
+            frames.append(env.render())
+        if terminated:
+            sim_error = str(info.get("sim_error", "terminated"))
+            break
+        if truncated:
+            break
+    final = agent.final_hook(env.particles(), cfg, p)
+    s = score_final(cfg, p, final)
+    record = {
+        "config": cfg.name, "split": cfg.name.split("-")[0], "index": cfg.extras.get("index"),
+        "volume": cfg.volume, "radius": cfg.radius, "target_distance": cfg.target_distance,
+        "roller_index": cfg.extras.get("roller_index"), **s,
+        "env_normalized_emd": info.get("normalized_emd"),
+        "inference_ms_per_step": 1000.0 * (plan_s + act_s) / max(steps, 1),
+        "act_ms_per_step": 1000.0 * act_s / max(steps, 1), "plan_seconds": plan_s, "steps": steps,
+        "clipped_fraction": clipped / max(steps, 1), "sim_error": sim_error,
+        "agent_info": dict(agent.info), "seed": int(job.seed),
+    }
+    if job.video:
+        record["video_file"] = str(_write_video_atomic(frames, Path(job.video), fps=max(1, min(10, p.horizon // 2))))
+    record["episode_seconds"] = time.perf_counter() - t_start
+    record["_final"] = np.asarray(final, dtype=np.float32)
+    return record
+
+
+def _write_video_atomic(frames: list, target: Path, fps: int) -> Path:
+    """Write a video to a temporary name and move it onto ``target`` (``.gif`` if MP4 writing failed)."""
+    import contextlib
+    import os
+
+    from doughlab.evaluation.io import tmp_path
+    from doughlab.tasks import write_video
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(target)
+    try:
+        written = write_video(frames, tmp, fps=fps)
+        final = target if written.suffix == target.suffix else target.with_suffix(written.suffix)
+        os.replace(written, final)
+        return final
+    finally:
+        for q in (tmp, tmp.with_suffix(".gif")):
+            with contextlib.suppress(FileNotFoundError):
+                q.unlink()
+
+
+# ----------------------------------------------------------------------------------------------------
+# parent side
+# ----------------------------------------------------------------------------------------------------
+class _EvalState:
+    """Records of one evaluation as they arrive; rewrites ``per_config.json`` atomically."""
+
+    def __init__(self, spec: EvalSpec):
+        self.spec = spec
+        out = spec.out
+        ident = spec.identity()
+        old = read_json(out / "eval.json")
+        if old is not None:
+            prev = {k: v for k, v in old.items() if k in ident}
+            if prev != ident:
+                diff = sorted(k for k in ident if prev.get(k) != ident[k])
+                raise EvaluationError(f"{out} holds results of another evaluation (differs in {diff}); "
+                                      "use another --out or delete it")
+        out.mkdir(parents=True, exist_ok=True)
+        clean_partials(out)
+        if old is None:
+            write_json(out / "eval.json", {**ident, "label": spec.agent.label, "meta": spec.meta})
+        records = read_json(out / "per_config.json", default=[])
+        self.records: dict[str, dict] = {r["config"]: r for r in records
+                                         if r.get("config") in spec.configs and (out / r.get("final", "")).is_file()}
+        if self.pending and (out / "summary.json").is_file():  # a summary without all its records is stale
+            (out / "summary.json").unlink()
+        self.t0 = time.perf_counter()
+
+    @property
+    def pending(self) -> list[str]:
+        return [c for c in self.spec.configs if c not in self.records]
+
+    @property
+    def complete(self) -> bool:
+        return not self.pending and (self.spec.out / "summary.json").is_file()
+
+    def jobs(self) -> list[EpisodeJob]:
+        video_names = set(self.spec.configs[: self.spec.videos])
+        out = []
+        for name in self.pending:
+            video = str(self.spec.out / "videos" / f"{name}.mp4") if name in video_names else None
+            out.append(EpisodeJob(agent=self.spec.agent, preset=self.spec.preset, config=name, seed=self.spec.seed,
+                                  video=video, video_size=self.spec.video_size))
+        return out
+
+    def add(self, record: dict[str, Any]) -> None:
+        out = self.spec.out
+        final = record.pop("_final")
+        rel = f"final/{record['config']}.npz"
+        save_npz(out / rel, x=final)
+        record["final"] = rel
+        if "video_file" in record:
+            record["video"] = str(Path(record.pop("video_file")).relative_to(out))
+        self.records[record["config"]] = record
+        self._write_records()
+
+    def _write_records(self) -> None:
+        ordered = [self.records[c] for c in self.spec.configs if c in self.records]
+        write_json(self.spec.out / "per_config.json", ordered)
+
+    def finish(self) -> dict[str, Any]:
+        old = read_json(self.spec.out / "summary.json")
+        if old is not None:  # complete already: nothing to rewrite
+            return old
+        self._write_records()
+        summary = summarize_records(list(self.records.values()))
+        summary.update(complete=True, label=self.spec.agent.label, preset=self.spec.preset, split=self.spec.split,
+                       seed=self.spec.seed, agent=self.spec.agent.fingerprint(), meta=self.spec.meta)
+        write_json(self.spec.out / "summary.json", summary)
+        return read_json(self.spec.out / "summary.json")
+
+
+def summarize_records(records: Sequence[dict]) -> dict[str, Any]:
+    """mean/std of the scores floored at −1 (:mod:`doughlab.evaluation.stats`; failed episodes excluded and
+    counted), the raw mean, min/max (raw), mean inference ms/step."""
+    from doughlab.evaluation.stats import SCORE_FLOOR, floored
+
+    scores = np.array([r["score"] if r.get("score") is not None else math.nan for r in records], dtype=float)
+    raw = scores[np.isfinite(scores)]
+    ok = floored(raw)
+    ms = np.array([r.get("inference_ms_per_step", math.nan) for r in records], dtype=float)
+    return {"n": int(len(records)), "n_failed": int(len(scores) - len(ok)),
+            "score_mean": float(ok.mean()) if len(ok) else math.nan,
+            "score_std": float(ok.std()) if len(ok) else math.nan,
+            "score_mean_raw": float(raw.mean()) if len(raw) else math.nan,
+            "n_floored": int((raw < SCORE_FLOOR).sum()),
+            "score_min": float(raw.min()) if len(raw) else math.nan,
+            "score_max": float(raw.max()) if len(raw) else math.nan,
+            "inference_ms_per_step": float(np.nanmean(ms)) if len(ms) and np.isfinite(ms).any() else math.nan,
+            "sim_errors": int(sum(1 for r in records if r.get("sim_error")))}
+
+
+def load_evaluation(out: str | Path) -> tuple[list[dict], dict | None]:
+    """``(records, summary)`` of an evaluation directory (summary None while incomplete)."""
+    out = Path(out)
+    return read_json(out / "per_config.json", default=[]), read_json(out / "summary.json")
+
+
+def _job_cost(job: EpisodeJob) -> int:
+    """Rough ordering key: long jobs first (expert optimisation, then videos)."""
+    return (0 if job.agent.kind == "expert" else 1, 0 if job.video else 1)
+
+
+def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: int | None = None,
+                    kind: str = "local", address: str | None = None,
+                    on_record: Callable[[EvalSpec, dict, dict], None] | None = None,
+                    on_complete: Callable[[EvalSpec, dict], None] | None = None) -> list[dict[str, Any]]:
+    """Run (or resume) several evaluations on one executor; returns their summaries (in ``specs`` order).
+
+    ``executor``: an executor of :mod:`doughlab.parallel` (else one is made from ``kind``/``workers``/
+    ``address`` and closed afterwards). ``on_record(spec, record, progress)`` is called after each
+    finished configuration with ``progress = {"done", "total"}`` over all evaluations;
+    ``on_complete(spec, summary)`` when an evaluation's last configuration is in.
+    """
+    from doughlab.parallel import make_executor
+
+    states = [_EvalState(s) for s in specs]
+    jobs: list[tuple[int, EpisodeJob]] = []
+    for i, st in enumerate(states):
+        jobs.extend((i, j) for j in st.jobs())
+    jobs.sort(key=lambda ij: _job_cost(ij[1]))
+    total = sum(len(s.spec.configs) for s in states)
+    done = total - len(jobs)
+    summaries: list[dict | None] = [None] * len(states)
+    for i, st in enumerate(states):
+        if not st.pending:
+            summaries[i] = st.finish()
+            if on_complete:
+                on_complete(st.spec, summaries[i])
+    if jobs:
+        own = executor is None
+        ex = make_executor(kind, workers=min(workers or 2, len(jobs)), address=address) if own else executor
+        try:
+            for k, record in ex.imap_unordered(run_episode, [j for _, j in jobs]):
+                i = jobs[k][0]
+                st = states[i]
+                st.add(record)
+                done += 1
+                if on_record:
+                    on_record(st.spec, record, {"done": done, "total": total})
+                if not st.pending:
+                    summaries[i] = st.finish()
+                    if on_complete:
+                        on_complete(st.spec, summaries[i])
+        finally:
+            if own:
+                ex.close()
+    return [s for s in summaries if s is not None]
+
+
+def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "quick", split: str = "heldout",
+             episodes: int | None = None, configs: Sequence[str] | None = None, seed: int = 0, videos: int = 3,
+             workers: int | None = 2, executor: str = "local", address: str | None = None,
+             expert_settings: Any = None, plan_cache: str | Path | None = None,
+             on_record: Callable[[EvalSpec, dict, dict], None] | None = None) -> dict[str, Any]:
+    """Evaluate one policy (checkpoint dir or ``expert``/``scripted``/``noop``/``oracle``) on a split.
+
+    episodes: evaluate a spread of this many configurations (:mod:`doughlab.evaluation.subsets`; default
+    all); configs: explicit canonical names instead. Returns the summary (``score_mean``, ``score_std``,
+    ``n``, ``inference_ms_per_step``, ...) also written to ``out/summary.json``.
+    """
+    spec_agent = policy if isinstance(policy, AgentSpec) else agent_spec(policy, expert_settings, plan_cache)
+    names = [c.name for c in resolve_configs(split, episodes, configs)]
+    spec = EvalSpec(out=Path(out), agent=spec_agent, preset=preset, split=split, configs=names, seed=seed,
+                    videos=videos)
+    return run_evaluations([spec], workers=workers, kind=executor, address=address, on_record=on_record)[0]
+
+
+def evalspec_dict(spec: EvalSpec) -> dict[str, Any]:
+    d = asdict(spec)
+    d["out"] = str(spec.out)
+    return d

@@ -1,0 +1,164 @@
+"""Figures (matplotlib, Agg): the seed's heatmap and a contact sheet of final dough shapes vs targets.
+
+- :func:`heatmap`: a method's score over dough size (sphere radius) × target distance; training
+  configurations as circles, held-out as triangles (the seed's Figure "performance over all
+  configurations"); the training range is outlined. Scores of one (radius, distance) cell are averaged
+  over seeds (and roller starts). Colour: viridis from min(0, lowest score) to 1.
+- :func:`contact_sheet`: one row per method, one column per configuration: the final particles seen from
+  above (x, z; colour = height), the target disc outline (red) and the initial sphere's outline (grey,
+  dashed), titled with the score.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doughlab.evaluation.io import atomic_path
+from doughlab.evaluation.stats import SCORE_FLOOR
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def cell_means(records: Sequence[dict]) -> list[dict[str, Any]]:
+    """Average score (floored at −1) per (split, radius, distance) cell: ``[{split, radius, distance, score, n}]``."""
+    acc: dict[tuple, list[float]] = defaultdict(list)
+    for r in records:
+        if r.get("score") is None or not math.isfinite(r["score"]):
+            continue
+        acc[(r["split"], round(r["radius"], 6), round(r["target_distance"], 6))].append(max(float(r["score"]),
+                                                                                            SCORE_FLOOR))
+    return [{"split": k[0], "radius": k[1], "distance": k[2], "score": float(np.mean(v)), "n": len(v)}
+            for k, v in sorted(acc.items())]
+
+
+def _draw_heatmap(ax, records: Sequence[dict], title: str, vmin: float, vmax: float):
+    from matplotlib.patches import Rectangle
+
+    from doughlab.tasks.configs import TRAIN_DISTANCES, TRAIN_RADII
+
+    cells = cell_means(records)
+    sc = None
+    for split, marker, size in (("train", "o", 140), ("heldout", "^", 170)):
+        pts = [c for c in cells if c["split"] == split]
+        if not pts:
+            continue
+        sc = ax.scatter([c["radius"] for c in pts], [c["distance"] for c in pts], c=[c["score"] for c in pts],
+                        cmap="viridis", vmin=vmin, vmax=vmax, marker=marker, s=size, edgecolors="k", linewidths=0.6,
+                        label="training configurations" if split == "train" else "held-out configurations")
+    r0, r1, d0, d1 = min(TRAIN_RADII), max(TRAIN_RADII), min(TRAIN_DISTANCES), max(TRAIN_DISTANCES)
+    pad_r, pad_d = 0.1 * (r1 - r0), 0.1 * (d1 - d0)
+    ax.add_patch(Rectangle((r0 - pad_r, d0 - pad_d), r1 - r0 + 2 * pad_r, d1 - d0 + 2 * pad_d, fill=False,
+                           ls="--", lw=0.8, ec="0.5"))
+    ax.set_xlabel("dough size: sphere radius (PL units)")
+    ax.set_ylabel("target distance (PL units)")
+    ax.set_title(title)
+    ax.set_xlim(0.045, 0.109)
+    ax.set_ylim(0.0, 0.14)
+    return sc
+
+
+def _range(all_records: Sequence[dict]) -> tuple[float, float]:
+    cells = cell_means(all_records)
+    lo = min([c["score"] for c in cells], default=0.0)
+    return (min(0.0, math.floor(lo * 10) / 10), 1.0)
+
+
+def heatmap(records: Sequence[dict], path: str | Path, title: str = "IBC (Langevin)",
+            vrange: tuple[float, float] | None = None) -> Path:
+    """One method's heatmap (records from its train and held-out evaluations, all seeds) to ``path``."""
+    plt = _plt()
+    vmin, vmax = vrange or _range(records)
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
+    sc = _draw_heatmap(ax, records, title, vmin, vmax)
+    if sc is not None:
+        fig.colorbar(sc, ax=ax, label="normalized EMD (1 = target reached)")
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def heatmap_grid(by_method: dict[str, Sequence[dict]], path: str | Path, titles: dict[str, str] | None = None) -> Path:
+    """All methods' heatmaps side by side with one colour scale."""
+    plt = _plt()
+    names = [m for m in by_method if by_method[m]]
+    n = max(1, len(names))
+    cols = min(3, n)
+    rows = math.ceil(n / cols)
+    vmin, vmax = _range([r for m in names for r in by_method[m]])
+    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 3.9 * rows), dpi=100, squeeze=False)
+    sc = None
+    for k, ax in enumerate(axes.flat):
+        if k >= len(names):
+            ax.axis("off")
+            continue
+        m = names[k]
+        sc = _draw_heatmap(ax, by_method[m], (titles or {}).get(m, m), vmin, vmax) or sc
+    if sc is not None:
+        fig.colorbar(sc, ax=axes, label="normalized EMD", shrink=0.8)
+    return _save(fig, path)
+
+
+def contact_sheet(rows: Sequence[tuple[str, Sequence[dict]]], path: str | Path, preset: str) -> Path:
+    """Final dough shapes vs targets: ``rows`` = ``[(method label, [{"config", "x" (N,3), "score"}])]``."""
+    from matplotlib.patches import Circle
+
+    from doughlab.tasks import load_config
+
+    plt = _plt()
+    rows = [(label, cells) for label, cells in rows if cells]
+    n_rows = max(1, len(rows))
+    n_cols = max([len(c) for _, c in rows], default=1)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(2.3 * n_cols + 0.8, 2.3 * n_rows), dpi=100, squeeze=False)
+    for i, (label, cells) in enumerate(rows):
+        for j in range(n_cols):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j >= len(cells):
+                ax.axis("off")
+                continue
+            c = cells[j]
+            cfg = load_config(c["config"])
+            x = np.asarray(c["x"])
+            g, R = cfg.target_center, cfg.disc_radius
+            d = cfg.dough_center
+            lo = np.minimum([g[0] - R, g[2] - R], [d[0] - cfg.radius, d[2] - cfg.radius]) - 0.04
+            hi = np.maximum([g[0] + R, g[2] + R], [d[0] + cfg.radius, d[2] + cfg.radius]) + 0.04
+            ctr, half = (lo + hi) / 2, (hi - lo).max() / 2
+            if np.isfinite(x).all():
+                ax.scatter(x[:, 0], x[:, 2], c=x[:, 1], cmap="copper", vmin=0, vmax=0.12, s=1.5, linewidths=0)
+            ax.add_patch(Circle((g[0], g[2]), R, fill=False, ec="red", lw=1.2))
+            ax.add_patch(Circle((d[0], d[2]), cfg.radius, fill=False, ec="0.5", lw=0.8, ls="--"))
+            ax.set_xlim(ctr[0] - half, ctr[0] + half)
+            ax.set_ylim(ctr[1] - half, ctr[1] + half)
+            ax.set_aspect("equal")
+            score = c.get("score")
+            ax.set_title(f"{cfg.name}: {score:.2f}" if score is not None and math.isfinite(score) else cfg.name,
+                         fontsize=8)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=9)
+    fig.suptitle(f"final dough (top view, colour = height) vs target disc (red), preset {preset}", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    plt = _plt()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path

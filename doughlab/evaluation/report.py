@@ -1,0 +1,338 @@
+"""Artifacts of a reproduction: the results table (md/json/csv), heatmaps, contact sheet, rollouts, HTML.
+
+``results.json`` maps each method (``expert``, ``bc``, ``bc-gaussian``, ``ibc-dfo``, ``ibc-langevin``,
+``sac``) to ``heldout_mean``, ``heldout_std``, ``heldout_ci95``, ``heldout_n``, ``train_mean``,
+``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` per split, ``inference_ms_per_step``,
+``seed_paper_mean``/``seed_paper_std`` (null where the seed reports nothing) and ``per_seed`` means.
+The scripted warm start (an extra row of the table) and the run's settings, machine and timings go to
+``run.json``. Means and stds are over all (configuration, seed) scores (:mod:`doughlab.evaluation.stats`).
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid
+from doughlab.evaluation.io import write_json, write_text
+from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
+
+
+def _labels():
+    from doughlab.evaluation.reproduce import BASELINES, LABELS, METHODS, SEED_PAPER
+
+    return METHODS, BASELINES, LABELS, SEED_PAPER
+
+
+def build_results(data: dict[str, Any], methods: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Aggregate ``data`` (:func:`doughlab.evaluation.reproduce.collect`) into per-method numbers."""
+    METHODS, BASELINES, LABELS, SEED_PAPER = _labels()
+    out: dict[str, Any] = {}
+    for m in [m for m in METHODS + BASELINES if m in data and (methods is None or m in methods)]:
+        row: dict[str, Any] = {"label": LABELS[m]}
+        ms: list[float] = []
+        for split in ("heldout", "train"):
+            per_seed = data[m][split]
+            configs: list[str] = []
+            for recs in per_seed.values():
+                for r in recs:
+                    if r["config"] not in configs:
+                        configs.append(r["config"])
+            agg = aggregate(score_matrix(per_seed, configs))
+            row.update({f"{split}_mean": agg["mean"], f"{split}_std": agg["std"], f"{split}_ci95": agg["ci95"],
+                        f"{split}_mean_raw": agg["mean_raw"], f"{split}_n": agg["n"],
+                        f"{split}_floored": agg["n_floored"], f"{split}_failed": agg["n_failed"],
+                        f"{split}_seed_std": agg["seed_std"], f"{split}_configs": len(configs)})
+            # the expert's cost: configurations it optimised (a replayed demonstration plan costs nothing)
+            ms += [r["inference_ms_per_step"] for recs in per_seed.values() for r in recs
+                   if r.get("inference_ms_per_step") is not None
+                   and (m != "expert" or (r.get("agent_info") or {}).get("plan_source") == "optimized")]
+            row.setdefault("per_seed", {})
+            for sd, recs in per_seed.items():
+                sc = [max(r["score"], SCORE_FLOOR) for r in recs
+                      if r.get("score") is not None and math.isfinite(r["score"])]
+                row["per_seed"].setdefault(str(sd), {})[f"{split}_mean"] = float(np.mean(sc)) if sc else math.nan
+        row["seeds"] = sorted(int(s) for s in data[m]["heldout"])
+        row["inference_ms_per_step"] = float(np.mean(ms)) if ms else math.nan
+        paper = SEED_PAPER.get(m)
+        row["seed_paper_mean"], row["seed_paper_std"] = paper if paper else (None, None)
+        out[m] = row
+    return {"methods": out}
+
+
+def _pm(mean: Any, std: Any, digits: int = 2) -> str:
+    if mean is None or std is None or not (math.isfinite(mean) and math.isfinite(std)):
+        return "–"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _ci(ci: Any, digits: int = 2) -> str:
+    if not ci or ci[0] is None or not all(isinstance(c, float) and math.isfinite(c) for c in ci):
+        return "–"
+    return f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
+
+def _ms(x: Any) -> str:
+    if x is None or not math.isfinite(x):
+        return "–"
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+TABLE_HEADER = ("Method", "Held-out (ours)", "95 % CI", "Seed paper (held-out)", "Training configs (ours)",
+                "95 % CI", "Inference ms/step")
+
+
+def table_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
+    """Rows of the results table in the seed's order (explicit BC, SAC, IBC DFO, IBC Langevin, expert), Gaussian
+    BC after explicit BC and the scripted warm start last."""
+    METHODS, BASELINES, LABELS, SEED_PAPER = _labels()
+    order = ("bc", "bc-gaussian", "sac", "ibc-dfo", "ibc-langevin", "expert", "scripted")
+    rows = []
+    for m in order:
+        r = results["methods"].get(m)
+        if r is None:
+            continue
+        paper = _pm(r["seed_paper_mean"], r["seed_paper_std"]) if r["seed_paper_mean"] is not None else "not reported"
+        rows.append((r["label"], _pm(r["heldout_mean"], r["heldout_std"]), _ci(r["heldout_ci95"]), paper,
+                     _pm(r["train_mean"], r["train_std"]), _ci(r["train_ci95"]), _ms(r["inference_ms_per_step"])))
+    return rows
+
+
+def expert_train_note(results: dict[str, Any], settings: dict[str, Any]) -> str:
+    r = results["methods"].get("expert")
+    if r is None or settings.get("expert_train") != "demonstrated":
+        return ""
+    return (f"The expert's training-configuration score is over the {r['train_n']} demonstrated ones of them "
+            "(their demonstrations' plans replayed). ")
+
+
+def floored_note(results: dict[str, Any]) -> str:
+    """Which methods had floored episodes, e.g. ``"floored: IBC (DFO) 1 of 35"``."""
+    parts = []
+    for r in results["methods"].values():
+        k = r.get("heldout_floored", 0) + r.get("train_floored", 0)
+        if k:
+            parts.append(f"{r['label']} {k} of {r['heldout_n'] + r['train_n']}")
+    return ("floored episodes: " + ", ".join(parts)) if parts else "no episode was floored"
+
+
+def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
+    rows = table_rows(results)
+    lines = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    s = meta["settings"]
+    cfg = meta["eval_configs"]
+    seeds = meta["seeds"]
+    total = sum(run.get("total_s", 0.0) for run in meta["timings"]["runs"])
+    mach = meta["machine"]
+    notes = [
+        "",
+        f"Normalized EMD (1 = target reached, 0 = dough left alone), preset **{s['preset']}**, "
+        f"{len(seeds)} training seed(s). Held-out: {len(cfg['heldout'])} of the 10 held-out configurations; "
+        f"training: {len(cfg['train'])} of the 125 training configurations (a spread over dough size × target "
+        f"distance, {len(cfg.get('train_demonstrated', []))} of them demonstrated). Mean ± std over all "
+        "(configuration, seed) pairs, each score floored at −1 (dough ending more than twice as far from the "
+        f"target as it started; {floored_note(results)}); 95 % CI of the mean by a bootstrap over seeds and "
+        "configurations. "
+        f"{expert_train_note(results, s)}"
+        "Expert and scripted warm start do not depend on a training seed (evaluated once). The expert's "
+        "inference time is its trajectory optimisation spread over the episode's steps (configurations it "
+        "optimised; a demonstrated configuration replays the demonstration's plan). Seed paper: its Figure 3 "
+        "table (Gaussian BC and the scripted warm start are not in it).",
+        "",
+        f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
+        f"{_pm(meta['demos'].get('expert_score_mean'), meta['demos'].get('expert_score_std'))}); BC/IBC "
+        f"training: {s['train_steps']} steps, batch {s['batch_size']}; SAC: "
+        f"{meta.get('sac_steps', '–')} environment steps. Machine: {mach.get('cpu', '?')}, "
+        f"{mach.get('cores_available', mach.get('cpu_count'))} cores, {s['workers']} workers; wall time "
+        f"{total / 60:.1f} min over {len(meta['timings']['runs'])} invocation(s).",
+    ]
+    return "\n".join(lines + notes) + "\n"
+
+
+CSV_FIELDS = ("method", "label", "heldout_mean", "heldout_std", "heldout_ci95_low", "heldout_ci95_high", "heldout_n",
+              "train_mean", "train_std", "train_ci95_low", "train_ci95_high", "train_n", "inference_ms_per_step",
+              "seed_paper_mean", "seed_paper_std")
+
+
+def results_csv(results: dict[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(CSV_FIELDS)
+    for m, r in results["methods"].items():
+        w.writerow([m, r["label"], r["heldout_mean"], r["heldout_std"], *r["heldout_ci95"], r["heldout_n"],
+                    r["train_mean"], r["train_std"], *r["train_ci95"], r["train_n"], r["inference_ms_per_step"],
+                    r["seed_paper_mean"], r["seed_paper_std"]])
+    return buf.getvalue()
+
+
+def _all_records(data: dict[str, Any], m: str) -> list[dict]:
+    return [r for split in ("heldout", "train") for recs in data[m][split].values() for r in recs]
+
+
+def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], preset: str,
+                  contact_configs: int) -> dict[str, Any]:
+    """Heatmaps, contact sheet and rollout videos; returns their relative paths."""
+    METHODS, BASELINES, LABELS, _ = _labels()
+    present = [m for m in METHODS + BASELINES if m in data]
+    arts: dict[str, Any] = {"heatmaps": {}, "rollouts": {}}
+    main = "ibc-langevin" if "ibc-langevin" in data else next((m for m in present if m not in ("expert", "scripted")),
+                                                             present[0])
+    vr = (min(0.0, min((r["score"] for m in present for r in _all_records(data, m)
+                        if r.get("score") is not None and math.isfinite(r["score"])), default=0.0)), 1.0)
+    vr = (math.floor(vr[0] * 10) / 10, 1.0)
+    heatmap(_all_records(data, main), out / "heatmap.png", title=f"{LABELS[main]} ({preset})", vrange=vr)
+    arts["heatmap"] = "heatmap.png"
+    for m in present:
+        name = f"heatmap_{m}.png"
+        heatmap(_all_records(data, m), out / name, title=f"{LABELS[m]} ({preset})", vrange=vr)
+        arts["heatmaps"][m] = name
+    heatmap_grid({m: _all_records(data, m) for m in present}, out / "heatmap_all.png",
+                 titles={m: LABELS[m] for m in present})
+    arts["heatmap_all"] = "heatmap_all.png"
+    # contact sheet: seed 0 (first seed) of each method on the first held-out configurations
+    rows = []
+    for m in present:
+        seed = min(data[m]["heldout"])
+        d = Path(data[m]["dirs"]["heldout"][seed])
+        cells = []
+        for r in data[m]["heldout"][seed][:contact_configs]:
+            with np.load(d / r["final"]) as z:
+                cells.append({"config": r["config"], "x": z["x"], "score": r.get("score")})
+        rows.append((LABELS[m], cells))
+    if contact_configs > 0:
+        contact_sheet(rows, out / "contact_sheet.png", preset)
+        arts["contact_sheet"] = "contact_sheet.png"
+    # rollouts
+    from doughlab.evaluation.reproduce import copy_atomic
+
+    for m in present:
+        seed = min(data[m]["heldout"])
+        d = Path(data[m]["dirs"]["heldout"][seed])
+        for r in data[m]["heldout"][seed]:
+            if r.get("video"):
+                src = d / r["video"]
+                dst = out / "rollouts" / f"{m}_{r['config']}{src.suffix}"
+                if not dst.is_file() or dst.stat().st_size != src.stat().st_size:
+                    copy_atomic(src, dst)
+                arts["rollouts"].setdefault(m, []).append({"config": r["config"], "path": str(dst.relative_to(out)),
+                                                           "score": r.get("score")})
+    return arts
+
+
+def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: dict[str, Any]) -> None:
+    """Every artifact of a reproduction (figures first, the table and report last)."""
+    METHODS, BASELINES, _, _ = _labels()
+    s = meta["settings"]
+    from doughlab.evaluation.reproduce import ReproduceSettings
+
+    settings = ReproduceSettings(**{**s, "methods": tuple(s["methods"])})
+    meta["sac_steps"] = settings.sac_budget() if "sac" in settings.methods else None
+    arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
+    table = {m: r for m, r in results["methods"].items() if m in METHODS}
+    write_json(out / "results.json", table)
+    write_text(out / "results.csv", results_csv(results))
+    write_text(out / "results.md", results_markdown(results, meta))
+    write_json(out / "run.json", {**meta, "baselines": {m: r for m, r in results["methods"].items() if m in BASELINES},
+                                  "artifacts": arts})
+    write_text(out / "report.html", report_html(results, data, meta, arts))
+
+
+# ----------------------------------------------------------------------------------------------------
+# HTML
+# ----------------------------------------------------------------------------------------------------
+CSS = """body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}
+th{background:#f3f3f3}img{max-width:100%}.videos{display:flex;flex-wrap:wrap;gap:8px}
+.videos figure{margin:0}figcaption{font-size:12px}code{background:#f5f5f5}small{color:#666}"""
+
+
+def _notes(results: dict[str, Any], meta: dict[str, Any]) -> str:
+    return results_markdown(results, meta).split("\n\n", 1)[-1].replace("**", "")
+
+
+def _table_html(header: tuple[str, ...], rows: list[tuple]) -> str:
+    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{h}</tr>{body}</table>"
+
+
+def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, Any], arts: dict[str, Any]) -> str:
+    _, _, LABELS, _ = _labels()
+    s = meta["settings"]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>doughlab reproduction ({s['preset']})</title>"
+             f"<style>{CSS}</style></head><body>",
+             f"<h1>doughlab reproduction — preset {html.escape(s['preset'])}, {len(meta['seeds'])} seed(s)</h1>",
+             "<p>Implicit BC with Langevin MCMC vs explicit BC on the dough-rolling task, experts by trajectory "
+             "optimisation through the differentiable MPM simulator. Score: normalized EMD "
+             "(1 = target reached, 0 = dough left alone).</p>",
+             "<h2>Results</h2>", _table_html(TABLE_HEADER, table_rows(results)),
+             f"<p><small>{html.escape(_notes(results, meta))}</small></p>",
+             "<p>Files: <a href='results.md'>results.md</a> · <a href='results.json'>results.json</a> · "
+             "<a href='results.csv'>results.csv</a> · <a href='run.json'>run.json</a></p>",
+             "<h2>Performance over dough size × target distance</h2>",
+             "<p>Training configurations as circles, held-out as triangles (dashed box: training range).</p>",
+             f"<img src='{arts['heatmap']}' alt='heatmap'>",
+             f"<img src='{arts['heatmap_all']}' alt='heatmaps of every method'>"]
+    if arts.get("contact_sheet"):
+        parts += ["<h2>Final dough shapes vs targets (held-out)</h2>",
+                  f"<img src='{arts['contact_sheet']}' alt='contact sheet'>"]
+    if arts["rollouts"]:
+        parts.append("<h2>Rollouts (held-out configurations)</h2>")
+        for m, vids in arts["rollouts"].items():
+            parts.append(f"<h3>{html.escape(LABELS[m])}</h3><div class='videos'>")
+            for v in vids:
+                cap = f"{v['config']}: {v['score']:.3f}" if isinstance(v.get("score"), float) else v["config"]
+                src = html.escape(v["path"])
+                media = (f"<video src='{src}' controls muted loop width='256'></video>" if src.endswith(".mp4")
+                         else f"<img src='{src}' width='256'>")
+                parts.append(f"<figure>{media}<figcaption>{html.escape(cap)}</figcaption></figure>")
+            parts.append("</div>")
+    # settings
+    parts.append("<h2>Settings</h2>")
+    parts.append(_table_html(("setting", "value"), [(k, v) for k, v in s.items()]))
+    parts.append(_table_html(("expert setting", "value"), list(meta["expert_settings"].items())))
+    parts.append(f"<p>Demonstrations: {meta['demos'].get('episodes')} episodes, {meta['demos'].get('steps')} steps. "
+                 f"SAC environment steps: {meta.get('sac_steps')}.</p>")
+    tr_rows = []
+    for m, seeds in meta["train"].items():
+        for sd, d in seeds.items():
+            if d:
+                best = d.get("best") or {}
+                tr_rows.append((m, sd, f"{d.get('seconds', 0):.0f}", d.get("steps"), best.get("step", "–"),
+                                f"{best['metric']:.4g}" if isinstance(best.get("metric"), float) else "–"))
+    if tr_rows:
+        parts.append(_table_html(("training run", "seed", "seconds", "steps", "best step", "val action MSE"), tr_rows))
+    # timings
+    parts.append("<h2>Timings</h2>")
+    t_rows = []
+    for i, run in enumerate(meta["timings"]["runs"]):
+        st = ", ".join(f"{k} {v / 60:.1f} min" for k, v in run["stages"].items())
+        t_rows.append((i + 1, run["started"], f"{run.get('total_s', 0) / 60:.1f} min", st))
+    parts.append(_table_html(("invocation", "started", "total", "stages"), t_rows))
+    parts.append("<p><small>A resumed run lists each invocation; the report stage of the current one is not "
+                 "included.</small></p>")
+    parts.append("<h2>Machine</h2>")
+    parts.append(_table_html(("", ""), list(meta["machine"].items())))
+    # per configuration
+    parts.append("<h2>Per configuration</h2>")
+    for m in data:
+        rows = []
+        for split in ("heldout", "train"):
+            for sd, recs in data[m][split].items():
+                for r in recs:
+                    sc = r.get("score")
+                    rows.append((split, sd, r["config"], f"{r['radius']:.3f}", f"{r['target_distance']:.3f}",
+                                 f"{sc:.3f}" if isinstance(sc, float) else "failed",
+                                 _ms(r.get("inference_ms_per_step"))))
+        parts.append(f"<details><summary>{html.escape(LABELS[m])}</summary>"
+                     + _table_html(("split", "seed", "config", "radius", "distance", "score", "ms/step"), rows)
+                     + "</details>")
+    parts.append("</body></html>")
+    return "\n".join(parts)

@@ -1,0 +1,114 @@
+"""Evaluation of checkpoints and of the expert; per-configuration resume; refusal of foreign directories."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doughlab.evaluation import EvaluationError, evaluate
+from doughlab.evaluation.agents import agent_spec, config_key, load_plan_cache
+from doughlab.tasks import RollDoughEnv, get_preset, load_config, scripted_actions
+
+
+@pytest.fixture(scope="module")
+def bc_checkpoint(tmp_path_factory) -> Path:
+    """A small explicit-BC policy fitted to scripted episodes (real env observations)."""
+    import torch
+
+    from doughlab.policies import ArrayDataset, TrainConfig, build_policy, train
+
+    torch.set_num_threads(1)
+    obs = {"points": [], "goal": [], "tool": []}
+    acts = []
+    for name in ("train-000", "train-031", "train-062"):
+        cfg = load_config(name)
+        env = RollDoughEnv("tiny", config=cfg)
+        o, _ = env.reset(seed=0)
+        for a in scripted_actions(cfg, "tiny"):
+            for k in obs:
+                obs[k].append(o[k])
+            acts.append(a)
+            o, *_ = env.step(a)
+    ds = ArrayDataset({k: torch.as_tensor(np.stack(v)) for k, v in obs.items()},
+                      torch.as_tensor(np.stack(acts), dtype=torch.float32))
+    policy = build_policy("bc", ds, preset="tiny")
+    out = tmp_path_factory.mktemp("bc")
+    train(policy, ds, None, out, TrainConfig(steps=30, batch_size=16, ckpt_every=30, progress=False, tensorboard=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo_store(tmp_path_factory) -> tuple[Path, dict]:
+    from doughlab.data import DemoStore
+    from doughlab.data.demos import generate_demos
+    from doughlab.expert import expert_settings
+
+    path = tmp_path_factory.mktemp("demos") / "store"
+    settings = expert_settings("tiny", iterations=2)
+    generate_demos(path, preset="tiny", episodes=2, workers=1, settings=settings, progress=False)
+    with DemoStore(path, mode="r") as st:
+        scores = {st.meta(i)["config_name"]: st.meta(i)["expert_score"] for i in range(st.n_episodes)}
+    return path, {"settings": settings, "scores": scores}
+
+
+def test_checkpoint_policy_runs_closed_loop_with_timing(bc_checkpoint, tmp_path):
+    s = evaluate(bc_checkpoint, tmp_path / "ev", preset="tiny", split="heldout", episodes=2, videos=1, workers=1)
+    recs = json.loads((tmp_path / "ev" / "per_config.json").read_text())
+    assert s["label"] == "bc" and s["n"] == 2 and s["n_failed"] == 0
+    assert np.isfinite(s["score_mean"]) and -1 < s["score_mean"] < 1
+    T = get_preset("tiny").horizon
+    for r in recs:
+        assert r["steps"] == T
+        assert r["act_ms_per_step"] > 0.1  # a PointNet++ forward pass per step, measured
+        assert r["score"] == pytest.approx(r["env_normalized_emd"], abs=1e-12)
+        x = np.load(tmp_path / "ev" / r["final"])["x"]
+        assert x.shape == (get_preset("tiny").n_particles, 3) and np.isfinite(x).all()
+    assert (tmp_path / "ev" / recs[0]["video"]).is_file() and "video" not in recs[1]
+    # the run directory resolves to its best/ checkpoint
+    assert agent_spec(bc_checkpoint).path.endswith("best")
+
+
+def test_expert_replays_demonstrated_plans_and_optimises_the_rest(demo_store, tmp_path):
+    path, info = demo_store
+    demonstrated = sorted(info["scores"])
+    cache = load_plan_cache(path, "tiny", vars(info["settings"]))
+    assert {config_key(load_config(c)) for c in demonstrated} == set(cache)
+    assert load_plan_cache(path, "tiny", {**vars(info["settings"]), "iterations": 3}) == {}  # other settings
+    others = [c for c in ("train-010", "train-020") if c not in demonstrated][:1]
+    s = evaluate("expert", tmp_path / "ex", preset="tiny", split="train", configs=demonstrated + others, videos=0,
+                 workers=1, expert_settings=info["settings"], plan_cache=path)
+    recs = {r["config"]: r for r in json.loads((tmp_path / "ex" / "per_config.json").read_text())}
+    assert s["n"] == len(demonstrated) + len(others)
+    for c in demonstrated:  # the stored plan replayed gives exactly the demonstration's score
+        assert recs[c]["agent_info"]["plan_source"] == "demos"
+        assert recs[c]["score"] == info["scores"][c]
+    for c in others:
+        assert recs[c]["agent_info"]["plan_source"] == "optimized"
+        assert recs[c]["plan_seconds"] > 0.2 and recs[c]["inference_ms_per_step"] > 20
+
+
+def test_evaluation_resumes_per_configuration(tmp_path):
+    out = tmp_path / "ev"
+    evaluate("scripted", out, preset="tiny", split="heldout", episodes=3, videos=0, workers=1)
+    recs = json.loads((out / "per_config.json").read_text())
+    # simulate an interruption after two configurations: the third record and the summary are missing
+    (out / "per_config.json").write_text(json.dumps(recs[:2]))
+    (out / "summary.json").unlink()
+    s = evaluate("scripted", out, preset="tiny", split="heldout", episodes=3, videos=0, workers=1)
+    again = json.loads((out / "per_config.json").read_text())
+    assert [r["config"] for r in again] == [r["config"] for r in recs]
+    assert again[:2] == recs[:2]  # the finished configurations were not re-run (same wall times)
+    assert again[2]["episode_seconds"] != recs[2]["episode_seconds"]  # the missing one was
+    assert again[2]["score"] == recs[2]["score"]  # deterministic
+    assert s["n"] == 3 and s["complete"] is True
+
+
+def test_foreign_evaluation_directory_is_refused(tmp_path):
+    evaluate("noop", tmp_path / "ev", preset="tiny", split="heldout", episodes=1, videos=0, workers=1)
+    with pytest.raises(EvaluationError, match="another evaluation.*agent"):
+        evaluate("scripted", tmp_path / "ev", preset="tiny", split="heldout", episodes=1, videos=0, workers=1)
+    with pytest.raises(EvaluationError, match="configs"):
+        evaluate("noop", tmp_path / "ev", preset="tiny", split="heldout", episodes=2, videos=0, workers=1)

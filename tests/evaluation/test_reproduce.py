@@ -1,0 +1,155 @@
+"""``doughlab reproduce --preset tiny`` end to end: interrupted, resumed, rerun; every artifact checked.
+
+The run uses the tiny preset shrunk by the documented ``--set`` knob (TEST_SETTINGS) so that it takes
+about two minutes on two cores; the assertions are those of the full tiny run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from PIL import Image
+
+from doughlab.evaluation.reproduce import LABELS, METHODS
+
+TEST_SETTINGS = ["demo_episodes=4", "train_steps=60", "heldout_configs=3", "train_configs=3", "sac_steps=250",
+                 "expert_iterations=4", "videos=1", "contact_configs=2"]
+
+
+def _cmd(out: Path) -> list[str]:
+    args = [sys.executable, "-m", "doughlab.cli.main", "reproduce", "--preset", "tiny", "--seeds", "1",
+            "--out", str(out), "--workers", "2", "--quiet"]
+    for s in TEST_SETTINGS:
+        args += ["--set", s]
+    return args
+
+
+def _run(out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(_cmd(out), capture_output=True, text=True, timeout=timeout)
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*") if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("reproduce") / "run"
+    # 1. start, and interrupt (Ctrl-C) as soon as the first training run is finished
+    proc = subprocess.Popen(_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 400
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if list((out / "train").glob("*/seed0/DONE.json")):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, f"the run ended before it could be interrupted:\n{proc.stdout.read()}"
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    interrupted = {"done": {p.parent.parent.name: p.read_text() for p in (out / "train").glob("*/seed0/DONE.json")},
+                   "snapshot": _snapshot(out)}
+    assert not (out / "results.json").exists()
+    # 2. rerun: resumes and finishes
+    r = _run(out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    after = _snapshot(out)
+    # 3. rerun again: everything is complete, nothing is rewritten
+    r3 = _run(out)
+    assert r3.returncode == 0, r3.stdout + r3.stderr
+    return {"out": out, "interrupted": interrupted, "after": after, "after_rerun": _snapshot(out), "stdout": r.stdout}
+
+
+@pytest.mark.slow
+def test_interrupted_run_resumed_without_redoing_finished_work(run_dir):
+    out, before = run_dir["out"], run_dir["interrupted"]
+    assert before["done"], "no training run had finished before the interruption"
+    for method, text in before["done"].items():  # finished training runs were not redone
+        marker = f"train/{method}/seed0/DONE.json"
+        assert (out / marker).read_text() == text
+        assert run_dir["after"][marker] == before["snapshot"][marker]
+    demo_files = [k for k in before["snapshot"] if k.startswith("demos/")]
+    assert demo_files and all(run_dir["after"][k] == before["snapshot"][k] for k in demo_files)
+    # a third run finds everything complete and rewrites nothing but its progress and timing logs
+    changed = {k for k, v in run_dir["after_rerun"].items() if run_dir["after"].get(k) != v}
+    assert changed <= {"progress.json", "timings.json"}, changed
+    timings = json.loads((out / "timings.json").read_text())
+    assert len(timings["runs"]) == 3 and "evaluate" in timings["runs"][1]["stages"]
+    assert not [p for p in out.rglob(".*partial*") if "demos" not in p.parts]
+
+
+@pytest.mark.slow
+def test_results_table_has_every_method_with_finite_scores(run_dir):
+    out = run_dir["out"]
+    res = json.loads((out / "results.json").read_text())
+    assert set(METHODS) <= set(res)
+    for m in METHODS:
+        for key in ("heldout_mean", "heldout_std", "train_mean", "train_std"):
+            v = res[m][key]
+            assert isinstance(v, float) and np.isfinite(v) and -1.0 <= v <= 1.0, (m, key, v)
+        assert res[m]["heldout_n"] == 3 and res[m]["train_n"] == 3
+        lo, hi = res[m]["heldout_ci95"]
+        assert lo <= res[m]["heldout_mean"] <= hi
+    assert res["expert"]["heldout_mean"] > 0.3  # trajectory optimisation moves the dough onto the target
+    assert res["ibc-langevin"]["seed_paper_mean"] == 0.65 and res["bc-gaussian"]["seed_paper_mean"] is None
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert {r["method"] for r in rows} == set(METHODS) | {"scripted"}
+    md = (out / "results.md").read_text()
+    for m in METHODS:
+        assert re.search(rf"^\| {re.escape(LABELS[m])} \| -?\d\.\d\d ± \d\.\d\d \|", md, re.M), m
+    run = json.loads((out / "run.json").read_text())
+    assert run["baselines"]["scripted"]["heldout_mean"] > 0.1
+    assert run["machine"]["cpu_count"] >= 1 and run["settings"]["demo_episodes"] == 4
+
+
+@pytest.mark.slow
+def test_expert_on_demonstrated_configurations_replays_the_demonstrations(run_dir):
+    from doughlab.data import DemoStore
+
+    out = run_dir["out"]
+    with DemoStore(out / "demos", mode="r") as st:
+        scores = {st.meta(i)["config_name"]: st.meta(i)["expert_score"] for i in range(st.n_episodes)}
+    recs = json.loads((out / "eval" / "expert" / "seed0" / "train" / "per_config.json").read_text())
+    chosen = json.loads((out / "eval_configs.json").read_text())
+    replayed = [r for r in recs if r["config"] in scores]
+    assert replayed and len(replayed) == len(chosen["train_demonstrated"])
+    for r in replayed:
+        assert r["agent_info"]["plan_source"] == "demos" and r["score"] == scores[r["config"]]
+
+
+@pytest.mark.slow
+def test_figures_videos_and_report(run_dir):
+    out = run_dir["out"]
+    for name in ("heatmap.png", "heatmap_all.png", "contact_sheet.png", *[f"heatmap_{m}.png" for m in METHODS]):
+        with Image.open(out / name) as im:
+            im.load()
+            assert im.size[0] > 300 and im.size[1] > 200, name
+    # the heatmap shows coloured markers, not an empty axis
+    img = np.asarray(Image.open(out / "heatmap.png").convert("RGB")).astype(int)
+    assert (np.abs(img - img.mean(-1, keepdims=True)).sum(-1) > 60).sum() > 500
+    videos = sorted((out / "rollouts").iterdir())
+    assert {v.name.split("_heldout")[0] for v in videos} == set(METHODS) | {"scripted"}
+    for v in videos:
+        frames = iio.imread(v)
+        assert frames.shape[0] == 11 and frames.shape[-1] == 3 and frames.std() > 5, v.name
+    html = (out / "report.html").read_text()
+    links = re.findall(r"(?:src|href)='([^']+)'", html)
+    assert "heatmap.png" in links and "contact_sheet.png" in links and any(x.startswith("rollouts/") for x in links)
+    for link in links:
+        assert (out / link).is_file(), link
+    assert "Timings" in html and "Machine" in html and "IBC (Langevin)" in html

@@ -1,0 +1,115 @@
+"""The training loop: learning, checkpoints, best-by-validation, resume, bad data."""
+
+import json
+
+import pytest
+import torch
+
+from doughlab.policies import (
+    ArrayDataset,
+    CheckpointError,
+    TrainConfig,
+    TrainDataError,
+    build_policy,
+    load_policy,
+    train,
+)
+from doughlab.policies.train import split_dataset, val_action_mse
+
+
+def linear_dataset(n=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 2, generator=g) * 2 - 1
+    return ArrayDataset(x, torch.stack([0.5 * x[:, 0] - 0.2 * x[:, 1], 0.3 * x[:, 1]], -1))
+
+
+def quick_cfg(**kw):
+    base = dict(steps=60, batch_size=32, lr=3e-3, ckpt_every=20, warmup_steps=5, noise_std=0.0, tensorboard=False,
+                progress=False, log_every=10)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_bc_learns_and_writes_checkpoints(tmp_path):
+    ds = linear_dataset()
+    train_set, val_set = split_dataset(ds, 0.2, seed=0)
+    assert len(train_set) == 240 and len(val_set) == 60
+    policy = build_policy("bc", train_set, preset="tiny")
+    before = val_action_mse(policy, val_set)
+    log = train(policy, train_set, val_set, tmp_path, quick_cfg(steps=200, tensorboard=True))
+    after = val_action_mse(policy, val_set)
+    assert after < 0.1 * before and after < 2e-3
+    for d in ("best", "last"):
+        assert (tmp_path / d / "model.safetensors").is_file()
+    assert (tmp_path / "last" / "train_state.pt").is_file()
+    assert any((tmp_path / "tb").iterdir())
+    saved = json.loads((tmp_path / "train_log.json").read_text())
+    assert saved["kind"] == "bc" and saved["history"][-1]["step"] == 200
+    # best/ is the checkpoint with the lowest validation metric
+    best = min(saved["val"], key=lambda v: v["metric"])
+    assert saved["best"]["step"] == best["step"]
+    assert val_action_mse(load_policy(tmp_path / "best"), val_set) == pytest.approx(best["metric"], rel=1e-5)
+    assert log["samples_per_s"] > 0
+
+
+def test_resume_continues_from_last(tmp_path):
+    ds = linear_dataset()
+    policy = build_policy("ibc-langevin", ds, preset="tiny")
+    train(policy, ds, None, tmp_path, quick_cfg(steps=20))
+    per_step = 32 * policy.config.n_negatives
+    assert policy.replay_count == 20 * per_step
+    resumed = load_policy(tmp_path / "last")
+    assert resumed.replay_count == 0  # the replay buffer is training state, restored by train()
+    log = train(resumed, ds, None, tmp_path, quick_cfg(steps=40))
+    assert log["resumed_at"] == [20]
+    assert [h["step"] for h in log["history"]] == [10, 20, 30, 40]
+    assert resumed.replay_count == 40 * per_step
+    # a run of another kind in the same directory is refused
+    with pytest.raises(CheckpointError, match="cannot resume it as 'bc'"):
+        train(build_policy("bc", ds, preset="tiny"), ds, None, tmp_path, quick_cfg(steps=50))
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path):
+    ds = linear_dataset()
+    torch.manual_seed(0)
+    straight = build_policy("ibc-dfo", ds, preset="tiny")
+    torch.manual_seed(0)
+    split = build_policy("ibc-dfo", ds, preset="tiny")
+    train(straight, ds, None, tmp_path / "a", quick_cfg(steps=40))
+    train(split, ds, None, tmp_path / "b", quick_cfg(steps=40, stop_after=20))  # interrupted at step 20
+    split = load_policy(tmp_path / "b" / "last")
+    train(split, ds, None, tmp_path / "b", quick_cfg(steps=40))
+    for (name, p), q in zip(straight.state_dict().items(), split.state_dict().values(), strict=True):
+        assert torch.allclose(p, q, atol=1e-6), name
+
+
+def test_bad_datasets_fail_before_training(tmp_path):
+    ds = linear_dataset()
+    policy = build_policy("bc", ds, preset="tiny")
+    with pytest.raises(TrainDataError, match="empty"):
+        train(policy, ArrayDataset(torch.zeros(0, 2), torch.zeros(0, 2)), None, tmp_path, quick_cfg())
+    with pytest.raises(TrainDataError, match="dimension 3 but the policy expects vector observations of dimension 2"):
+        train(policy, ArrayDataset(torch.zeros(10, 3), torch.zeros(10, 2)), None, tmp_path, quick_cfg())
+    with pytest.raises(TrainDataError, match="3-d actions but the policy outputs 2-d"):
+        train(policy, ArrayDataset(torch.zeros(10, 2), torch.zeros(10, 3)), None, tmp_path, quick_cfg())
+    clouds = ArrayDataset({"points": torch.zeros(4, 8, 3), "goal": torch.zeros(4, 8, 3), "tool": torch.zeros(4, 7)},
+                          torch.zeros(4, 2))
+    with pytest.raises(TrainDataError, match="holds point clouds"):
+        train(policy, clouds, None, tmp_path, quick_cfg())
+    assert not (tmp_path / "last").exists()
+    with pytest.raises(TrainDataError, match="empty"):
+        build_policy("bc", ArrayDataset(torch.zeros(0, 2), torch.zeros(0, 2)))
+
+
+def test_point_cloud_policies_train(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    centre = torch.rand(n, 1, 3, generator=g)
+    obs = {"points": centre + 0.05 * torch.randn(n, 48, 3, generator=g), "goal": torch.rand(n, 24, 3, generator=g),
+           "tool": torch.rand(n, 7, generator=g)}
+    ds = ArrayDataset(obs, centre[:, 0] * 2 - 1)  # action = where the dough is
+    for kind in ("bc", "ibc-dfo"):
+        policy = build_policy(kind, ds, preset="tiny", encoder="pointnet2")
+        log = train(policy, ds, None, tmp_path / kind, quick_cfg(steps=30, batch_size=16))
+        first, last = log["history"][0]["loss"], log["history"][-1]["loss"]
+        assert last < first, (kind, first, last)

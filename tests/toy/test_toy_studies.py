@@ -1,0 +1,72 @@
+"""Toy studies: implicit policies keep discontinuities sharp and pick a mode; MSE BC smears and averages."""
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from doughlab.cli.main import app
+from doughlab.toy.study import ToySettings, run_study
+from doughlab.toy.tasks import evaluate_predictions, make_task, multimodal_branches, nearest_goal, step_function
+
+# smaller than the CLI defaults (2000 steps, 128-wide) so that each study trains in well under a minute
+SMALL = dict(steps=600, hidden=(64, 64, 64), dfo_negatives=64, dfo_samples=512, langevin_steps=20,
+             langevin_chains=32, n_test=1000, methods=("bc", "ibc-dfo", "ibc-langevin"))
+
+
+def test_tasks_and_metrics_are_what_they_claim():
+    x = torch.tensor([0.0, 0.2499, 0.25, 0.6, 0.99])
+    assert step_function(x).tolist() == pytest.approx([-0.6, -0.6, 0.3, -0.2, 0.7])
+    assert multimodal_branches(torch.tensor([0.5]))[0].tolist() == pytest.approx([0.8, -0.8])
+    obs = torch.tensor([[0.1, 0.1, 0.0, 0.0, 1.0, 1.0], [0.9, 0.8, 0.0, 0.0, 1.0, 1.0]])
+    assert nearest_goal(obs).tolist() == [[0.0, 0.0], [1.0, 1.0]]
+    d = make_task("multimodal", n_test=50)
+    # predicting either branch everywhere is perfect; predicting their mean (0) never hits a mode
+    assert evaluate_predictions(d, d.modes[:, 1])["test_mse"] == 0.0
+    zero = evaluate_predictions(d, torch.zeros(50, 1))
+    assert zero["mode_hit_rate"] == 0.0 and zero["between_modes_rate"] == 1.0
+    s = make_task("step", n_train=200, n_test=1000)
+    assert 0 < float(s.bracket.float().mean()) < 0.05
+    exact = evaluate_predictions(s, s.modes[:, 0])
+    assert exact["near_discontinuity_mse"] == 0.0 and exact["test_mse"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def step_study():
+    return run_study("step", ToySettings(**SMALL))
+
+
+def test_step_implicit_error_near_discontinuity_at_most_a_fifth_of_bc(step_study):
+    r = step_study["results"]
+    bc = r["bc"]["near_discontinuity_mse"]
+    assert bc > 1e-3  # MSE regression smears the jumps
+    for m in ("ibc-dfo", "ibc-langevin"):
+        assert r[m]["near_discontinuity_mse"] <= 0.2 * bc, (m, r[m], r["bc"])
+        assert r[m]["far_mse"] < 1e-3  # and fits the flat parts
+
+
+@pytest.fixture(scope="module")
+def multimodal_study():
+    return run_study("multimodal", ToySettings(**SMALL))
+
+
+def test_multimodal_implicit_lands_on_a_mode_mse_averages(multimodal_study):
+    r = multimodal_study["results"]
+    for m in ("ibc-dfo", "ibc-langevin"):
+        assert r[m]["mode_hit_rate"] >= 0.9, (m, r[m])
+    assert r["bc"]["mode_hit_rate"] <= 0.1
+    assert r["bc"]["between_modes_rate"] >= 0.9  # MSE BC predicts the average of the two modes
+    assert float(multimodal_study["predictions"]["bc"].abs().mean()) < 0.15
+
+
+def test_toy_cli_writes_json_and_plot(tmp_path):
+    out, png = tmp_path / "particle.json", tmp_path / "particle.png"
+    res = CliRunner().invoke(app, ["toy", "--task", "particle", "--json", str(out), "--plot", str(png),
+                                   "--steps", "20"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    for m in ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin"):
+        assert {"test_mse", "near_discontinuity_mse"} <= set(doc[m])
+    assert doc["_meta"]["task"] == "particle"
+    assert png.stat().st_size > 10_000
