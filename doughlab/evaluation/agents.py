@@ -1,8 +1,8 @@
 """What can be evaluated: a policy checkpoint, or the special agents ``expert``, ``scripted``, ``noop``,
 ``oracle``.
 
-- checkpoint: a directory written by ``Policy.save`` (or a training run's directory holding ``best/``,
-  ``final/``, ``policy/`` or ``last/``); closed loop, one observation per step, batched with a leading
+- checkpoint: a directory written by ``Policy.save`` (or a training run's directory holding ``policy/``,
+  ``best/``, ``final/`` or ``last/``, first found); closed loop, one observation per step, batched with a leading
   dimension of 1 (``policy.predict({k: v[None]})``); SAC checkpoints (kind ``sac``) load the same way.
 - ``expert``: per configuration, trajectory optimisation (:func:`doughlab.expert.optimize_actions`) and
   open-loop replay of its plan. With ``plan_cache`` (a demo store), a configuration that was demonstrated
@@ -30,7 +30,9 @@ import numpy as np
 from doughlab.tasks import Preset, TaskConfig, scripted_actions
 
 SPECIAL_AGENTS = ("expert", "scripted", "noop", "oracle")
-CHECKPOINT_SUBDIRS = ("best", "final", "policy", "last")
+CHECKPOINT_SUBDIRS = ("policy", "best", "final", "last")
+"""Where a run directory's checkpoint is looked for: SAC's final actor (``policy/``; its ``best/`` is chosen on
+held-out configurations, monitoring only), BC/IBC's ``best/`` (validation action MSE), then others."""
 
 
 class AgentError(ValueError):
@@ -75,8 +77,8 @@ def _file_sha256(path: Path) -> str:
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """The policy checkpoint directory at ``path`` (itself, or its ``best/``, ``final/``, ``policy/``,
-    ``last/`` sub-directory, first found); raises :class:`AgentError` naming what is missing."""
+    """The policy checkpoint directory at ``path`` (itself, or its ``policy/``, ``best/``, ``final/``, ``last/``
+    sub-directory, first found); raises :class:`AgentError` naming what is missing."""
     p = Path(path)
     if not p.exists():
         raise AgentError(f"policy {str(path)!r} is neither a checkpoint directory nor one of {list(SPECIAL_AGENTS)}")
@@ -179,21 +181,17 @@ def config_key(config: TaskConfig | dict) -> str:
     return json.dumps(d, sort_keys=True)
 
 
-_PLAN_FIELDS = ("iterations", "lr", "init", "grad_clip")  # what determines an expert's plan
-
-
 def load_plan_cache(store_path: str | Path, preset: str, settings: dict) -> dict[str, np.ndarray]:
-    """Stored expert plans of a demo store made with ``preset`` and the same plan-determining settings:
-    ``{config_key: actions (T,3)}``."""
+    """Stored expert plans of a demo store made with ``preset`` and the same expert settings (every field:
+    iterations, lr, init, selection, ...): ``{config_key: actions (T,3)}``."""
     from doughlab.data import DemoStore
 
     out: dict[str, np.ndarray] = {}
-    want = {k: settings.get(k) for k in _PLAN_FIELDS}
+    want = json.loads(json.dumps(settings, sort_keys=True))
     with DemoStore(store_path, mode="r") as store:
         for i in range(store.n_episodes):
             meta = store.meta(i)
-            have = {k: (meta.get("settings") or {}).get(k) for k in _PLAN_FIELDS}
-            if meta.get("preset") != preset or have != want or "config" not in meta:
+            if meta.get("preset") != preset or meta.get("settings") != want or "config" not in meta:
                 continue
             key = config_key(meta["config"])
             if key not in out:

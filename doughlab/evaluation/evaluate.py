@@ -8,7 +8,8 @@ An evaluation directory ``DIR`` holds
   ``score`` (normalised EMD, :mod:`doughlab.evaluation.scoring`), ``emd``, ``emd_initial``,
   ``inference_ms_per_step`` (agent time per env step, planning included: the expert's optimisation is
   spread over the T steps), ``act_ms_per_step`` (``act`` calls only), ``plan_seconds``, ``steps``,
-  ``episode_seconds``, ``clipped_fraction`` (actions outside [−1, 1] clipped), ``sim_error``,
+  ``episode_seconds``, ``clipped_fraction`` (actions outside [−1, 1] clipped), ``sim_error`` (a simulation
+  failure, or a non-finite action: the episode then counts as failed, score NaN),
   ``final`` (relative path of the final particles) and ``video``;
 - ``final/<config>.npz`` (``x``: final particles (N,3) float32), ``videos/<config>.mp4`` (or .gif);
 - ``summary.json``: written last, when every configuration is done (``complete: true``).
@@ -24,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -119,8 +120,9 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         t0 = time.perf_counter()
         a = np.asarray(agent.act(obs), dtype=np.float64)
         act_s += time.perf_counter() - t0
-        if not np.isfinite(a).all():
-            raise EvaluationError(f"{job.agent.label}: non-finite action {a.tolist()} at step {steps} of {cfg.name}")
+        if not np.isfinite(a).all():  # a broken policy: this episode fails (score NaN), the others go on
+            sim_error = f"{job.agent.label}: non-finite action {a.tolist()} at step {steps}"
+            break
         if np.abs(a).max() > 1.0:
             clipped += 1
             a = np.clip(a, -1.0, 1.0)
@@ -135,6 +137,8 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
             break
     final = agent.final_hook(env.particles(), cfg, p)
     s = score_final(cfg, p, final)
+    if sim_error and sim_error.startswith(f"{job.agent.label}: non-finite action"):
+        s["score"] = s["emd"] = math.nan
     record = {
         "config": cfg.name, "split": cfg.name.split("-")[0], "index": cfg.extras.get("index"),
         "volume": cfg.volume, "radius": cfg.radius, "target_distance": cfg.target_distance,
@@ -339,9 +343,3 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
     spec = EvalSpec(out=Path(out), agent=spec_agent, preset=preset, split=split, configs=names, seed=seed,
                     videos=videos)
     return run_evaluations([spec], workers=workers, kind=executor, address=address, on_record=on_record)[0]
-
-
-def evalspec_dict(spec: EvalSpec) -> dict[str, Any]:
-    d = asdict(spec)
-    d["out"] = str(spec.out)
-    return d

@@ -44,19 +44,20 @@ def cell_means(records: Sequence[dict]) -> list[dict[str, Any]]:
             for k, v in sorted(acc.items())]
 
 
-def _draw_heatmap(ax, records: Sequence[dict], title: str, vmin: float, vmax: float):
+def _draw_heatmap(ax, records: Sequence[dict], title: str, vmin: float, vmax: float, size: float = 1.0):
     from matplotlib.patches import Rectangle
 
     from doughlab.tasks.configs import TRAIN_DISTANCES, TRAIN_RADII
 
     cells = cell_means(records)
     sc = None
-    for split, marker, size in (("train", "o", 140), ("heldout", "^", 170)):
+    for split, marker, area in (("train", "o", 140), ("heldout", "^", 150)):
         pts = [c for c in cells if c["split"] == split]
         if not pts:
             continue
         sc = ax.scatter([c["radius"] for c in pts], [c["distance"] for c in pts], c=[c["score"] for c in pts],
-                        cmap="viridis", vmin=vmin, vmax=vmax, marker=marker, s=size, edgecolors="k", linewidths=0.6,
+                        cmap="viridis", vmin=vmin, vmax=vmax, marker=marker, s=area * size, edgecolors="k",
+                        linewidths=0.6,
                         label="training configurations" if split == "train" else "held-out configurations")
     r0, r1, d0, d1 = min(TRAIN_RADII), max(TRAIN_RADII), min(TRAIN_DISTANCES), max(TRAIN_DISTANCES)
     pad_r, pad_d = 0.1 * (r1 - r0), 0.1 * (d1 - d0)
@@ -98,16 +99,17 @@ def heatmap_grid(by_method: dict[str, Sequence[dict]], path: str | Path, titles:
     cols = min(3, n)
     rows = math.ceil(n / cols)
     vmin, vmax = _range([r for m in names for r in by_method[m]])
-    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 3.9 * rows), dpi=100, squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols + 0.8, 3.8 * rows), dpi=100, squeeze=False,
+                             layout="constrained")
     sc = None
     for k, ax in enumerate(axes.flat):
         if k >= len(names):
             ax.axis("off")
             continue
         m = names[k]
-        sc = _draw_heatmap(ax, by_method[m], (titles or {}).get(m, m), vmin, vmax) or sc
+        sc = _draw_heatmap(ax, by_method[m], (titles or {}).get(m, m), vmin, vmax, size=0.55) or sc
     if sc is not None:
-        fig.colorbar(sc, ax=axes, label="normalized EMD", shrink=0.8)
+        fig.colorbar(sc, ax=axes, label="normalized EMD", shrink=0.6)
     return _save(fig, path)
 
 

@@ -94,13 +94,15 @@ class ImplicitPolicy(Policy):
         feats = self.encoder(x)
         negs = self.negatives(self.energy_fn(feats.detach()), pos.shape[0], generator)  # (B, N, A)
         e_fn = self.energy_fn(feats)
-        energies = e_fn(torch.cat([pos, negs], dim=1))
+        candidates = torch.cat([pos, negs], dim=1)  # (B, 1+N, A), the expert action first
+        energies = e_fn(candidates)
         loss = info_nce_loss(energies, 0, self.config.temperature)
         metrics = {"info_nce": loss.item(),
                    "acc": (energies.detach().argmin(-1) == 0).float().mean().item()}
-        return self.extra_loss(e_fn, negs, loss, metrics)
+        return self.extra_loss(e_fn, candidates, loss, metrics)
 
-    def extra_loss(self, e_fn, negs: Tensor, loss: Tensor, metrics: dict[str, float]):
+    def extra_loss(self, e_fn, candidates: Tensor, loss: Tensor, metrics: dict[str, float]):
+        """Hook for additional loss terms on the InfoNCE candidates ``(B, 1+N, A)``."""
         return loss, metrics
 
 
@@ -192,9 +194,10 @@ class LangevinPolicy(ImplicitPolicy):
         self.replay[idx] = states.detach()
         self.replay_count += len(states)
 
-    def extra_loss(self, e_fn, negs, loss, metrics):
+    def extra_loss(self, e_fn, candidates, loss, metrics):
+        # IBC: the penalty is taken at the expert action and the final chain states
         if self.config.grad_penalty_weight > 0:
-            gp = gradient_penalty(e_fn, negs, self.config.grad_margin)
+            gp = gradient_penalty(e_fn, candidates, self.config.grad_margin)
             metrics["grad_penalty"] = gp.item()
             loss = loss + self.config.grad_penalty_weight * gp
         return loss, metrics

@@ -68,3 +68,24 @@ def test_bad_policy_names_are_refused_clearly(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(AgentError, match="holds no policy checkpoint"):
         resolve_checkpoint(tmp_path / "empty")
+
+
+def test_non_finite_action_fails_the_episode_not_the_evaluation():
+    import json
+    from dataclasses import asdict
+
+    from doughlab.evaluation import agents, summarize_records
+
+    class NanAgent(agents.NoopAgent):
+        def plan(self, config, preset):
+            a = np.zeros((preset.horizon, 3))
+            a[3, 1] = np.nan
+            return a
+
+    spec = agents.AgentSpec(kind="noop", label="nan-test")
+    agents._CACHE.agents[json.dumps(asdict(spec), sort_keys=True)] = NanAgent()
+    rec = run_episode(EpisodeJob(agent=spec, preset="tiny", config="heldout-00", seed=0))
+    assert math.isnan(rec["score"]) and rec["steps"] == 3 and "non-finite action" in rec["sim_error"]
+    ok = run_episode(EpisodeJob(agent=agent_spec("scripted"), preset="tiny", config="heldout-00", seed=0))
+    s = summarize_records([rec, ok])
+    assert s["n"] == 2 and s["n_failed"] == 1 and s["score_mean"] == pytest.approx(ok["score"])
