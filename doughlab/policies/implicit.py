@@ -144,17 +144,23 @@ class DFOPolicy(ImplicitPolicy):
 # ----------------------------------------------------------------------------------------------------
 @dataclass
 class LangevinPolicyConfig:
-    """``ibc-langevin`` hyper-parameters (IBC: 8 negatives, 100 steps, inference ×2, gradient penalty 1;
-    seed: replay buffer of past chain states initialises new chains)."""
+    """``ibc-langevin`` hyper-parameters.
+
+    IBC: 8 negatives, 100 chain steps (inference ×2), gradient penalty weight 1 with margin 1 (the
+    ``paper`` preset uses these). Seed: a replay buffer of past chain states initialises new chains.
+    Defaults here were picked with the toy studies (``doughlab toy``): on the step function 8 negatives
+    or the gradient penalty leave the jumps blurred as much as MSE BC's, 32 negatives without penalty
+    place them between the two bracketing training samples (see docs/readme/policies.md).
+    """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    energy: EnergyConfig = field(default_factory=lambda: EnergyConfig(activation="relu"))
-    n_negatives: int = 8
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    n_negatives: int = 32
     temperature: float = 1.0
     langevin: LangevinConfig = field(default_factory=LangevinConfig)
     inference_steps_factor: float = 2.0
     inference_samples: int = 64  # chains at inference; the lowest-energy final state is the action
-    grad_penalty_weight: float = 1.0
+    grad_penalty_weight: float = 0.0  # IBC: 1.0
     grad_margin: float = 1.0
     replay_size: int = 10000  # 0 disables the replay buffer
     replay_fraction: float = 0.5  # share of training chains started from the buffer

@@ -1,8 +1,10 @@
 """Policy kinds, per-preset default configs and the policy factory.
 
 Presets (DESIGN §4): ``tiny`` (tests: seconds), ``quick`` (CPU default; sized to the latency targets of
-``doughlab bench policies``: one observation of 512 + 256 points on one core), ``paper`` (the seed/IBC
-hyper-parameters: 16,384 DFO samples, 100 Langevin steps; meant for a GPU).
+``doughlab bench policies``: one observation of 512 + 256 points on one core: 1,024 DFO samples,
+30 Langevin steps with 32 negatives), ``paper`` (the seed/IBC hyper-parameters: 256 uniform negatives,
+16,384 DFO samples × 3 iterations; Langevin 100 steps, 8 negatives, gradient penalty 1, 512 chains at
+inference; meant for a GPU).
 """
 
 from __future__ import annotations
@@ -47,10 +49,12 @@ def default_config(kind: str, preset: str = "quick", encoder: str = "pointnet2")
         n_samples = {"tiny": 256, "quick": 1024, "paper": 16384}[preset]
         n_neg = {"tiny": 64, "quick": 256, "paper": 256}[preset]
         return DFOPolicyConfig(encoder=enc, energy=energy, n_negatives=n_neg, dfo=DFOConfig(n_samples=n_samples))
-    steps = {"tiny": 20, "quick": 50, "paper": 100}[preset]
-    chains = {"tiny": 16, "quick": 32, "paper": 512}[preset]
-    return LangevinPolicyConfig(encoder=enc, energy=energy, langevin=LangevinConfig(n_steps=steps),
-                                inference_samples=chains)
+    if preset == "paper":  # IBC's Langevin settings
+        return LangevinPolicyConfig(encoder=enc, energy=energy, n_negatives=8, grad_penalty_weight=1.0,
+                                    langevin=LangevinConfig(n_steps=100), inference_samples=512)
+    steps, negatives, chains = {"tiny": (10, 8, 16), "quick": (30, 32, 64)}[preset]
+    return LangevinPolicyConfig(encoder=enc, energy=energy, n_negatives=negatives,
+                                langevin=LangevinConfig(n_steps=steps), inference_samples=chains)
 
 
 def make_policy(kind: str, spec: ObsSpec, action_dim: int, normalizer: Normalizer, config: Any = None,

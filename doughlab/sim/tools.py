@@ -61,7 +61,8 @@ def tool_sdf(points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor, spec: 
 
 def rolling_pin_poses(center0: torch.Tensor, yaw0: torch.Tensor, actions: torch.Tensor,
                       scale: tuple[float, float, float] | torch.Tensor, substeps: int, radius: float,
-                      roll0: torch.Tensor | None = None):
+                      roll0: torch.Tensor | None = None,
+                      bounds: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None):
     """Kinematics of a rolling pin driven by actions a = (roll, yaw, vertical) ∈ [−1,1]³ per env step.
 
     Per env step the pin's centre moves a₀·scale₀ along its heading (rolling without slip, so it turns
@@ -69,6 +70,8 @@ def rolling_pin_poses(center0: torch.Tensor, yaw0: torch.Tensor, actions: torch.
     a₂·scale₂ vertically; within the step the motion is linear over the ``substeps`` substeps.
 
     center0 (B,3), yaw0 (B,), actions (T,B,3), roll0 (B,) the initial roll angle (default 0).
+    bounds: optional (low, high) box for the centre; each env step's move is clipped to it (a clipped
+    move rolls only as far as the centre actually travels along the heading).
     Returns pos (T·S+1,B,3), quat (T·S+1,B,4) at every substep boundary, and the per-env-step
     centre (T+1,B,3), yaw (T+1,B), roll (T+1,B).
     """
@@ -83,12 +86,17 @@ def rolling_pin_poses(center0: torch.Tensor, yaw0: torch.Tensor, actions: torch.
         d = actions[t] * scale
         heading = torch.stack([torch.sin(y), torch.zeros_like(y), torch.cos(y)], -1)
         move = d[:, 0:1] * heading + torch.stack([torch.zeros_like(y), d[:, 2], torch.zeros_like(y)], -1)
+        travel = d[:, 0]
+        if bounds is not None:
+            lo, hi = (torch.as_tensor(b, dtype=actions.dtype, device=actions.device) for b in bounds)
+            move = torch.minimum(torch.maximum(c + move, lo), hi) - c
+            travel = (move * heading).sum(-1)
         pos_list.append(c[None] + frac[:, None, None] * move[None])
         yaw_list.append(y[None] + frac[:, None] * d[None, :, 1])
-        roll_list.append(r[None] + frac[:, None] * (d[None, :, 0] / radius))
+        roll_list.append(r[None] + frac[:, None] * (travel[None] / radius))
         centers.append(c + move)
         yaws.append(y + d[:, 1])
-        rolls.append(r + d[:, 0] / radius)
+        rolls.append(r + travel / radius)
     pos = torch.cat(pos_list)
     quat = quat_mul(axis_angle_quat(1, torch.cat(yaw_list)), axis_angle_quat(0, torch.cat(roll_list)))
     return pos, quat, torch.stack(centers), torch.stack(yaws), torch.stack(rolls)

@@ -38,6 +38,8 @@ DOMAIN_Y = 0.25
 DISC_THICKNESS = 0.05
 """Thickness of the target disc (PL units): 2 cells of the quick preset, 3.2 of paper."""
 ROLLER_RADIUS = 0.03
+ROLLER_BOUNDS = ((0.0, ROLLER_RADIUS, 0.0), (DOMAIN_XZ, DOMAIN_Y, DOMAIN_XZ))
+"""Box the roller centre stays in (env and expert): never below touching the floor, never out of the domain."""
 ROLLER_HALF_LENGTH = 0.15
 DOMAIN_MARGIN = 0.03
 """Dough and target disc must stay this far inside the domain's side walls."""

@@ -27,7 +27,7 @@ import torch
 from gymnasium import spaces
 
 from doughlab.tasks.camera import Camera, partial_point_cloud, particle_spacing
-from doughlab.tasks.configs import ROLLER_RADIUS, TaskConfig, configs_for_split, load_config
+from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, configs_for_split, load_config
 from doughlab.tasks.losses import TorchTarget, roller_spec, state_loss
 from doughlab.tasks.metric import emd, subsample_indices
 from doughlab.tasks.presets import Preset, get_preset
@@ -183,7 +183,8 @@ class RollDoughEnv(gym.Env):
             raise RuntimeError(f"episode is over (horizon {self.preset.horizon}); call reset()")
         at = self._t(np.clip(a, -1.0, 1.0))[None, None]
         pos, quat, centers, yaws, rolls = rolling_pin_poses(
-            self.center, self.yaw, at, self._scale, self.preset.substeps, ROLLER_RADIUS, roll0=self.roll)
+            self.center, self.yaw, at, self._scale, self.preset.substeps, ROLLER_RADIUS, roll0=self.roll,
+            bounds=ROLLER_BOUNDS)
         info: dict[str, Any] = {}
         try:
             self.sim.step(pos[:, :, None], quat[:, :, None])

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from doughlab.tasks.configs import ROLLER_RADIUS, TaskConfig, load_config
+from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, load_config
 from doughlab.tasks.losses import LOSS_TERMS, TorchTarget, roller_spec, state_loss
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.scene import dough_particles
@@ -92,7 +92,7 @@ class Rollout:
 
         a = actions.to(self.device, self.dtype)[:, None, :]
         pos, quat, centers, yaws, _ = rolling_pin_poses(self.center0, self.yaw0, a, self.preset.action_scale,
-                                                        self.preset.substeps, ROLLER_RADIUS)
+                                                        self.preset.substeps, ROLLER_RADIUS, bounds=ROLLER_BOUNDS)
         return pos[:, 0], quat[:, 0], centers[:, 0], yaws[:, 0]
 
     def run(self, actions: torch.Tensor) -> RolloutResult:

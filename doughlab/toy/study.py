@@ -41,14 +41,14 @@ class ToySettings:
     """
 
     steps: int = 2000
-    batch_size: int = 100
+    batch_size: int = 50
     lr: float = 1e-3
     hidden: tuple[int, ...] = (128, 128, 128)
     dfo_negatives: int = 64
     dfo_samples: int = 1024
     dfo_iters: int = 3
-    langevin_negatives: int = 8
-    langevin_steps: int = 30
+    langevin_negatives: int = 32
+    langevin_steps: int = 20
     langevin_chains: int = 64
     langevin_noise: str = "paper"
     n_train: int | None = None

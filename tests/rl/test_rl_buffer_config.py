@@ -9,6 +9,7 @@ from doughlab.rl import BUDGETS, SACConfig, sac_budget, sac_config
 from doughlab.rl.buffer import (
     BufferTooLargeError,
     PointCloudReplayBuffer,
+    available_memory,
     check_buffer_fits,
     estimate_buffer,
 )
@@ -103,6 +104,7 @@ def test_impossible_buffer_is_refused_with_a_message():
     check_buffer_fits(estimate_buffer(obs_space, act_space, est.max_fitting, "float32", available=8 * 2**30))
 
 
+@pytest.mark.skipif(available_memory() is None, reason="available memory unknown on this system")
 def test_train_sac_refuses_before_training(tmp_path):
     from doughlab.rl import train_sac
 

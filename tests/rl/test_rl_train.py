@@ -9,6 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 from doughlab.rl import RunConfigError, load_sac_policy, make_env, run_episodes, train_sac
+from doughlab.rl.buffer import available_memory
 
 torch.set_num_threads(1)
 
@@ -101,6 +102,8 @@ def test_cli(tmp_path):
     assert "replay buffer: 40 transitions" in res.output and (out / "policy" / "config.json").is_file()
     cfg = json.loads((out / "config.json").read_text())
     assert (cfg["steps"], cfg["obs_points"], cfg["encoder"]["kind"]) == (40, 16, "pointnet")
+    if available_memory() is None:
+        return
     res = CliRunner().invoke(app, ["train", "sac", "--preset", "tiny", "--steps", str(10**10), "--buffer-size",
                                    str(10**10), "--out", str(tmp_path / "big"), "--no-progress"])
     assert res.exit_code == 2 and "at most" in res.output and "--buffer-size" in res.output

@@ -1,5 +1,6 @@
 """Reverse-mode gradients of the checkpointed episode against central finite differences."""
 
+import pytest
 import torch
 
 from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
@@ -60,3 +61,13 @@ def test_checkpointed_equals_single_segment():
     assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-8, atol=1e-10)
     assert torch.allclose(grads[0][1], grads[1][1], rtol=1e-8, atol=1e-10)
     assert grads[0][0].abs().sum() > 0
+
+
+def test_rolling_pin_bounds_clip_the_centre_and_the_roll():
+    actions = torch.tensor([[1.0, 0.0, -1.0]] * 5)[:, None]
+    lo, hi = (0.0, 0.05, 0.0), (1.0, 1.0, 0.62)
+    pos, quat, c, y, r = rolling_pin_poses(torch.tensor([[0.5, 0.2, 0.5]]), torch.zeros(1), actions, (0.05, 0.1, 0.06),
+                                           4, radius=0.05, bounds=(lo, hi))
+    assert c[-1, 0, 1].item() == pytest.approx(0.05) and c[-1, 0, 2].item() == pytest.approx(0.62)
+    assert r[-1, 0].item() == pytest.approx(0.12 / 0.05)  # rolled only as far as it travelled
+    assert (pos[..., 1] >= 0.05 - 1e-7).all()

@@ -145,3 +145,15 @@ def test_make_vec_and_render():
     img = e.render()
     assert img.shape == (256, 256, 3) and img.dtype == np.uint8
     assert (img != img[0, -1]).any(axis=-1).mean() > 0.02  # dough / roller drawn on the background
+
+
+def test_roller_cannot_be_driven_through_the_floor():
+    from doughlab.tasks.configs import ROLLER_RADIUS
+    from doughlab.tasks.env import RollDoughEnv
+
+    env = RollDoughEnv(preset="tiny", config="train-000")
+    env.reset(seed=0)
+    for _ in range(env.preset.horizon):
+        obs, *_ = env.step(np.array([1.0, 0.0, -1.0], dtype=np.float32))
+    assert obs["tool"][1] == pytest.approx(ROLLER_RADIUS, abs=1e-6)
+    assert np.isfinite(env.particles()).all() and (env.particles()[:, 1] > -0.05).all()

@@ -10,9 +10,12 @@ from doughlab.cli.main import app
 from doughlab.toy.study import ToySettings, run_study
 from doughlab.toy.tasks import evaluate_predictions, make_task, multimodal_branches, nearest_goal, step_function
 
-# smaller than the CLI defaults (2000 steps, 128-wide) so that each study trains in well under a minute
-SMALL = dict(steps=600, hidden=(64, 64, 64), dfo_negatives=64, dfo_samples=512, langevin_steps=20,
-             langevin_chains=32, n_test=1000, methods=("bc", "ibc-dfo", "ibc-langevin"))
+# smaller than the CLI defaults (2000 steps, 1024 DFO samples, 20 Langevin steps, 64 chains) so that each
+# study trains in about a minute on one core
+STEP = dict(steps=1000, batch_size=50, hidden=(128, 128, 128), dfo_negatives=64, dfo_samples=512,
+            langevin_steps=15, langevin_negatives=32, langevin_chains=32, n_test=1000,
+            methods=("bc", "ibc-dfo", "ibc-langevin"))
+MULTIMODAL = dict(STEP, steps=500, hidden=(64, 64, 64))
 
 
 def test_tasks_and_metrics_are_what_they_claim():
@@ -34,7 +37,7 @@ def test_tasks_and_metrics_are_what_they_claim():
 
 @pytest.fixture(scope="module")
 def step_study():
-    return run_study("step", ToySettings(**SMALL))
+    return run_study("step", ToySettings(**STEP))
 
 
 def test_step_implicit_error_near_discontinuity_at_most_a_fifth_of_bc(step_study):
@@ -48,7 +51,7 @@ def test_step_implicit_error_near_discontinuity_at_most_a_fifth_of_bc(step_study
 
 @pytest.fixture(scope="module")
 def multimodal_study():
-    return run_study("multimodal", ToySettings(**SMALL))
+    return run_study("multimodal", ToySettings(**MULTIMODAL))
 
 
 def test_multimodal_implicit_lands_on_a_mode_mse_averages(multimodal_study):
