@@ -74,6 +74,8 @@ def toy_cmd(
     plot: Path = typer.Option(None, "--plot", help="write a PNG of the fitted functions here"),
     steps: int = typer.Option(2000, help="training steps per method"),
     dim: int = typer.Option(2, help="particle task: dimension N"),
+    n_train: int = typer.Option(None, help="training points (default: the task's)"),
+    n_test: int = typer.Option(None, help="test points (default: the task's)"),
     seed: int = typer.Option(0, help="seed (data and training)"),
     methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated methods"),
     langevin_noise: str = typer.Option("paper", help="paper | true: Langevin noise scaling"),
@@ -85,7 +87,7 @@ def toy_cmd(
     from doughlab.toy.study import ToySettings, plot_study, run_study, write_json
 
     torch.set_num_threads(threads)
-    s = ToySettings(steps=steps, dim=dim, seed=seed, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+    s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
                     langevin_noise=langevin_noise)
     study = run_study(task.value, s)
     write_json(study, json_path)

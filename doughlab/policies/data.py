@@ -65,6 +65,7 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         policy = load_policy(last, kind=kind)
         check_dataset(train_set, policy.spec, policy.action_dim, "training")
     else:
+        torch.manual_seed(cfg.seed)  # the initial weights
         policy = build_policy(kind, train_set, preset, encoder, **overrides)
     log = train(policy, train_set, val_set, out, cfg, log_extra={"data": info})
     return policy, log

@@ -155,8 +155,10 @@ def polynomial_schedule(k: int, n_steps: int, init: float, final: float, power: 
 
 def energy_gradient(energy_fn: EnergyFn, a: Tensor, create_graph: bool = False) -> tuple[Tensor, Tensor]:
     """Energies ``(B,K)`` and ∇ₐE ``(B,K,A)`` at ``a``; the graph to parameters is kept if ``create_graph``."""
-    with torch.enable_grad():
-        a = a if a.requires_grad else a.detach().requires_grad_(True)
+    # works under no_grad and inference_mode too (a caller's inference tensors are copied out of it)
+    with torch.inference_mode(False), torch.enable_grad():
+        if not a.requires_grad:
+            a = (a.clone() if a.is_inference() else a.detach()).requires_grad_(True)
         e = energy_fn(a)
         (g,) = torch.autograd.grad(e.sum(), a, create_graph=create_graph)
     return e, g

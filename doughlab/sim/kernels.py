@@ -24,16 +24,12 @@ def build_kernels(dtype_name: str, n_tools: int):
     K = n_tools
 
     @wp.func
-    def bspline(fx: vec3, a: int):
-        # quadratic B-spline weights of the three stencil nodes along each axis
-        if a == 0:
-            t = vec3(dtype(1.5)) - fx
-            return dtype(0.5) * wp.cw_mul(t, t)
-        if a == 1:
-            t = fx - vec3(dtype(1.0))
-            return vec3(dtype(0.75)) - wp.cw_mul(t, t)
-        t = fx - vec3(dtype(0.5))
-        return dtype(0.5) * wp.cw_mul(t, t)
+    def node_weights(f: dtype):
+        # quadratic B-spline weights of the 3 stencil nodes along one axis; f = particle − first node (cells)
+        t0 = dtype(1.5) - f
+        t1 = f - dtype(1.0)
+        t2 = f - dtype(0.5)
+        return vec3(dtype(0.5) * t0 * t0, dtype(0.75) - t1 * t1, dtype(0.5) * t2 * t2)
 
     @wp.func
     def stencil_offset(fx: vec3, a: int, c: int, e: int):
@@ -91,12 +87,9 @@ def build_kernels(dtype_name: str, n_tools: int):
             bj = wp.clamp(bj, 0, ny - 3)
             bk = wp.clamp(bk, 0, nz - 3)
         fx = xg - vec3(dtype(bi), dtype(bj), dtype(bk))
-        w0 = bspline(fx, 0)
-        w1 = bspline(fx, 1)
-        w2 = bspline(fx, 2)
-        wx = vec3(w0[0], w1[0], w2[0])  # weights of the 3 nodes along x, y, z
-        wy = vec3(w0[1], w1[1], w2[1])
-        wz = vec3(w0[2], w1[2], w2[2])
+        wx = node_weights(fx[0])
+        wy = node_weights(fx[1])
+        wz = node_weights(fx[2])
 
         # deformation update, then von Mises return mapping in log strain (PlasticineLab)
         I = wp.identity(n=3, dtype=dtype)
@@ -204,12 +197,9 @@ def build_kernels(dtype_name: str, n_tools: int):
         bj = wp.clamp(int(wp.floor(xg[1] - dtype(0.5))), 0, ny - 3)
         bk = wp.clamp(int(wp.floor(xg[2] - dtype(0.5))), 0, nz - 3)
         fx = xg - vec3(dtype(bi), dtype(bj), dtype(bk))
-        w0 = bspline(fx, 0)
-        w1 = bspline(fx, 1)
-        w2 = bspline(fx, 2)
-        wx = vec3(w0[0], w1[0], w2[0])  # weights of the 3 nodes along x, y, z
-        wy = vec3(w0[1], w1[1], w2[1])
-        wz = vec3(w0[2], w1[2], w2[2])
+        wx = node_weights(fx[0])
+        wy = node_weights(fx[1])
+        wz = node_weights(fx[2])
         new_v = vec3()
         new_C = mat33()
         base = b * nx * ny * nz

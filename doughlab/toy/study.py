@@ -79,6 +79,7 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
 
 def fit_toy_policy(kind: str, data: ToyData, s: ToySettings, out_dir: str | Path | None = None) -> tuple[Policy, dict]:
     """Train one method on ``data``; returns the final policy and its training log."""
+    torch.manual_seed(s.seed)  # the initial weights
     policy = toy_policy(kind, data, s)
     tcfg = TrainConfig(steps=s.steps, batch_size=s.batch_size, lr=s.lr, noise_std=0.0, seed=s.seed,
                        ckpt_every=s.steps, warmup_steps=min(100, s.steps // 10), log_every=max(1, s.steps // 20),

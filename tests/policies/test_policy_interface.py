@@ -118,3 +118,14 @@ def test_loading_other_kind_or_version_fails(tmp_path):
         load_policy(tmp_path / "bc")
     with pytest.raises(CheckpointError, match="not a policy checkpoint"):
         load_policy(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_predict_under_inference_mode_matches(kind):
+    ds = cloud_dataset()
+    policy = build_policy(kind, ds, preset="tiny")
+    obs, _ = ds.take(torch.arange(3))
+    with torch.inference_mode():
+        a = policy.predict(obs, generator=torch.Generator().manual_seed(0))
+    b = policy.predict(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)

@@ -66,7 +66,7 @@ def test_multimodal_implicit_lands_on_a_mode_mse_averages(multimodal_study):
 def test_toy_cli_writes_json_and_plot(tmp_path):
     out, png = tmp_path / "particle.json", tmp_path / "particle.png"
     res = CliRunner().invoke(app, ["toy", "--task", "particle", "--json", str(out), "--plot", str(png),
-                                   "--steps", "20"])
+                                   "--steps", "20", "--n-test", "200"])
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     for m in ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin"):
