@@ -87,7 +87,8 @@ def toy_cmd(
     from doughlab.toy.study import ToySettings, plot_study, run_study, write_json
 
     torch.set_num_threads(threads)
-    s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+    chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
+    s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
                     langevin_noise=langevin_noise)
     study = run_study(task.value, s)
     write_json(study, json_path)

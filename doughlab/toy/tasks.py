@@ -8,7 +8,9 @@
   of A and B (discontinuous in the observation).
 
 Each task gives training pairs, test observations, the set of valid actions per test observation (for
-the error to the nearest valid action) and each test observation's distance to a discontinuity.
+the error to the nearest valid action) and each test observation's distance to a discontinuity; for
+``step`` also which test inputs lie between the two training inputs that bracket a jump (there no data
+tells on which side of the jump an input lies, so those are kept out of ``near_discontinuity_mse``).
 """
 
 from __future__ import annotations
