@@ -10,7 +10,7 @@ app.add_typer(bench.app, name="bench")
 app.add_typer(demos.app, name="demos")
 tasks.register(app)  # configs ..., render
 policies.register(app)  # train ..., toy ...
-rl.register(app)  # train sac (after policies: makes `train` a group if it is one command)
+rl.register(app)  # train sac (joins the train group)
 app.command("evaluate")(evaluation.evaluate_cmd)
 app.command("reproduce")(evaluation.reproduce_cmd)
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from enum import StrEnum
+import inspect
+import typing
+from enum import Enum, StrEnum
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.table import Table
+
+from doughlab.cli.options import Encoder, Preset
 
 
 class Kind(StrEnum):
@@ -15,17 +19,6 @@ class Kind(StrEnum):
     bc_gaussian = "bc-gaussian"
     ibc_dfo = "ibc-dfo"
     ibc_langevin = "ibc-langevin"
-
-
-class Encoder(StrEnum):
-    pointnet = "pointnet"
-    pointnet2 = "pointnet2"
-
-
-class Preset(StrEnum):
-    tiny = "tiny"
-    quick = "quick"
-    paper = "paper"
 
 
 class ToyTask(StrEnum):
@@ -107,7 +100,32 @@ def toy_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``train`` and ``toy`` to the top-level app."""
-    app.command("train")(train_cmd)
+    """Add the ``train`` group (one command per imitation kind: ``train bc --data ...``) and ``toy``."""
+    train_app = typer.Typer(help="Train a policy: imitation on demonstrations (bc, bc-gaussian, ibc-dfo, "
+                                 "ibc-langevin) or SAC in the env (sac).", no_args_is_help=True)
+    for kind, fn in _per_kind_commands(train_cmd):
+        train_app.command(kind)(fn)
+    app.add_typer(train_app, name="train")
     app.command("toy")(toy_cmd)
+
+
+def _per_kind_commands(train_cmd):
+    """``train_cmd(kind: Enum, ...)`` → one command per enum value with ``kind`` bound."""
+    sig = inspect.signature(train_cmd, eval_str=True)
+    hints = typing.get_type_hints(train_cmd)
+    params = list(sig.parameters.values())
+    kinds = params[0].annotation
+    if not (isinstance(kinds, type) and issubclass(kinds, Enum)):
+        raise TypeError(f"cannot split {train_cmd.__name__}: its first parameter is not an Enum")
+    out = []
+    for kind in kinds:
+        def fn(*args, _kind=kind, **kwargs):
+            return train_cmd(_kind, *args, **kwargs)
+
+        fn.__signature__ = sig.replace(parameters=params[1:])
+        fn.__annotations__ = {k: v for k, v in hints.items() if k != params[0].name}
+        fn.__doc__ = f"{(train_cmd.__doc__ or '').strip()} (kind {kind.value})"
+        fn.__name__ = f"train_{kind.name}"
+        out.append((kind.value, fn))
+    return out
 

@@ -2,23 +2,12 @@
 
 from __future__ import annotations
 
-import inspect
-import typing
-from enum import Enum, StrEnum
+from enum import StrEnum
 from pathlib import Path
 
 import typer
 
-
-class Preset(StrEnum):
-    tiny = "tiny"
-    quick = "quick"
-    paper = "paper"
-
-
-class Encoder(StrEnum):
-    pointnet2 = "pointnet2"
-    pointnet = "pointnet"
+from doughlab.cli.options import Encoder, Preset
 
 
 class BufferDtype(StrEnum):
@@ -64,44 +53,11 @@ def sac(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``sac`` under ``train``.
-
-    If ``train`` is a group, ``sac`` joins it. If it is a single command ``train KIND ...`` (the
-    imitation policies'), it becomes a group with one sub-command per kind taking the same options
-    (``doughlab train bc --data ...`` parses as before) plus ``sac``. Otherwise a ``train`` group is made.
-    """
+    """Add ``sac`` to the ``train`` group (made by :mod:`doughlab.cli.policies`, or here if absent)."""
     for group in app.registered_groups:
         if group.name == "train" and group.typer_instance is not None:
             group.typer_instance.command("sac")(sac)
             return
-    train_app = typer.Typer(help="Train a policy: imitation (on demonstrations) or SAC (in the env).",
-                            no_args_is_help=True)
-    for i, cmd in enumerate(list(app.registered_commands)):
-        if cmd.name == "train" and cmd.callback is not None:
-            del app.registered_commands[i]
-            for kind, fn in _per_kind_commands(cmd.callback):
-                train_app.command(kind)(fn)
-            break
+    train_app = typer.Typer(help="Train a policy.", no_args_is_help=True)
     train_app.command("sac")(sac)
     app.add_typer(train_app, name="train")
-
-
-def _per_kind_commands(train_cmd):
-    """``train_cmd(kind: Enum, ...)`` → one command per enum value with ``kind`` bound."""
-    sig = inspect.signature(train_cmd, eval_str=True)
-    hints = typing.get_type_hints(train_cmd)
-    params = list(sig.parameters.values())
-    kinds = params[0].annotation
-    if not (isinstance(kinds, type) and issubclass(kinds, Enum)):
-        raise TypeError(f"cannot split {train_cmd.__name__}: its first parameter is not an Enum")
-    out = []
-    for kind in kinds:
-        def fn(*args, _kind=kind, **kwargs):
-            return train_cmd(_kind, *args, **kwargs)
-
-        fn.__signature__ = sig.replace(parameters=params[1:])
-        fn.__annotations__ = {k: v for k, v in hints.items() if k != params[0].name}
-        fn.__doc__ = f"{(train_cmd.__doc__ or '').strip()} (kind {kind.value})"
-        fn.__name__ = f"train_{kind.name}"
-        out.append((kind.value, fn))
-    return out

@@ -73,7 +73,9 @@ def test_block_at_rest_on_floor_stays_put():
 
 
 def _press_and_release(yield_stress):
-    """Press a slab with a flat box to half its height, lift the box, let it relax: heights (initial, pressed, after)."""
+    """Press a slab with a flat box to half its height, lift the box, let it relax.
+
+    Returns heights (initial, pressed, after)."""
     cfg = SimConfig(grid=(24, 12, 24), dx=1 / 24, dt=2e-4, substeps=10,
                     material=Material(yield_stress=yield_stress))
     floor = cfg.bound * cfg.dx
