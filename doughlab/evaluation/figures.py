@@ -71,7 +71,8 @@ def _draw_heatmap(ax, records: Sequence[dict], title: str, vmin: float, vmax: fl
     return sc
 
 
-def _range(all_records: Sequence[dict]) -> tuple[float, float]:
+def score_range(all_records: Sequence[dict]) -> tuple[float, float]:
+    """Colour range (lo, 1) of the heatmaps: lo = the lowest cell mean (scores floored at −1), at most 0."""
     cells = cell_means(all_records)
     lo = min([c["score"] for c in cells], default=0.0)
     return (min(0.0, math.floor(lo * 10) / 10), 1.0)
@@ -81,7 +82,7 @@ def heatmap(records: Sequence[dict], path: str | Path, title: str = "IBC (Langev
             vrange: tuple[float, float] | None = None) -> Path:
     """One method's heatmap (records from its train and held-out evaluations, all seeds) to ``path``."""
     plt = _plt()
-    vmin, vmax = vrange or _range(records)
+    vmin, vmax = vrange or score_range(records)
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
     sc = _draw_heatmap(ax, records, title, vmin, vmax)
     if sc is not None:
@@ -98,7 +99,7 @@ def heatmap_grid(by_method: dict[str, Sequence[dict]], path: str | Path, titles:
     n = max(1, len(names))
     cols = min(3, n)
     rows = math.ceil(n / cols)
-    vmin, vmax = _range([r for m in names for r in by_method[m]])
+    vmin, vmax = score_range([r for m in names for r in by_method[m]])
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols + 0.8, 3.8 * rows), dpi=100, squeeze=False,
                              layout="constrained")
     sc = None

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid
+from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, score_range
 from doughlab.evaluation.io import write_json, write_text
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
 
@@ -184,9 +184,7 @@ def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], pres
     arts: dict[str, Any] = {"heatmaps": {}, "rollouts": {}}
     main = "ibc-langevin" if "ibc-langevin" in data else next((m for m in present if m not in ("expert", "scripted")),
                                                              present[0])
-    vr = (min(0.0, min((r["score"] for m in present for r in _all_records(data, m)
-                        if r.get("score") is not None and math.isfinite(r["score"])), default=0.0)), 1.0)
-    vr = (math.floor(vr[0] * 10) / 10, 1.0)
+    vr = score_range([r for m in present for r in _all_records(data, m)])  # one colour scale for all
     heatmap(_all_records(data, main), out / "heatmap.png", title=f"{LABELS[main]} ({preset})", vrange=vr)
     arts["heatmap"] = "heatmap.png"
     for m in present:
