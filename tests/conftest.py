@@ -4,7 +4,7 @@ import torch
 
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
-    """Training tests on a shared machine: two torch threads collapse when another process takes a core."""
+    """One torch thread per test process: with `-n 2` on two cores, more threads collapse (DESIGN §2)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
