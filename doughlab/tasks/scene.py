@@ -80,25 +80,13 @@ class Target:
 
 
 def grid_mass_np(x: np.ndarray, preset: Preset, total_mass: float = 1.0) -> np.ndarray:
-    """Quadratic B-spline P2G of particle mass (total ``total_mass``) onto the preset grid, numpy.
+    """Grid mass (nx,ny,nz) of particles x (N,3) with total ``total_mass``: the simulator's P2G, as numpy."""
+    import torch
 
-    The same weights as the simulator's ``grid_mass`` (checked in the tests); used where torch is not.
-    """
-    nx, ny, nz = preset.grid
-    xg = (np.asarray(x, dtype=float) - np.asarray(preset.origin)) / preset.dx
-    base = np.floor(xg - 0.5).astype(int)
-    fx = xg - base
-    w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
-    m = np.zeros((nx, ny, nz))
-    pm = total_mass / len(xg)
-    for a in range(3):
-        for b in range(3):
-            for c in range(3):
-                idx = base + np.array([a, b, c])
-                wt = w[a][:, 0] * w[b][:, 1] * w[c][:, 2] * pm
-                ok = np.all((idx >= 0) & (idx < np.array([nx, ny, nz])), axis=1)
-                np.add.at(m, (idx[ok, 0], idx[ok, 1], idx[ok, 2]), wt[ok])
-    return m
+    from doughlab.sim import grid_mass
+
+    xt = torch.as_tensor(np.asarray(x, dtype=np.float64))[None]
+    return grid_mass(xt, total_mass / len(xt[0]), preset.sim_config(device="cpu", dtype="float64"))[0].numpy()
 
 
 SUPPORT_THRESHOLD = 1e-6
