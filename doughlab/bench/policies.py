@@ -2,7 +2,7 @@
 
 Latency: one observation per call (512 observed + 256 goal points + tool pose), point-cloud encoding
 included, torch on one CPU thread, median over ``calls`` after warm-up. Throughput: training samples/s
-of the full loss + backward + AdamW step at the seed's batch size (100). Synthetic clouds (a flattened
+of the full loss + backward + AdamW step at the paper's batch size (100). Synthetic clouds (a flattened
 blob and a disc), so the numbers do not depend on the data layer.
 """
 

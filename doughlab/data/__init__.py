@@ -19,14 +19,14 @@ from doughlab.data.store import (
 )
 
 __all__ = [
-    "FORMAT_VERSION", "REQUIRED_ARRAYS", "SEED_ACTION_NOISE_STD", "DatasetError", "DemoDataset", "DemoStore",
+    "FORMAT_VERSION", "REQUIRED_ARRAYS", "PAPER_ACTION_NOISE_STD", "DatasetError", "DemoDataset", "DemoStore",
     "Episode", "EpisodeResult", "GenerationError", "Job", "episode_digest", "generate_episodes",
     "job_fingerprint", "read_header",
 ]
 
 
 def __getattr__(name: str) -> Any:  # DemoDataset imports torch: load it only when asked for
-    if name in ("DemoDataset", "SEED_ACTION_NOISE_STD"):
+    if name in ("DemoDataset", "PAPER_ACTION_NOISE_STD"):
         from doughlab.data import dataset
 
         return getattr(dataset, name)

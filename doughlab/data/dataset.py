@@ -13,8 +13,8 @@ from doughlab.data.errors import DatasetError
 from doughlab.data.store import DemoStore, episode_digest
 
 OBS_KEYS = ("points", "goal", "tool")
-SEED_ACTION_NOISE_STD = 0.01
-"""The seed's augmentation, N(0, 0.01) on demonstration actions, read as a standard deviation of 0.01."""
+PAPER_ACTION_NOISE_STD = 0.01
+"""The paper's augmentation, N(0, 0.01) on demonstration actions, read as a standard deviation of 0.01."""
 
 
 class DemoDataset(Dataset):
@@ -22,7 +22,7 @@ class DemoDataset(Dataset):
 
     ``obs = {"points": (N,3), "goal": (M,3), "tool": (7,)}`` and ``action`` (A,) are float32 tensors.
     ``episodes``: store indices and/or keys (default: all). ``noise_std``: Gaussian noise added to the
-    returned action on every access (the seed uses :data:`SEED_ACTION_NOISE_STD`); drawn from a generator
+    returned action on every access (the paper uses :data:`PAPER_ACTION_NOISE_STD`); drawn from a generator
     seeded by ``seed`` (with DataLoader workers, each worker starts from a copy of it). ``verify``: check
     each episode's digest while loading.
 

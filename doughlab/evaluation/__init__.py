@@ -1,5 +1,5 @@
 """Evaluation: roll policies (and the expert, scripted, no-op and oracle agents) on the task's
-configurations, score them by the seed's normalised EMD, aggregate, draw the figures, and reproduce the
+configurations, score them by the paper's normalised EMD, aggregate, draw the figures, and reproduce the
 whole study (``reproduce``).
 
 ::
@@ -21,8 +21,8 @@ from doughlab.evaluation.evaluate import (
 )
 from doughlab.evaluation.reproduce import (
     METHODS,
+    PAPER_RESULTS,
     REPRODUCE_PRESETS,
-    SEED_PAPER,
     ReproduceError,
     ReproduceSettings,
     reproduce,
@@ -33,7 +33,7 @@ from doughlab.evaluation.stats import aggregate, bootstrap_ci
 from doughlab.evaluation.subsets import spread_configs
 
 __all__ = [
-    "METHODS", "REPRODUCE_PRESETS", "SEED_PAPER", "SPECIAL_AGENTS", "AgentError", "AgentSpec", "EvalSpec",
+    "METHODS", "REPRODUCE_PRESETS", "PAPER_RESULTS", "SPECIAL_AGENTS", "AgentError", "AgentSpec", "EvalSpec",
     "EvaluationError", "ReproduceError", "ReproduceSettings", "agent_spec", "aggregate", "bootstrap_ci", "evaluate",
     "load_evaluation", "reproduce", "reproduce_settings", "resolve_checkpoint", "run_episode", "run_evaluations",
     "score_final", "spread_configs", "summarize_records",

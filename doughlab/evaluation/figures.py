@@ -1,7 +1,7 @@
-"""Figures (matplotlib, Agg): the seed's heatmap and a contact sheet of final dough shapes vs targets.
+"""Figures (matplotlib, Agg): the paper's heatmap and a contact sheet of final dough shapes vs targets.
 
 - :func:`heatmap`: a method's score over dough size (sphere radius) × target distance; training
-  configurations as circles, held-out as triangles (the seed's Figure "performance over all
+  configurations as circles, held-out as triangles (the paper's Figure "performance over all
   configurations"); the training range is outlined. Scores of one (radius, distance) cell are averaged
   over seeds (and roller starts). Colour: viridis from min(0, lowest score) to 1.
 - :func:`contact_sheet`: one row per method, one column per configuration: the final particles seen from

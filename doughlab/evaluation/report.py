@@ -3,7 +3,7 @@
 ``results.json`` maps each method (``expert``, ``bc``, ``bc-gaussian``, ``ibc-dfo``, ``ibc-langevin``,
 ``sac``) to ``heldout_mean``, ``heldout_std``, ``heldout_ci95``, ``heldout_n``, ``train_mean``,
 ``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` per split, ``inference_ms_per_step``,
-``seed_paper_mean``/``seed_paper_std`` (null where the seed reports nothing) and ``per_seed`` means.
+``paper_mean``/``paper_std`` (null where the paper reports nothing) and ``per_seed`` means.
 The scripted warm start (an extra row of the table) and the run's settings, machine and timings go to
 ``run.json``. Means and stds are over all (configuration, seed) scores (:mod:`doughlab.evaluation.stats`).
 """
@@ -25,14 +25,14 @@ from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
 
 
 def _labels():
-    from doughlab.evaluation.reproduce import BASELINES, LABELS, METHODS, SEED_PAPER
+    from doughlab.evaluation.reproduce import BASELINES, LABELS, METHODS, PAPER_RESULTS
 
-    return METHODS, BASELINES, LABELS, SEED_PAPER
+    return METHODS, BASELINES, LABELS, PAPER_RESULTS
 
 
 def build_results(data: dict[str, Any], methods: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Aggregate ``data`` (:func:`doughlab.evaluation.reproduce.collect`) into per-method numbers."""
-    METHODS, BASELINES, LABELS, SEED_PAPER = _labels()
+    METHODS, BASELINES, LABELS, PAPER_RESULTS = _labels()
     out: dict[str, Any] = {}
     for m in [m for m in METHODS + BASELINES if m in data and (methods is None or m in methods)]:
         row: dict[str, Any] = {"label": LABELS[m]}
@@ -60,8 +60,8 @@ def build_results(data: dict[str, Any], methods: tuple[str, ...] | None = None) 
                 row["per_seed"].setdefault(str(sd), {})[f"{split}_mean"] = float(np.mean(sc)) if sc else math.nan
         row["seeds"] = sorted(int(s) for s in data[m]["heldout"])
         row["inference_ms_per_step"] = float(np.mean(ms)) if ms else math.nan
-        paper = SEED_PAPER.get(m)
-        row["seed_paper_mean"], row["seed_paper_std"] = paper if paper else (None, None)
+        paper = PAPER_RESULTS.get(m)
+        row["paper_mean"], row["paper_std"] = paper if paper else (None, None)
         out[m] = row
     return {"methods": out}
 
@@ -84,21 +84,21 @@ def _ms(x: Any) -> str:
     return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
 
 
-TABLE_HEADER = ("Method", "Held-out (ours)", "95 % CI", "Seed paper (held-out)", "Training configs (ours)",
+TABLE_HEADER = ("Method", "Held-out (ours)", "95 % CI", "Paper (held-out)", "Training configs (ours)",
                 "95 % CI", "Inference ms/step")
 
 
 def table_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
-    """Rows of the results table in the seed's order (explicit BC, SAC, IBC DFO, IBC Langevin, expert), Gaussian
+    """Rows of the results table in the paper's order (explicit BC, SAC, IBC DFO, IBC Langevin, expert), Gaussian
     BC after explicit BC and the scripted warm start last."""
-    METHODS, BASELINES, LABELS, SEED_PAPER = _labels()
+    METHODS, BASELINES, LABELS, PAPER_RESULTS = _labels()
     order = ("bc", "bc-gaussian", "sac", "ibc-dfo", "ibc-langevin", "expert", "scripted")
     rows = []
     for m in order:
         r = results["methods"].get(m)
         if r is None:
             continue
-        paper = _pm(r["seed_paper_mean"], r["seed_paper_std"]) if r["seed_paper_mean"] is not None else "not reported"
+        paper = _pm(r["paper_mean"], r["paper_std"]) if r["paper_mean"] is not None else "not reported"
         rows.append((r["label"], _pm(r["heldout_mean"], r["heldout_std"]), _ci(r["heldout_ci95"]), paper,
                      _pm(r["train_mean"], r["train_std"]), _ci(r["train_ci95"]), _ms(r["inference_ms_per_step"])))
     return rows
@@ -143,7 +143,7 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         f"{expert_train_note(results, s)}"
         "Expert and scripted warm start do not depend on a training seed (evaluated once). The expert's "
         "inference time is its trajectory optimisation spread over the episode's steps (configurations it "
-        "optimised; a demonstrated configuration replays the demonstration's plan). Seed paper: its Figure 3 "
+        "optimised; a demonstrated configuration replays the demonstration's plan). Paper: its Figure 3 "
         "table (Gaussian BC and the scripted warm start are not in it).",
         "",
         f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
@@ -158,7 +158,7 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
 
 CSV_FIELDS = ("method", "label", "heldout_mean", "heldout_std", "heldout_ci95_low", "heldout_ci95_high", "heldout_n",
               "train_mean", "train_std", "train_ci95_low", "train_ci95_high", "train_n", "inference_ms_per_step",
-              "seed_paper_mean", "seed_paper_std")
+              "paper_mean", "paper_std")
 
 
 def results_csv(results: dict[str, Any]) -> str:
@@ -168,7 +168,7 @@ def results_csv(results: dict[str, Any]) -> str:
     for m, r in results["methods"].items():
         w.writerow([m, r["label"], r["heldout_mean"], r["heldout_std"], *r["heldout_ci95"], r["heldout_n"],
                     r["train_mean"], r["train_std"], *r["train_ci95"], r["train_n"], r["inference_ms_per_step"],
-                    r["seed_paper_mean"], r["seed_paper_std"]])
+                    r["paper_mean"], r["paper_std"]])
     return buf.getvalue()
 
 

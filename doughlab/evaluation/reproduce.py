@@ -41,15 +41,15 @@ METHODS = ("expert", "bc", "bc-gaussian", "ibc-dfo", "ibc-langevin", "sac")
 """The methods of the results table (``results.json`` keys)."""
 LEARNED = ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin")
 BASELINES = ("scripted",)
-"""Extra rows of the table (not in the seed paper): the scripted warm start."""
+"""Extra rows of the table (not in the paper): the scripted warm start."""
 SEEDLESS = ("expert", "scripted")
 LABELS = {"expert": "Expert (trajectory optimisation)", "bc": "Explicit BC (MSE)",
           "bc-gaussian": "Explicit BC (Gaussian NLL)", "ibc-dfo": "IBC (grad-free, DFO)",
           "ibc-langevin": "IBC (Langevin)", "sac": "SAC",
           "scripted": "Scripted warm start"}
-SEED_PAPER = {"expert": (0.69, 0.05), "bc": (0.48, 0.15), "ibc-dfo": (0.50, 0.05), "ibc-langevin": (0.65, 0.10),
+PAPER_RESULTS = {"expert": (0.69, 0.05), "bc": (0.48, 0.15), "ibc-dfo": (0.50, 0.05), "ibc-langevin": (0.65, 0.10),
               "sac": (0.25, 0.12)}
-"""The seed paper's held-out results (mean ± std, 10 held-out configurations); Gaussian BC is not reported."""
+"""The paper's held-out results (mean ± std, 10 held-out configurations); Gaussian BC is not reported."""
 EXECUTION_FIELDS = ("workers",)
 
 
@@ -161,7 +161,7 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
     "quick": ReproduceSettings(preset="quick", demo_episodes=20, train_steps=400, batch_size=64, sac_steps=3000,
                                heldout_configs=10, train_configs=25, expert_train="demonstrated", videos=3,
                                contact_configs=5),
-    # the seed's sizes (150 demonstrations, all configurations): a GPU and many cores.
+    # the paper's sizes (150 demonstrations, all configurations): a GPU and many cores.
     "paper": ReproduceSettings(preset="paper", demo_episodes=150, train_steps=20000, batch_size=100,
                                heldout_configs=10, train_configs=125, videos=5, contact_configs=5, workers=8),
 }

@@ -1,4 +1,4 @@
-"""The one scoring path of every evaluated method: the seed's normalised EMD of a final dough state.
+"""The one scoring path of every evaluated method: the paper's normalised EMD of a final dough state.
 
 score = (D(P₀, P_g) − D(P_T, P_g)) / D(P₀, P_g) with P₀ the configuration's initial dough particles,
 P_g its target particles (as the env holds them: float32) and P_T the final particles; D is the exact

@@ -8,8 +8,8 @@ episode as "twice as far as at the start"; the raw mean is reported too (``mean_
 floored episodes (``n_floored``). Per-configuration records always keep the raw score.
 
 For one method and split, ``scores`` is a (seeds, configs) array (NaN for a failed episode, left out).
-Reported: the mean and standard deviation over all (seed, configuration) scores pooled — the seed
-paper's "mean ± std" — and a 95 % confidence interval of the mean from a two-level bootstrap (resample
+Reported: the mean and standard deviation over all (seed, configuration) scores pooled (the paper's
+"mean ± std") and a 95 % confidence interval of the mean from a two-level bootstrap (resample
 seeds, then configurations, with replacement; 2,000 resamples, seeded), so it covers both the spread over
 configurations and over training seeds. With one seed it is the bootstrap over configurations. Also the
 standard deviation of the per-seed means (``seed_std``, 0 with one seed).

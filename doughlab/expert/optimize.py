@@ -40,7 +40,7 @@ class ExpertSettings:
     grad_clip: float = 0.0
 
 
-# The seed's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
+# The paper's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
 EXPERT_SETTINGS: dict[str, ExpertSettings] = {
     "paper": ExpertSettings(iterations=1000, lr=0.005),
     "quick": ExpertSettings(iterations=40, lr=0.05, score_every=5, select="score"),

@@ -6,7 +6,7 @@ Every encoder maps a *normalized* observation batch to a feature batch ``(B, out
 - point-cloud observations ``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,T)}`` go through
   :class:`PointCloudEncoder`: the observed cloud and the goal cloud each through their own PointNet++
   (or PointNet) branch, the tool pose through a small MLP, all three fused by one linear layer into the
-  seed's 1024-d state vector.
+  paper's 1024-d state vector.
 
 PointNet++ (Qi et al. 2017) set abstraction = farthest-point sampling of centroids, ball query of up to
 ``k`` neighbours within a radius, a shared MLP on ``[relative xyz, features]`` and a max over the

@@ -9,7 +9,7 @@ Training: InfoNCE — softmax cross-entropy that picks the expert action among N
 (:func:`info_nce_loss`; temperature 1).
 
 - ``ibc-dfo`` (:class:`DFOPolicy`): uniform negatives (seed: batch 100, 256 negatives); inference by the
-  derivative-free optimizer (``samplers.dfo_optimize``; ``dfo.proposal="gmm"`` for the seed's EM mixture).
+  derivative-free optimizer (``samplers.dfo_optimize``; ``dfo.proposal="gmm"`` for the paper's EM mixture).
 - ``ibc-langevin`` (:class:`LangevinPolicy`): negatives = final states of Langevin chains started from
   uniform noise or, for a fraction ``replay_fraction``, from a replay buffer of past chain states (seed);
   gradient penalty on the final states; inference = Langevin with ``inference_steps_factor``× the

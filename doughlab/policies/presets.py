@@ -2,7 +2,7 @@
 
 Presets (DESIGN §4): ``tiny`` (tests: seconds), ``quick`` (CPU default; sized to the latency targets of
 ``doughlab bench policies``: one observation of 512 + 256 points on one core: 1,024 DFO samples,
-30 Langevin steps with 32 negatives), ``paper`` (the seed/IBC hyper-parameters: 256 uniform negatives,
+30 Langevin steps with 32 negatives), ``paper`` (the paper/IBC hyper-parameters: 256 uniform negatives,
 16,384 DFO samples × 3 iterations; Langevin 100 steps, 8 negatives, gradient penalty 1, 512 chains at
 inference; meant for a GPU).
 """

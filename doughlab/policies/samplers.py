@@ -4,10 +4,10 @@ An ``energy_fn`` maps candidate actions ``(B, K, A)`` to energies ``(B, K)`` (lo
 observation is already folded in (see ``implicit.py``: it is encoded once and tiled over candidates).
 
 - :func:`uniform_actions`: U(−1, 1) candidates (IBC's negatives for the DFO variant).
-- :func:`dfo_optimize`: the derivative-free optimizer of the seed's Algorithm 1 / IBC — energies →
+- :func:`dfo_optimize`: the derivative-free optimizer of the paper's Algorithm 1 / IBC — energies →
   softmax → resample with replacement → add N(0, σ) → clip → σ ← Kσ, repeated; then an argmin over the
   energies of the *current* samples (the official IBC code pairs the last probabilities with the
-  perturbed samples, i.e. the wrong ones). ``proposal="gmm"`` replaces resample+noise by the seed's
+  perturbed samples, i.e. the wrong ones). ``proposal="gmm"`` replaces resample+noise by the paper's
   Gaussian mixture fitted by weighted EM (:func:`fit_gmm`), with variance floor σ².
 - :func:`langevin_sample`: chains aᵏ = clip(aᵏ⁻¹ − Δ), Δ clipped per step; ``noise_mode="paper"``:
   Δ = λₖ(g·∇ₐE + s·ω) (seed/IBC: noise ∝ λ, not a sampler, IBC issue #6); ``noise_mode="true"``:

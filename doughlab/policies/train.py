@@ -2,7 +2,7 @@
 
 Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a vector ``(D,)`` or a point-cloud
 dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}``. AdamW with linear warm-up then cosine decay,
-seeded, gradient clipping, the seed's N(0, σ) action noise (``noise_std``, raw action units), a
+seeded, gradient clipping, the paper's N(0, σ) action noise (``noise_std``, raw action units), a
 validation metric every ``eval_every`` steps (default: MSE of ``predict`` against the held-out actions,
 because IBC's training loss oscillates) keeping ``best/``, ``last/`` every ``ckpt_every`` steps with the
 optimizer state for resuming, ``train_log.json``, TensorBoard logs in ``tb/`` and a progress bar.

@@ -1,7 +1,7 @@
 """SAC hyper-parameters per preset (PlasticineLab's SAC, DESIGN §8) and each preset's step budget.
 
 PL: γ 0.99, Adam lr 3e-4, actor/critic MLP 256×256, τ 0.005, batch 256, 2,500 uniform warm-up steps,
-automatic entropy tuning. The seed trains 1M environment steps (``paper``). On the CPU presets the
+automatic entropy tuning. The paper trains 1M environment steps (``paper``). On the CPU presets the
 point-cloud encoder dominates every gradient step (each SAC update runs the encoder 5 times on a batch),
 so ``quick`` and ``tiny`` use the ``tiny`` PointNet++ widths, subsampled clouds, a smaller batch and
 fewer updates per environment step, and budgets sized to the time targets (``sac_budget``).
@@ -28,7 +28,7 @@ def sac_budget(preset: str) -> int:
     """Default number of environment steps of SAC training at ``preset``.
 
     ``tiny``: seconds (CI); ``quick``: ≤ 20 minutes on 2 CPU cores (measured, docs/readme/rl.md);
-    ``paper``: the seed's 1M steps.
+    ``paper``: the paper's 1M steps.
     """
     _check_preset(preset)
     return BUDGETS[preset]

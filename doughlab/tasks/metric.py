@@ -1,4 +1,4 @@
-"""The seed's metric: exact Earth Mover's Distance (POT ``ot.emd2``) and its normalised score.
+"""The paper's metric: exact Earth Mover's Distance (POT ``ot.emd2``) and its normalised score.
 
 D(P, Q) = exact optimal-transport cost between equal-size subsamples of two clouds with uniform weights
 and Euclidean (not squared) cost, in PL length units. Subsamples are drawn without replacement with a

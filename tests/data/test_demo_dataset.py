@@ -10,7 +10,7 @@ import torch
 import zarr
 from demo_helpers import N_REF
 
-from doughlab.data import SEED_ACTION_NOISE_STD, DatasetError, DemoDataset, DemoStore
+from doughlab.data import PAPER_ACTION_NOISE_STD, DatasetError, DemoDataset, DemoStore
 
 
 def test_samples_are_the_stored_steps(reference_store: Path) -> None:
@@ -56,10 +56,10 @@ def test_episode_selection_by_index_and_key(reference_store: Path) -> None:
 
 def test_action_noise(reference_store: Path) -> None:
     clean = DemoDataset(reference_store)
-    noisy = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=3)
-    again = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=3)
-    other = DemoDataset(reference_store, noise_std=SEED_ACTION_NOISE_STD, seed=4)
-    assert SEED_ACTION_NOISE_STD == 0.01
+    noisy = DemoDataset(reference_store, noise_std=PAPER_ACTION_NOISE_STD, seed=3)
+    again = DemoDataset(reference_store, noise_std=PAPER_ACTION_NOISE_STD, seed=3)
+    other = DemoDataset(reference_store, noise_std=PAPER_ACTION_NOISE_STD, seed=4)
+    assert PAPER_ACTION_NOISE_STD == 0.01
     first = noisy[2][1]
     assert torch.equal(first, again[2][1]) and not torch.equal(first, other[2][1])  # seeded
     assert not torch.equal(first, noisy[2][1])  # fresh noise on every access

@@ -106,7 +106,7 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
         lo, hi = res[m]["heldout_ci95"]
         assert lo <= res[m]["heldout_mean"] <= hi
     assert res["expert"]["heldout_mean"] > 0.3  # trajectory optimisation moves the dough onto the target
-    assert res["ibc-langevin"]["seed_paper_mean"] == 0.65 and res["bc-gaussian"]["seed_paper_mean"] is None
+    assert res["ibc-langevin"]["paper_mean"] == 0.65 and res["bc-gaussian"]["paper_mean"] is None
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {r["method"] for r in rows} == set(METHODS) | {"scripted"}
     md = (out / "results.md").read_text()

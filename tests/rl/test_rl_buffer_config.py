@@ -25,7 +25,7 @@ def _spaces(n_points=128, n_goal=96):
 
 
 def test_budgets_and_presets():
-    assert sac_budget("paper") == 1_000_000  # the seed's 1M steps
+    assert sac_budget("paper") == 1_000_000  # the paper's 1M steps
     assert sac_budget("tiny") < sac_budget("quick") < sac_budget("paper")
     assert BUDGETS["quick"] == sac_config("quick").steps
     paper = sac_config("paper")
