@@ -4,6 +4,9 @@ The scene is a block of dough on the floor under a rolling pin that rolls and pr
 task's regime). Forward speed counts substeps of ``MPMSim.step``; the gradient is a whole episode of
 ``substeps`` substeps through :func:`doughlab.sim.simulate` with checkpoints every
 ``segment`` substeps, and ``grad_over_forward`` = (forward + backward time) / forward time.
+``p2g_ms``, ``grid_ms``, ``g2p_ms`` and ``clear_ms`` split a forward substep by phase (each kernel launch
+timed on its own, in a separate pass); ``other_ms`` is the rest of a substep (Python, launch overhead,
+the per-step checks). :func:`compare_svd` runs the benchmark for each SVD method, interleaved.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class SimBenchResult:
     batch: int
     device: str
     dtype: str
+    svd: str
     substeps: int
     segment: int
     substeps_per_s: float
@@ -35,6 +39,11 @@ class SimBenchResult:
     forward_episode_s: float
     grad_episode_s: float
     grad_over_forward: float
+    p2g_ms: float
+    grid_ms: float
+    g2p_ms: float
+    clear_ms: float
+    other_ms: float
     peak_rss_mb: float
     grad_rss_increase_mb: float
     workspace_mb: float
@@ -65,11 +74,13 @@ class _PeakRSS:
         self._t.join()
 
 
-def _scene(n: int, grid: tuple[int, int, int], batch: int, device: str | None, dtype: str, segment: int):
+def _scene(n: int, grid: tuple[int, int, int], batch: int, device: str | None, dtype: str, segment: int,
+           svd: str = "jacobi"):
     nx, ny, nz = grid
     dx = 1.0 / max(grid)
     wave = 74.5  # PL material
-    cfg = SimConfig(grid=grid, dx=dx, dt=min(2e-4, 0.45 * dx / wave), substeps=segment, device=device, dtype=dtype)
+    cfg = SimConfig(grid=grid, dx=dx, dt=min(2e-4, 0.45 * dx / wave), substeps=segment, device=device, dtype=dtype,
+                    svd=svd)
     sim = MPMSim(cfg, [ToolSpec("capsule", (0.03, 0.15, 0.0), softness=666.0)], n, batch=batch)
     g = torch.Generator().manual_seed(0)
     floor = cfg.bound * dx
@@ -90,11 +101,11 @@ def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = 
 
 def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
                   segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                  repeats: int = 2) -> SimBenchResult:
+                  repeats: int = 2, svd: str = "jacobi") -> SimBenchResult:
     """Measure the engine; see the module docstring. Pins torch to one thread (one core)."""
     torch.set_num_threads(1)
     steps = max(1, substeps // segment)
-    sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment)
+    sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd)
     _, pos, quat = _poses(sim, centre, steps)
     sim.set_state(state0)
     sim.step(pos[:segment + 1], quat[:segment + 1])  # compile / load kernels
@@ -105,6 +116,13 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         for t in range(steps):
             sim.step(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
         best_fwd = min(best_fwd, time.perf_counter() - t0)
+    sim.set_state(state0)
+    phases: dict[str, float] = {}
+    for t in range(steps):  # the same forward pass, each launch timed on its own
+        sim.load_tool_poses(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
+        sim.run_segment(timings=phases)
+        sim.check_segment(t)
+        sim.roll_over()
     rss_before = _rss_mb()
     best_grad = float("inf")
     with _PeakRSS() as peak:
@@ -116,17 +134,45 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
             best_grad = min(best_grad, time.perf_counter() - t0)
             assert torch.isfinite(actions.grad).all()
     total = steps * segment
+    ms = {k: 1e3 * v / total for k, v in phases.items()}
     return SimBenchResult(
-        n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, substeps=total,
-        segment=segment, substeps_per_s=total / best_fwd, particle_substeps_per_s=total * particles * batch / best_fwd,
+        n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, substeps=total,
+        segment=segment, p2g_ms=ms["p2g"], grid_ms=ms["grid"], g2p_ms=ms["g2p"], clear_ms=ms["clear"],
+        other_ms=1e3 * best_fwd / total - sum(ms.values()), substeps_per_s=total / best_fwd,
+        particle_substeps_per_s=total * particles * batch / best_fwd,
         forward_episode_s=best_fwd, grad_episode_s=best_grad, grad_over_forward=best_grad / best_fwd,
         peak_rss_mb=peak.peak, grad_rss_increase_mb=peak.peak - rss_before,
         workspace_mb=sim.memory_bytes() / 2**20, machine=f"{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores")
 
 
-def write_result(result: SimBenchResult, path: str | Path | None) -> dict:
-    d = asdict(result)
+def compare_svd(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
+                segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
+                rounds: int = 2) -> dict:
+    """Both SVD methods, interleaved (warp, jacobi, warp, jacobi, …), each keeping its best round.
+
+    Returns ``{"jacobi": {...}, "warp": {...}, "speedup_forward": …, "speedup_grad": …}`` (warp time / jacobi
+    time); ``peak_rss_mb`` is the process's peak so far, so it never decreases from one entry to the next.
+    """
+    best: dict[str, SimBenchResult] = {}
+    best_grad: dict[str, float] = {}
+    for _ in range(rounds):
+        for svd in ("warp", "jacobi"):
+            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, svd=svd)
+            if svd not in best or r.forward_episode_s < best[svd].forward_episode_s:
+                best[svd] = r
+            best_grad[svd] = min(best_grad.get(svd, float("inf")), r.grad_episode_s)
+    for svd, r in best.items():
+        r.grad_episode_s = best_grad[svd]
+        r.grad_over_forward = r.grad_episode_s / r.forward_episode_s
+    out = {svd: asdict(r) for svd, r in best.items()}
+    out["speedup_forward"] = best["warp"].forward_episode_s / best["jacobi"].forward_episode_s
+    out["speedup_grad"] = best["warp"].grad_episode_s / best["jacobi"].grad_episode_s
+    return out
+
+
+def write_result(result: SimBenchResult | dict, path: str | Path | None) -> dict:
+    d = result if isinstance(result, dict) else asdict(result)
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(d, indent=2))

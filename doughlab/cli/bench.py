@@ -28,11 +28,20 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         batch: int = typer.Option(1, help="batched scenes B"),
         device: str = typer.Option("cpu", help="cpu | cuda"),
         dtype: str = typer.Option("float32", help="float32 | float64"),
+        svd: str = typer.Option("jacobi", help="3×3 SVD of the return mapping: jacobi | warp"),
+        both: bool = typer.Option(False, "--compare-svd", help="run both SVD methods, interleaved"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
-    """Forward substeps/s, particle-substeps/s, gradient/forward time ratio and peak memory."""
-    from doughlab.bench.sim import run_sim_bench, write_result
+    """Forward substeps/s, per-phase ms per substep, gradient/forward time ratio and peak memory."""
+    from doughlab.bench.sim import compare_svd, run_sim_bench, write_result
 
-    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
+    if both:
+        result = write_result(compare_svd(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
+        for name in ("warp", "jacobi"):
+            print_table(f"doughlab bench sim (svd={name})", result[name])
+        print_table("jacobi vs warp", {k: v for k, v in result.items() if k.startswith("speedup")})
+        return
+    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd),
+                          json_path)
     print_table("doughlab bench sim", result)
 
 

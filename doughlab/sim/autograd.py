@@ -17,60 +17,54 @@ from doughlab.sim.engine import MPMSim, SimState
 _STATE = ("x", "v", "C", "F")
 
 
+def _stack(states: list[SimState]) -> SimState:
+    return SimState(*(torch.stack([getattr(st, n) for st in states]) for n in _STATE))
+
+
+def _at(states: SimState, t: int) -> SimState:
+    return SimState(*(getattr(states, n)[t] for n in _STATE))
+
+
 class _Episode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sim: MPMSim, x0, v0, C0, F0, tool_pos, tool_quat):  # noqa: D401
-        S, B, N = sim.S, sim.B, sim.N
+        S = sim.S
         T = (tool_pos.shape[0] - 1) // S
         sim.set_state(SimState(x0, v0, C0, F0))
-        bounds = {n: [sim.t[n][0].clone()] for n in _STATE}
+        bounds = [sim.get_state()]
         for t in range(T):
             if sim.K:
-                sim._load_tools(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
-            sim._run_segment()
-            sim._check(t)
-            for n in _STATE:
-                bounds[n].append(sim.t[n][S].clone())
-            sim._roll_over()
+                sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
+            sim.run_segment()
+            sim.check_segment(t)
+            bounds.append(sim.segment_end())
+            sim.roll_over()
         sim.steps_taken = T
         ctx.sim, ctx.T = sim, T
-        ctx.bounds = {n: torch.stack(v) for n, v in bounds.items()}
+        ctx.bounds = _stack(bounds)  # (T+1, B, N, ...)
         ctx.save_for_backward(tool_pos, tool_quat)
-        return ctx.bounds["x"].reshape(T + 1, B, N, 3).clone()
+        return ctx.bounds.x.clone()
 
     @staticmethod
     def backward(ctx, grad_xs):
         sim: MPMSim = ctx.sim
         tool_pos, tool_quat = ctx.saved_tensors
-        S, B, N, T = sim.S, sim.B, sim.N, ctx.T
-        grad_xs = grad_xs.reshape(T + 1, B * N, 3)
-        adj = {n: torch.zeros_like(ctx.bounds[n][0]) for n in _STATE}
+        S, T = sim.S, ctx.T
+        adj = SimState(*(torch.zeros_like(getattr(ctx.bounds, n)[0]) for n in _STATE))
         g_pos = torch.zeros_like(tool_pos)
         g_quat = torch.zeros_like(tool_quat)
         for t in reversed(range(T)):
-            for n in _STATE:
-                sim.t[n][0].copy_(ctx.bounds[n][t])
+            sim.set_state(_at(ctx.bounds, t))
             if sim.K:
-                sim._load_tools(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
+                sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
             tape = wp.Tape()
-            sim._run_segment(tape)
-            for g in sim.g.values():
-                g.zero_()
-            sim.g["x"][S].copy_(adj["x"] + grad_xs[t + 1])
-            for n in ("v", "C", "F"):
-                sim.g[n][S].copy_(adj[n])
-            tape.backward()
-            if sim.device.startswith("cuda"):
-                wp.synchronize_device(sim.device)
-            for n in _STATE:
-                adj[n] = sim.g[n][0].clone()
+            sim.run_segment(tape)
+            adj, dpos, dquat = sim.backward_segment(tape, SimState(adj.x + grad_xs[t + 1], adj.v, adj.C, adj.F))
             if sim.K:
-                g_pos[t * S:(t + 1) * S + 1] += sim.g["tool_pos"].reshape(S + 1, B, sim.K, 3)
-                g_quat[t * S:(t + 1) * S + 1] += sim.g["tool_quat"].reshape(S + 1, B, sim.K, 4)
+                g_pos[t * S:(t + 1) * S + 1] += dpos
+                g_quat[t * S:(t + 1) * S + 1] += dquat
             tape.reset()
-        adj["x"] = adj["x"] + grad_xs[0]
-        shapes = {"x": (B, N, 3), "v": (B, N, 3), "C": (B, N, 3, 3), "F": (B, N, 3, 3)}
-        return (None, *(adj[n].reshape(shapes[n]) for n in _STATE), g_pos, g_quat)
+        return (None, adj.x + grad_xs[0], adj.v, adj.C, adj.F, g_pos, g_quat)
 
 
 def simulate(sim: MPMSim, state0: SimState, tool_pos: torch.Tensor, tool_quat: torch.Tensor) -> torch.Tensor:

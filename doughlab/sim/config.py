@@ -96,7 +96,9 @@ class SimConfig:
     segment of the gradient). gravity: (m/s²-like PL units). bound: boundary band in cells where walls
     and floor act. floor_friction: Coulomb coefficient of the floor. dtype: ``float32`` or
     ``float64``. device: ``cpu``, ``cuda``/``cuda:N`` or None (CUDA when available, else CPU).
-    cfl: the largest accepted dt·c/dx, c the material's wave speed.
+    cfl: the largest accepted dt·c/dx, c the material's wave speed. svd: the 3×3 SVD of the return
+    mapping, ``jacobi`` (the fast default) or ``warp`` (Warp's builtin ``wp.svd3``); see
+    :mod:`doughlab.sim.svd`.
     """
 
     grid: tuple[int, int, int] = (32, 32, 32)
@@ -111,6 +113,7 @@ class SimConfig:
     dtype: Literal["float32", "float64"] = "float32"
     device: str | None = None
     cfl: float = 0.5
+    svd: Literal["jacobi", "warp"] = "jacobi"
 
     @property
     def inv_dx(self) -> float:
@@ -154,3 +157,5 @@ class SimConfig:
             raise SimConfigError(f"floor_friction must be ≥ 0, got {self.floor_friction}")
         if self.dtype not in ("float32", "float64"):
             raise SimConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.svd not in ("jacobi", "warp"):
+            raise SimConfigError(f"svd must be 'jacobi' or 'warp', got {self.svd!r}")

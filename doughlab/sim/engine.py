@@ -1,15 +1,19 @@
 """`MPMSim`: B batched MLS-MPM scenes with rigid tools, stepped one environment step at a time.
 
-One environment step = ``config.substeps`` substeps = one *segment*. A segment runs in a workspace
-holding a slot per substep for the particle state (x, v, C, F: S+1 slots) and the grid (S slots), so a
-Warp tape over the segment can replay its adjoints exactly. Across segments only the boundary state is
-kept, which is what makes the episode gradient (:mod:`doughlab.sim.autograd`) checkpointed.
+One environment step = ``config.substeps`` substeps = one *segment*. A segment runs in a
+:class:`~doughlab.sim.workspace.Workspace` holding a slot per substep for the particle state (x, v, C, F:
+S+1 slots) and the grid (S slots), so a Warp tape over the segment can replay its adjoints exactly. Across
+segments only the boundary state is kept, which is what makes the episode gradient
+(:mod:`doughlab.sim.autograd`) checkpointed. The segment operations are public: ``load_tool_poses``,
+``run_segment``, ``check_segment``, ``segment_end``, ``roll_over`` and ``backward_segment``; ``step`` is
+the first four in a row.
 
 Shapes: B scenes, N particles per scene, K tools per scene, S substeps per env step.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,8 +22,12 @@ import warp as wp
 
 from doughlab.sim.config import SimConfig, SimConfigError, ToolSpec
 from doughlab.sim.kernels import build_kernels
+from doughlab.sim.workspace import GridSlots, ParticleSlots, ToolSlots, Workspace
 
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines; warnings still print
+
+
+_STATE = ("x", "v", "C", "F")
 
 
 class SimulationError(RuntimeError):
@@ -81,67 +89,99 @@ class MPMSim:
         self.torch_device = torch.device("cuda", wp.get_device(self.device).ordinal) \
             if self.device.startswith("cuda") else torch.device("cpu")
         self.torch_dtype = torch.float32 if config.dtype == "float32" else torch.float64
-        self.k = build_kernels(config.dtype, self.K)
+        self.kernels = build_kernels(config.dtype, self.K, config.svd)
         self.p_vol = particle_volume if particle_volume is not None else (0.5 * config.dx) ** 3
         self.p_mass = self.p_vol * config.material.density
         # grid nodes lighter than this are treated as empty: 1e-6 (float32) / 1e-12 (float64) of a particle
         self.min_node_mass = self.p_mass * (1e-6 if config.dtype == "float32" else 1e-12)
         self._alloc()
+        self._params()
         self.steps_taken = 0
 
     # ------------------------------------------------------------------ buffers
-    def _tensor(self, *shape: int) -> torch.Tensor:
-        return torch.zeros(*shape, dtype=self.torch_dtype, device=self.torch_device)
-
-    def _wp(self, t: torch.Tensor, dtype) -> wp.array:
-        return wp.from_torch(t, dtype=dtype, requires_grad=False)
-
     def _alloc(self) -> None:
-        k, S, BN, BK = self.k, self.S, self.B * self.N, self.B * max(self.K, 1)
+        k, S, BN, BK = self.kernels, self.S, self.B * self.N, self.B * max(self.K, 1)
         cells = self.B * self.config.n_cells
-        # torch-owned storage with Warp views; grads likewise, so both sides can read them
-        self.t = {
-            "x": self._tensor(S + 1, BN, 3), "v": self._tensor(S + 1, BN, 3),
-            "C": self._tensor(S + 1, BN, 3, 3), "F": self._tensor(S + 1, BN, 3, 3),
-            "grid_mv": self._tensor(S, cells, 3), "grid_m": self._tensor(S, cells),
-            "grid_v": self._tensor(S, cells, 3),
-            "tool_pos": self._tensor(S + 1, BK, 3), "tool_quat": self._tensor(S + 1, BK, 4),
-        }
-        self.t["tool_quat"][..., 3] = 1.0
-        types = {"x": k.vec3, "v": k.vec3, "C": k.mat33, "F": k.mat33, "grid_mv": k.vec3, "grid_m": k.dtype,
-                 "grid_v": k.vec3, "tool_pos": k.vec3, "tool_quat": k.quat}
-        self.g = {name: torch.zeros_like(t) for name, t in self.t.items()}
-        self.w = {}
-        for name, t in self.t.items():
-            arr = self._wp(t, types[name])
+        zeros = lambda *shape: torch.zeros(*shape, dtype=self.torch_dtype, device=self.torch_device)  # noqa: E731
+        #: values of the segment's buffers (torch-owned; the kernels see Warp views of them)
+        self.workspace = Workspace(
+            ParticleSlots(x=zeros(S + 1, BN, 3), v=zeros(S + 1, BN, 3), C=zeros(S + 1, BN, 3, 3),
+                          F=zeros(S + 1, BN, 3, 3)),
+            GridSlots(mv=zeros(S, cells, 3), m=zeros(S, cells), v=zeros(S, cells, 3)),
+            ToolSlots(pos=zeros(S + 1, BK, 3), quat=zeros(S + 1, BK, 4)))
+        self.workspace.tools.quat[..., 3] = 1.0
+        #: adjoints of the same buffers, filled by :meth:`backward_segment`
+        self.adjoint = self.workspace.map(lambda _, t: torch.zeros_like(t))
+        types = {"particles.x": k.vec3, "particles.v": k.vec3, "particles.C": k.mat33, "particles.F": k.mat33,
+                 "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
+                 "tools.quat": k.quat}
+        grads = dict(self.adjoint.buffers())
+
+        def view(name: str, t: torch.Tensor) -> wp.array:
+            arr = wp.from_torch(t, dtype=types[name], requires_grad=False)
             arr.requires_grad = True
-            arr.grad = self._wp(self.g[name], types[name])
-            self.w[name] = arr
+            arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
+            return arr
+
+        self._arrays = self.workspace.map(view)
+        self._out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
+
+    def _params(self) -> None:
+        c, k = self.config, self.kernels
+        mat = c.material
+        self._grid_params = k.GridParams()
+        self._grid_params.nx, self._grid_params.ny, self._grid_params.nz = c.grid
+        self._grid_params.n_per_scene = self.N
+        self._grid_params.origin = k.vec3(*c.origin)
+        self._grid_params.dx, self._grid_params.dt = k.dtype(c.dx), k.dtype(c.dt)
+        self._material_params = k.MaterialParams()
+        self._material_params.p_vol, self._material_params.p_mass = k.dtype(self.p_vol), k.dtype(self.p_mass)
+        self._material_params.mu, self._material_params.lam = k.dtype(mat.mu), k.dtype(mat.lam)
+        self._material_params.yield_stress = k.dtype(min(mat.yield_stress, 1e30))
+        self._boundary_params = k.BoundaryParams()
+        self._boundary_params.bound = c.bound
+        self._boundary_params.gravity = k.vec3(*c.gravity)
+        self._boundary_params.floor_friction = k.dtype(c.floor_friction)
+        self._boundary_params.min_mass = k.dtype(self.min_node_mass)
         specs = self.tools or [ToolSpec("sphere", (1e-3, 0, 0))]
-        self.w_tool_shape = wp.array([s.shape_id for s in specs], dtype=wp.int32, device=self.device)
-        self.w_tool_size = wp.array([s.size for s in specs], dtype=k.vec3, device=self.device)
-        self.w_tool_friction = wp.array([s.friction for s in specs], dtype=k.dtype, device=self.device)
-        self.w_tool_softness = wp.array([s.softness for s in specs], dtype=k.dtype, device=self.device)
-        self.w_out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._tool_params = k.ToolParams()
+        self._tool_params.shape = wp.array([s.shape_id for s in specs], dtype=wp.int32, device=self.device)
+        self._tool_params.size = wp.array([s.size for s in specs], dtype=k.vec3, device=self.device)
+        self._tool_params.friction = wp.array([s.friction for s in specs], dtype=k.dtype, device=self.device)
+        self._tool_params.softness = wp.array([s.softness for s in specs], dtype=k.dtype, device=self.device)
 
     # ------------------------------------------------------------------ state
     def set_state(self, state: SimState) -> None:
-        """Load a state: x, v (B,N,3), C, F (B,N,3,3)."""
+        """Load a state into the segment's start slot: x, v (B,N,3), C, F (B,N,3,3)."""
         B, N = self.B, self.N
+        slots = self.workspace.particles
         for name, shape in (("x", (B, N, 3)), ("v", (B, N, 3)), ("C", (B, N, 3, 3)), ("F", (B, N, 3, 3))):
             value = getattr(state, name)
             if tuple(value.shape) != shape:
                 raise SimConfigError(f"state.{name} must have shape {shape}, got {tuple(value.shape)}")
             if not torch.isfinite(value).all():
                 raise SimConfigError(f"state.{name} contains NaN or inf")
-            self.t[name][0].copy_(value.detach().reshape(B * N, *shape[2:]))
+            getattr(slots, name)[0].copy_(value.detach().reshape(B * N, *shape[2:]))
+
+    def _slot_state(self, buffers: ParticleSlots, slot: int) -> SimState:
+        B, N = self.B, self.N
+        return SimState(*(getattr(buffers, n)[slot].reshape(B, N, *getattr(buffers, n).shape[2:]).clone()
+                          for n in _STATE))
 
     def get_state(self) -> SimState:
-        """A copy of the current state (slot 0 of the workspace)."""
-        B, N = self.B, self.N
-        return SimState(*(self.t[n][0].reshape(B, N, *self.t[n].shape[2:]).clone() for n in ("x", "v", "C", "F")))
+        """A copy of the current state (the segment's start slot), shapes as :meth:`set_state`."""
+        return self._slot_state(self.workspace.particles, 0)
 
-    def _load_tools(self, pos: torch.Tensor, quat: torch.Tensor) -> None:
+    def segment_end(self) -> SimState:
+        """A copy of the state at the end of the last :meth:`run_segment` (slot S)."""
+        return self._slot_state(self.workspace.particles, self.S)
+
+    # ------------------------------------------------------------------ one segment (= one env step)
+    def load_tool_poses(self, pos: torch.Tensor, quat: torch.Tensor) -> None:
+        """Tool poses at the S+1 substep boundaries of the next segment: pos (S+1,B,K,3), quat (S+1,B,K,4) xyzw.
+
+        Quaternions are normalised here. Raises SimConfigError on wrong shapes, SimulationError on NaN.
+        """
         S, B, K = self.S, self.B, self.K
         if K == 0:
             return
@@ -151,64 +191,93 @@ class MPMSim:
                 f"got {tuple(pos.shape)} and {tuple(quat.shape)}")
         if not (torch.isfinite(pos).all() and torch.isfinite(quat).all()):
             raise SimulationError(f"tool poses for env step {self.steps_taken} contain NaN or inf")
-        self.t["tool_pos"].copy_(pos.detach().reshape(S + 1, B * K, 3))
+        tools = self.workspace.tools
+        tools.pos.copy_(pos.detach().reshape(S + 1, B * K, 3))
         q = quat.detach().reshape(S + 1, B * K, 4)
-        self.t["tool_quat"].copy_(q / q.norm(dim=-1, keepdim=True))
+        tools.quat.copy_(q / q.norm(dim=-1, keepdim=True))
 
-    # ------------------------------------------------------------------ stepping
-    def _launch_substep(self, s: int) -> None:
-        c, k, w = self.config, self.k, self.w
-        nx, ny, nz = c.grid
-        mat = c.material
-        origin = k.vec3(*c.origin)
-        dt, dx = k.dtype(c.dt), k.dtype(c.dx)
-        wp.launch(k.p2g, dim=self.B * self.N, device=self.device,
-                  inputs=[s, self.N, nx, ny, nz, w["x"], w["v"], w["C"], w["F"], w["grid_mv"], w["grid_m"],
-                          origin, dx, dt, k.dtype(self.p_vol), k.dtype(self.p_mass),
-                          k.dtype(mat.mu), k.dtype(mat.lam), k.dtype(min(mat.yield_stress, 1e30)),
-                          self.w_out_of_grid])
-        wp.launch(k.grid_update, dim=self.B * c.n_cells, device=self.device,
-                  inputs=[s, nx, ny, nz, c.bound, w["grid_mv"], w["grid_m"], w["grid_v"],
-                          w["tool_pos"], w["tool_quat"], self.w_tool_shape, self.w_tool_size,
-                          self.w_tool_friction, self.w_tool_softness, origin, dx, dt,
-                          k.vec3(*c.gravity), k.dtype(c.floor_friction), k.dtype(self.min_node_mass)])
-        wp.launch(k.g2p, dim=self.B * self.N, device=self.device,
-                  inputs=[s, self.N, nx, ny, nz, w["x"], w["v"], w["C"], w["grid_v"], origin, dx, dt])
+    def _launch_substep(self, s: int, timings: dict[str, float] | None = None) -> None:
+        k, a = self.kernels, self._arrays
+        p, g, t = a.particles, a.grid, a.tools
+        launches = (
+            ("p2g", k.p2g, self.B * self.N,
+             [s, self._grid_params, self._material_params, p.x, p.v, p.C, p.F, g.mv, g.m, self._out_of_grid]),
+            ("grid", k.grid_update, self.B * self.config.n_cells,
+             [s, self._grid_params, self._boundary_params, self._tool_params, g.mv, g.m, g.v, t.pos, t.quat]),
+            ("g2p", k.g2p, self.B * self.N, [s, self._grid_params, p.x, p.v, p.C, g.v]),
+        )
+        for name, kernel, dim, inputs in launches:
+            t0 = time.perf_counter() if timings is not None else 0.0
+            wp.launch(kernel, dim=dim, device=self.device, inputs=inputs)
+            if timings is not None:
+                if self.device.startswith("cuda"):
+                    wp.synchronize_device(self.device)
+                timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
 
-    def _run_segment(self, tape: wp.Tape | None = None) -> None:
-        """Run S substeps from slot 0 to slot S (recorded on ``tape`` when given)."""
-        self.t["grid_mv"].zero_()
-        self.t["grid_m"].zero_()
-        self.w_out_of_grid.zero_()
+    def run_segment(self, tape: wp.Tape | None = None, timings: dict[str, float] | None = None) -> None:
+        """Run S substeps from slot 0 to slot S with the loaded tool poses (recorded on ``tape`` when given).
+
+        timings: when given, wall seconds are added to its keys ``clear`` (zeroing the grid), ``p2g``,
+        ``grid`` and ``g2p`` (the three kernels, summed over the substeps).
+        """
+        t0 = time.perf_counter()
+        self.workspace.grid.mv.zero_()
+        self.workspace.grid.m.zero_()
+        self._out_of_grid.zero_()
+        if timings is not None:
+            timings["clear"] = timings.get("clear", 0.0) + time.perf_counter() - t0
         if tape is None:
             for s in range(self.S):
-                self._launch_substep(s)
+                self._launch_substep(s, timings)
         else:
             with tape:
                 for s in range(self.S):
-                    self._launch_substep(s)
+                    self._launch_substep(s, timings)
 
-    def _check(self, step: int) -> None:
+    def check_segment(self, step: int) -> None:
+        """Raise SimulationError if the last segment (env step ``step``) diverged or lost a particle."""
         if self.device.startswith("cuda"):
             wp.synchronize_device(self.device)
-        bad = int(self.w_out_of_grid.numpy()[0])
+        bad = int(self._out_of_grid.numpy()[0])
         if bad:
             p = bad - 1
             raise SimulationError(
                 f"particle {p % self.N} of scene {p // self.N} left the simulation grid during env step {step} "
                 f"(domain {self.config.origin} to {self.config.domain_high}); the step was too violent "
                 "or the particles start outside the domain")
-        end = self.t["x"][self.S]
-        if not torch.isfinite(end).all() or not torch.isfinite(self.t["v"][self.S]).all():
+        end = self.workspace.particles.x[self.S]
+        if not torch.isfinite(end).all() or not torch.isfinite(self.workspace.particles.v[self.S]).all():
             idx = int((~torch.isfinite(end).all(-1)).nonzero()[0, 0]) if not torch.isfinite(end).all() else -1
             raise SimulationError(
                 f"simulation diverged at env step {step}: particle positions/velocities became NaN or inf "
                 f"(first bad particle {idx}, scene {idx // self.N if idx >= 0 else '?'}); lower dt or the "
                 "tool speed, or check the material parameters")
 
-    def _roll_over(self) -> None:
-        for n in ("x", "v", "C", "F"):
-            self.t[n][0].copy_(self.t[n][self.S])
+    def roll_over(self) -> None:
+        """Make the segment's end state (slot S) the start state (slot 0) of the next one."""
+        for n in _STATE:
+            slots = getattr(self.workspace.particles, n)
+            slots[0].copy_(slots[self.S])
+
+    def backward_segment(self, tape: wp.Tape, end_adjoint: SimState) -> tuple[SimState, torch.Tensor, torch.Tensor]:
+        """Replay the adjoints of a segment recorded by ``run_segment(tape)``.
+
+        end_adjoint: d loss / d (x, v, C, F) at the segment's end (shapes as :meth:`set_state`). Returns
+        d loss / d the start state (a SimState of copies) and / d the tool poses, (S+1,B,K,3) and
+        (S+1,B,K,4) (views of :attr:`adjoint`, valid until the next call).
+        """
+        B, N, K, S = self.B, self.N, self.K, self.S
+        for _, g in self.adjoint.buffers():
+            g.zero_()
+        for n in _STATE:
+            value = getattr(end_adjoint, n)
+            getattr(self.adjoint.particles, n)[S].copy_(value.reshape(B * N, *value.shape[2:]))
+        tape.backward()
+        if self.device.startswith("cuda"):
+            wp.synchronize_device(self.device)
+        tools = self.adjoint.tools
+        return (self._slot_state(self.adjoint.particles, 0), tools.pos.reshape(S + 1, B, max(K, 1), 3),
+                tools.quat.reshape(S + 1, B, max(K, 1), 4))
 
     def step(self, tool_pos: torch.Tensor | None = None, tool_quat: torch.Tensor | None = None) -> None:
         """Advance one env step (S substeps) without gradients.
@@ -217,19 +286,19 @@ class MPMSim:
         Raises SimulationError if the step diverges or particles leave the grid.
         """
         if self.K:
-            self._load_tools(tool_pos, tool_quat)
-        self._run_segment()
-        self._check(self.steps_taken)
-        self._roll_over()
+            self.load_tool_poses(tool_pos, tool_quat)
+        self.run_segment()
+        self.check_segment(self.steps_taken)
+        self.roll_over()
         self.steps_taken += 1
 
     def positions(self) -> torch.Tensor:
         """Current particle positions (B,N,3), a copy."""
-        return self.t["x"][0].reshape(self.B, self.N, 3).clone()
+        return self.workspace.particles.x[0].reshape(self.B, self.N, 3).clone()
 
     def memory_bytes(self) -> int:
         """Bytes held by the segment workspace and its gradient buffers."""
-        return sum(t.numel() * t.element_size() for t in self.t.values()) * 2
+        return sum(t.numel() * t.element_size() for _, t in self.workspace.buffers()) * 2
 
     def grid_positions(self) -> np.ndarray:
         """World positions of the grid nodes (nx,ny,nz,3)."""

@@ -4,24 +4,73 @@ Notation follows mpm88 / PlasticineLab: x, v particle position and velocity; C t
 velocity matrix; F the deformation gradient; quadratic B-spline weights over the 3×3×3 stencil; grid
 arrays are flat over (scene b, i, j, k) with index ((b·nx + i)·ny + j)·nz + k. Each per-substep
 array is 2-D, (substep slot, item), so no kernel overwrites what an earlier recorded kernel read and
-Warp's tape can replay the adjoints of a whole segment.
+Warp's tape can replay the adjoints of a whole segment. Scalar parameters travel in ``@wp.struct``s
+(:class:`GridParams`, :class:`MaterialParams`, :class:`BoundaryParams`, :class:`ToolParams`), so no two
+of them can be swapped by position.
 
-Kernels are built per (dtype, tools per scene) by :func:`build_kernels` and cached.
+Kernels are built per (dtype, tools per scene, SVD method) by :func:`build_kernels` and cached.
 """
 
 import functools
 
 import warp as wp
 
+from doughlab.sim.svd import build_svd3
+
 
 @functools.cache
-def build_kernels(dtype_name: str, n_tools: int):
-    """Return a namespace of the substep kernels for ``float32``/``float64`` and ``n_tools`` tools."""
+def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
+    """Return a namespace of the substep kernels and their parameter structs.
+
+    dtype_name: ``float32``/``float64``; n_tools: tools per scene; svd: ``warp``/``jacobi`` (see
+    :mod:`doughlab.sim.svd`).
+    """
     dtype = wp.float32 if dtype_name == "float32" else wp.float64
     vec3 = wp.types.vector(3, dtype)
     mat33 = wp.types.matrix((3, 3), dtype)
     quat = wp.types.quaternion(dtype)
     K = n_tools
+    svd3 = build_svd3(dtype_name, svd)
+
+    @wp.struct
+    class GridParams:
+        """Cells nx, ny, nz; particles per scene; lower corner origin, cell size dx, substep dt (s)."""
+
+        nx: int
+        ny: int
+        nz: int
+        n_per_scene: int
+        origin: vec3
+        dx: dtype
+        dt: dtype
+
+    @wp.struct
+    class MaterialParams:
+        """Particle volume and mass; Lamé μ, λ; von Mises yield stress."""
+
+        p_vol: dtype
+        p_mass: dtype
+        mu: dtype
+        lam: dtype
+        yield_stress: dtype
+
+    @wp.struct
+    class BoundaryParams:
+        """Boundary band (cells), gravity, floor Coulomb friction, lightest node mass that is not empty."""
+
+        bound: int
+        gravity: vec3
+        floor_friction: dtype
+        min_mass: dtype
+
+    @wp.struct
+    class ToolParams:
+        """Per tool of a scene (K entries): SDF shape id and size, Coulomb friction, soft-contact width."""
+
+        shape: wp.array(dtype=wp.int32)
+        size: wp.array(dtype=vec3)
+        friction: wp.array(dtype=dtype)
+        softness: wp.array(dtype=dtype)
 
     @wp.func
     def node_weights(f: dtype):
@@ -67,17 +116,74 @@ def build_kernels(dtype_name: str, n_tools: int):
                  sdf_local(shape, size, p + ez) - sdf_local(shape, size, p - ez))
         return g / (wp.length(g) + dtype(1e-12))
 
+    @wp.func
+    def return_mapping(F_tr: mat33, mu: dtype, yield_stress: dtype):
+        # von Mises return mapping in log strain (PlasticineLab): projected F, its U, σ, V
+        U, sig, V = svd3(F_tr)
+        sig = vec3(wp.max(sig[0], dtype(0.05)), wp.max(sig[1], dtype(0.05)), wp.max(sig[2], dtype(0.05)))
+        eps = vec3(wp.log(sig[0]), wp.log(sig[1]), wp.log(sig[2]))
+        eps_hat = eps - vec3((eps[0] + eps[1] + eps[2]) / dtype(3.0))
+        eps_hat_norm = wp.length(eps_hat) + dtype(1e-20)
+        delta_gamma = eps_hat_norm - yield_stress / (dtype(2.0) * mu)
+        if delta_gamma > dtype(0.0):
+            eps = eps - (delta_gamma / eps_hat_norm) * eps_hat
+            sig = vec3(wp.exp(eps[0]), wp.exp(eps[1]), wp.exp(eps[2]))
+        return U * wp.diag(sig) * wp.transpose(V), U, sig, V
+
+    @wp.func
+    def tool_contact(vel: vec3, xpos: vec3, p0: vec3, q0: quat, p1: vec3, q1: quat, shape: int, size: vec3,
+                     friction: dtype, softness: dtype, dt: dtype):
+        # node velocity after contact with one rigid tool moving from pose (p0, q0) to (p1, q1) over the substep
+        local = wp.quat_rotate_inv(q0, xpos - p0)
+        dist = sdf_local(shape, size, local)
+        influence = wp.min(wp.exp(-dist * softness), dtype(1.0))
+        vout = vel
+        if (softness > dtype(0.0) and influence > dtype(0.1)) or dist <= dtype(0.0):
+            n = wp.quat_rotate(q0, sdf_normal_local(shape, size, local))
+            tool_v = (wp.quat_rotate(q1, local) + p1 - xpos) / dt  # the tool's velocity at this node
+            rel = vel - tool_v
+            vn = wp.dot(rel, n)
+            rel_new = rel
+            if vn < dtype(0.0):
+                vt = rel - vn * n
+                vt_norm = wp.length(vt)
+                if vt_norm > dtype(1e-30):
+                    rel_new = vt * (wp.max(dtype(0.0), vt_norm + friction * vn) / vt_norm)
+                else:
+                    rel_new = vt
+            vout = tool_v + rel_new * influence + rel * (dtype(1.0) - influence)
+        return vout
+
+    @wp.func
+    def boundary_conditions(vel: vec3, i: int, j: int, k: int, grid: GridParams, bc: BoundaryParams):
+        # walls stop outward motion; the floor (j < bound) has Coulomb friction
+        vout = vel
+        if j < bc.bound and vout[1] < dtype(0.0):
+            vt2 = vout[0] * vout[0] + vout[2] * vout[2]
+            scale = dtype(0.0)
+            if vt2 > dtype(1e-60):  # √ inside the branch: its adjoint at a node at rest would be 0·∞
+                vt_norm = wp.sqrt(vt2)
+                scale = wp.max(dtype(0.0), vt_norm + bc.floor_friction * vout[1]) / vt_norm
+            vout = vec3(vout[0] * scale, dtype(0.0), vout[2] * scale)
+        if j > grid.ny - bc.bound and vout[1] > dtype(0.0):
+            vout = vec3(vout[0], dtype(0.0), vout[2])
+        if (i < bc.bound and vout[0] < dtype(0.0)) or (i > grid.nx - bc.bound and vout[0] > dtype(0.0)):
+            vout = vec3(dtype(0.0), vout[1], vout[2])
+        if (k < bc.bound and vout[2] < dtype(0.0)) or (k > grid.nz - bc.bound and vout[2] > dtype(0.0)):
+            vout = vec3(vout[0], vout[1], dtype(0.0))
+        return vout
+
     @wp.kernel(module="unique")
-    def p2g(s: int, n_per_scene: int, nx: int, ny: int, nz: int,
+    def p2g(s: int, grid: GridParams, mat: MaterialParams,
             x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), C: wp.array2d(dtype=mat33),
-            F: wp.array2d(dtype=mat33),
-            grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
-            origin: vec3, dx: dtype, dt: dtype, p_vol: dtype, p_mass: dtype,
-            mu: dtype, lam: dtype, yield_stress: dtype, out_of_grid: wp.array(dtype=wp.int32)):
+            F: wp.array2d(dtype=mat33), grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
+            out_of_grid: wp.array(dtype=wp.int32)):
         p = wp.tid()
-        b = p // n_per_scene
+        b = p // grid.n_per_scene
+        nx, ny, nz = grid.nx, grid.ny, grid.nz
+        dx, dt = grid.dx, grid.dt
         inv_dx = dtype(1.0) / dx
-        xg = (x[s, p] - origin) * inv_dx
+        xg = (x[s, p] - grid.origin) * inv_dx
         bi = int(wp.floor(xg[0] - dtype(0.5)))
         bj = int(wp.floor(xg[1] - dtype(0.5)))
         bk = int(wp.floor(xg[2] - dtype(0.5)))
@@ -91,31 +197,17 @@ def build_kernels(dtype_name: str, n_tools: int):
         wy = node_weights(fx[1])
         wz = node_weights(fx[2])
 
-        # deformation update, then von Mises return mapping in log strain (PlasticineLab)
         I = wp.identity(n=3, dtype=dtype)
-        F_tr = (I + dt * C[s, p]) * F[s, p]
-        U = mat33()
-        sig = vec3()
-        V = mat33()
-        wp.svd3(F_tr, U, sig, V)
-        sig = vec3(wp.max(sig[0], dtype(0.05)), wp.max(sig[1], dtype(0.05)), wp.max(sig[2], dtype(0.05)))
-        eps = vec3(wp.log(sig[0]), wp.log(sig[1]), wp.log(sig[2]))
-        eps_hat = eps - vec3((eps[0] + eps[1] + eps[2]) / dtype(3.0))
-        eps_hat_norm = wp.length(eps_hat) + dtype(1e-20)
-        delta_gamma = eps_hat_norm - yield_stress / (dtype(2.0) * mu)
-        if delta_gamma > dtype(0.0):
-            eps = eps - (delta_gamma / eps_hat_norm) * eps_hat
-            sig = vec3(wp.exp(eps[0]), wp.exp(eps[1]), wp.exp(eps[2]))
-        F_new = U * wp.diag(sig) * wp.transpose(V)
+        F_new, U, sig, V = return_mapping((I + dt * C[s, p]) * F[s, p], mat.mu, mat.yield_stress)
         F[s + 1, p] = F_new
 
         # fixed-corotated Kirchhoff stress 2μ(F−R)Fᵀ + λJ(J−1)I, then the MLS-MPM affine term
         J = sig[0] * sig[1] * sig[2]
         R = U * wp.transpose(V)
-        tau = dtype(2.0) * mu * (F_new - R) * wp.transpose(F_new) + lam * J * (J - dtype(1.0)) * I
-        stress = (-dt * p_vol * dtype(4.0) * inv_dx * inv_dx) * tau
-        affine = stress + p_mass * C[s, p]
-        mv = p_mass * v[s, p]
+        tau = dtype(2.0) * mat.mu * (F_new - R) * wp.transpose(F_new) + mat.lam * J * (J - dtype(1.0)) * I
+        stress = (-dt * mat.p_vol * dtype(4.0) * inv_dx * inv_dx) * tau
+        affine = stress + mat.p_mass * C[s, p]
+        mv = mat.p_mass * v[s, p]
         base = b * nx * ny * nz
         for a in range(3):
             for c in range(3):
@@ -124,18 +216,15 @@ def build_kernels(dtype_name: str, n_tools: int):
                     idx = base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)
                     dpos = stencil_offset(fx, a, c, e) * dx
                     wp.atomic_add(grid_mv, s, idx, weight * (mv + affine * dpos))
-                    wp.atomic_add(grid_m, s, idx, weight * p_mass)
+                    wp.atomic_add(grid_m, s, idx, weight * mat.p_mass)
 
     @wp.kernel(module="unique")
-    def grid_update(s: int, nx: int, ny: int, nz: int, bound: int,
-                    grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
-                    grid_v: wp.array2d(dtype=vec3),
-                    tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat),
-                    tool_shape: wp.array(dtype=wp.int32), tool_size: wp.array(dtype=vec3),
-                    tool_friction: wp.array(dtype=dtype), tool_softness: wp.array(dtype=dtype),
-                    origin: vec3, dx: dtype, dt: dtype, gravity: vec3, floor_friction: dtype, min_mass: dtype):
+    def grid_update(s: int, grid: GridParams, bc: BoundaryParams, tools: ToolParams,
+                    grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype), grid_v: wp.array2d(dtype=vec3),
+                    tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat)):
         cell = wp.tid()
-        n_cells = nx * ny * nz
+        ny, nz = grid.ny, grid.nz
+        n_cells = grid.nx * ny * nz
         b = cell // n_cells
         r = cell - b * n_cells
         i = r // (ny * nz)
@@ -143,56 +232,25 @@ def build_kernels(dtype_name: str, n_tools: int):
         k = r % nz
         m = grid_m[s, cell]
         vout = vec3()
-        if m > min_mass:  # nodes with a vanishing B-spline weight are skipped (their adjoint 1/m² overflows)
-            vout = grid_mv[s, cell] / m + dt * gravity
-            xpos = origin + vec3(dtype(i), dtype(j), dtype(k)) * dx
+        if m > bc.min_mass:  # nodes with a vanishing B-spline weight are skipped (their adjoint 1/m² overflows)
+            vout = grid_mv[s, cell] / m + grid.dt * bc.gravity
+            xpos = grid.origin + vec3(dtype(i), dtype(j), dtype(k)) * grid.dx
             for t in range(wp.static(K)):
                 tt = b * wp.static(K) + t
-                shape = tool_shape[t]
-                q0 = tool_quat[s, tt]
-                p0 = tool_pos[s, tt]
-                local = wp.quat_rotate_inv(q0, xpos - p0)
-                dist = sdf_local(shape, tool_size[t], local)
-                softness = tool_softness[t]
-                influence = wp.min(wp.exp(-dist * softness), dtype(1.0))
-                if (softness > dtype(0.0) and influence > dtype(0.1)) or dist <= dtype(0.0):
-                    n = wp.quat_rotate(q0, sdf_normal_local(shape, tool_size[t], local))
-                    # velocity of the rigid tool at this node over the substep
-                    tool_v = (wp.quat_rotate(tool_quat[s + 1, tt], local) + tool_pos[s + 1, tt] - xpos) / dt
-                    rel = vout - tool_v
-                    vn = wp.dot(rel, n)
-                    rel_new = rel
-                    if vn < dtype(0.0):
-                        vt = rel - vn * n
-                        vt_norm = wp.length(vt)
-                        if vt_norm > dtype(1e-30):
-                            rel_new = vt * (wp.max(dtype(0.0), vt_norm + tool_friction[t] * vn) / vt_norm)
-                        else:
-                            rel_new = vt
-                    vout = tool_v + rel_new * influence + rel * (dtype(1.0) - influence)
-            # walls stop outward motion; the floor (j < bound) has Coulomb friction
-            if j < bound and vout[1] < dtype(0.0):
-                vt_norm = wp.sqrt(vout[0] * vout[0] + vout[2] * vout[2])
-                scale = dtype(0.0)
-                if vt_norm > dtype(1e-30):
-                    scale = wp.max(dtype(0.0), vt_norm + floor_friction * vout[1]) / vt_norm
-                vout = vec3(vout[0] * scale, dtype(0.0), vout[2] * scale)
-            if j > ny - bound and vout[1] > dtype(0.0):
-                vout = vec3(vout[0], dtype(0.0), vout[2])
-            if (i < bound and vout[0] < dtype(0.0)) or (i > nx - bound and vout[0] > dtype(0.0)):
-                vout = vec3(dtype(0.0), vout[1], vout[2])
-            if (k < bound and vout[2] < dtype(0.0)) or (k > nz - bound and vout[2] > dtype(0.0)):
-                vout = vec3(vout[0], vout[1], dtype(0.0))
+                vout = tool_contact(vout, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt],
+                                    tool_quat[s + 1, tt], tools.shape[t], tools.size[t], tools.friction[t],
+                                    tools.softness[t], grid.dt)
+            vout = boundary_conditions(vout, i, j, k, grid, bc)
         grid_v[s, cell] = vout
 
     @wp.kernel(module="unique")
-    def g2p(s: int, n_per_scene: int, nx: int, ny: int, nz: int,
-            x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), C: wp.array2d(dtype=mat33),
-            grid_v: wp.array2d(dtype=vec3), origin: vec3, dx: dtype, dt: dtype):
+    def g2p(s: int, grid: GridParams, x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3),
+            C: wp.array2d(dtype=mat33), grid_v: wp.array2d(dtype=vec3)):
         p = wp.tid()
-        b = p // n_per_scene
-        inv_dx = dtype(1.0) / dx
-        xg = (x[s, p] - origin) * inv_dx
+        b = p // grid.n_per_scene
+        nx, ny, nz = grid.nx, grid.ny, grid.nz
+        inv_dx = dtype(1.0) / grid.dx
+        xg = (x[s, p] - grid.origin) * inv_dx
         bi = wp.clamp(int(wp.floor(xg[0] - dtype(0.5))), 0, nx - 3)
         bj = wp.clamp(int(wp.floor(xg[1] - dtype(0.5))), 0, ny - 3)
         bk = wp.clamp(int(wp.floor(xg[2] - dtype(0.5))), 0, nz - 3)
@@ -213,12 +271,14 @@ def build_kernels(dtype_name: str, n_tools: int):
                     new_C = new_C + (dtype(4.0) * inv_dx * weight) * wp.outer(gv, dpos)
         v[s + 1, p] = new_v
         C[s + 1, p] = new_C
-        x[s + 1, p] = x[s, p] + dt * new_v
+        x[s + 1, p] = x[s, p] + grid.dt * new_v
 
     class Kernels:
         pass
 
     ns = Kernels()
     ns.p2g, ns.grid_update, ns.g2p = p2g, grid_update, g2p
+    ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
+                                                                          ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype
     return ns

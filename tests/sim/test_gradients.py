@@ -1,5 +1,7 @@
 """Reverse-mode gradients of the checkpointed episode against central finite differences."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -21,8 +23,9 @@ def episode_loss(sim, actions, x0):
     return (xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()
 
 
-def test_gradient_matches_finite_differences():
-    sim = MPMSim(CFG, [PIN], N)
+@pytest.mark.parametrize("svd", ["jacobi", "warp"])
+def test_gradient_matches_finite_differences(svd):
+    sim = MPMSim(replace(CFG, svd=svd), [PIN], N)
     actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)
     x0 = X0.clone().requires_grad_(True)
     episode_loss(sim, actions, x0).backward()

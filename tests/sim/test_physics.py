@@ -35,7 +35,7 @@ def test_mass_is_conserved_exactly_on_the_grid():
     sim.set_state(SimState.at_rest(x0))
     for _ in range(5):
         sim.step()
-        per_substep = sim.t["grid_m"].sum(dim=1)
+        per_substep = sim.workspace.grid.m.sum(dim=1)
         assert torch.allclose(per_substep, torch.full_like(per_substep, 400 * sim.p_mass), rtol=1e-12)
 
 
@@ -258,3 +258,69 @@ def test_cpu_and_cuda_agree():
             sim.step(*(t.to(sim.torch_device) for t in hold(sim, (0.5, 0.42, 0.5))))
         out.append(sim.positions().cpu())
     assert torch.allclose(out[0], out[1], atol=1e-4)
+
+
+def _rolling_episode(svd, steps=8):
+    cfg = SimConfig(grid=(20, 12, 20), dx=1 / 20, dt=3e-4, substeps=10, svd=svd)
+    floor = cfg.bound * cfg.dx
+    x0 = block((0.4, floor, 0.4), (0.6, floor + 0.1, 0.6), 800, seed=4)
+    sim = MPMSim(cfg, [ToolSpec("capsule", (0.03, 0.15, 0.0), softness=666.0)], 800)
+    sim.set_state(SimState.at_rest(x0))
+    actions = torch.tensor([[0.8, 0.2, -1.0]] * steps)[:, None]
+    pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, floor + 0.12, 0.45]]), torch.zeros(1), actions,
+                                      (0.01, 0.05, 0.01), cfg.substeps, 0.03)
+    S = cfg.substeps
+    for t in range(steps):
+        sim.step(pos[t * S:(t + 1) * S + 1, :, None], quat[t * S:(t + 1) * S + 1, :, None])
+    return x0, sim.get_state()
+
+
+def test_jacobi_svd_episode_matches_warp_svd_in_float32():
+    """The fast SVD path reproduces the builtin one over a rolling episode to float32 rounding."""
+    x0, a = _rolling_episode("warp")
+    _, b = _rolling_episode("jacobi")
+    assert (a.x - x0).abs().max() > 0.01  # the pin did press the dough
+    assert (a.x - b.x).abs().max().item() < 1e-4
+    assert (a.F - b.F).abs().max().item() < 1e-3
+
+
+def test_segment_api_reproduces_step():
+    """load_tool_poses → run_segment → check_segment → roll_over is step(); segment_end is slot S."""
+    cfg = SimConfig(grid=(16, 12, 16), dx=1 / 16, dt=4e-4, substeps=5)
+    x0 = block((0.3, 0.2, 0.3), (0.6, 0.4, 0.6), 300, seed=2)
+    sims = [MPMSim(cfg, [ToolSpec("sphere", (0.08, 0, 0))], 300) for _ in range(2)]
+    for sim in sims:
+        sim.set_state(SimState.at_rest(x0))
+    for i in range(3):
+        p, q = hold(sims[0], (0.5, 0.45 - 0.02 * i, 0.5))
+        sims[0].step(p, q)
+        sims[1].load_tool_poses(p, q)
+        sims[1].run_segment()
+        sims[1].check_segment(i)
+        end = sims[1].segment_end()
+        sims[1].roll_over()
+        assert torch.equal(end.x, sims[1].get_state().x)
+    assert torch.equal(sims[0].get_state().x, sims[1].get_state().x)
+    assert torch.equal(sims[0].get_state().F, sims[1].get_state().F)
+    assert sims[0].workspace.particles.x.shape == (cfg.substeps + 1, 300, 3)
+
+
+def test_unknown_svd_method_is_rejected():
+    with pytest.raises(SimConfigError, match="svd must be"):
+        MPMSim(SimConfig(grid=(16, 12, 16), dx=1 / 16, dt=4e-4, svd="qr"), [], 10)
+
+
+def test_bench_sim_reports_both_svd_methods_and_the_phase_split(tmp_path):
+    from doughlab.bench.sim import compare_svd, write_result
+
+    out = write_result(compare_svd(particles=200, grid=(12, 12, 12), substeps=20, segment=10, rounds=1),
+                       tmp_path / "sim.json")
+    assert {"warp", "jacobi", "speedup_forward", "speedup_grad"} <= set(out)
+    assert (tmp_path / "sim.json").exists()
+    for r in (out["warp"], out["jacobi"]):
+        per_substep_ms = 1e3 / r["substeps_per_s"]
+        phases = r["p2g_ms"] + r["grid_ms"] + r["g2p_ms"] + r["clear_ms"]
+        assert all(r[k] > 0 for k in ("p2g_ms", "grid_ms", "g2p_ms", "grad_over_forward", "peak_rss_mb"))
+        assert r["substeps"] == 20 and r["n_particles"] == 200
+        assert phases + r["other_ms"] == pytest.approx(per_substep_ms)
+    assert out["jacobi"]["svd"] == "jacobi" and out["warp"]["svd"] == "warp"

@@ -1,0 +1,170 @@
+"""3×3 singular value decompositions for the plasticity return mapping, as Warp functions.
+
+Both return ``U, sigma, V`` with ``A = U·diag(sigma)·Vᵀ``, U and V rotations (det +1), sigma sorted
+descending and ``sigma[2] < 0`` when det A < 0 (Warp's convention):
+
+- ``warp``: Warp's builtin ``wp.svd3`` (McAdams et al. 2011: approximate-Givens Jacobi on AᵀA, 4 sweeps
+  in float32 / 8 in float64, then a Givens QR), differentiated by Warp's builtin adjoint.
+- ``jacobi``: cyclic Jacobi on AᵀA with exact Givens rotations (no trigonometry; one √ and one
+  division per rotation) for a fixed number of sweeps, sorted, then Gram-Schmidt on the columns of A·V
+  for U. Rotations whose off-diagonal is already negligible (≤ 1e-10 / 1e-20 of the diagonal) are
+  skipped. Its adjoint is a custom one: the analytic SVD derivative (the same formula, and the same guard
+  of near-equal singular values, as Warp's ``adj_svd3``), evaluated on a recomputed decomposition.
+
+The sweep counts (4 in float32, 6 in float64) are the smallest that reproduce ``numpy.linalg.svd`` to
+the dtype's rounding on perturbed identities I + 0.3·N(0,1) (4 float64 sweeps already do; 6 leave margin
+for larger deformations).
+"""
+
+import functools
+
+import warp as wp
+
+SVD_METHODS = ("warp", "jacobi")
+JACOBI_SWEEPS = {"float32": 4, "float64": 6}
+
+
+@functools.cache
+def build_svd3(dtype_name: str, method: str):
+    """The ``svd3(A) -> (U, sigma, V)`` Warp function of ``method`` for ``float32``/``float64``."""
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    vec3 = wp.types.vector(3, dtype)
+    mat33 = wp.types.matrix((3, 3), dtype)
+
+    if method == "warp":
+        @wp.func
+        def svd3_warp(A: mat33):
+            U = mat33()
+            sigma = vec3()
+            V = mat33()
+            wp.svd3(A, U, sigma, V)
+            return U, sigma, V
+
+        return svd3_warp
+    if method != "jacobi":
+        raise ValueError(f"svd method must be one of {SVD_METHODS}, got {method!r}")
+
+    sweeps = JACOBI_SWEEPS[dtype_name]
+    skip = 1e-10 if dtype_name == "float32" else 1e-20  # negligible off-diagonal, relative to the diagonal
+    guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
+
+    @wp.func
+    def givens(app: dtype, aqq: dtype, apq: dtype):
+        # t = tan θ, c = cos θ, s = sin θ of the rotation in the (p, q) plane that zeroes apq
+        t = dtype(0.0)
+        if wp.abs(apq) > dtype(skip) * (wp.abs(app) + wp.abs(aqq)):
+            theta = (aqq - app) / (dtype(2.0) * apq)
+            t = wp.sign(theta) / (wp.abs(theta) + wp.sqrt(theta * theta + dtype(1.0)))
+        c = dtype(1.0) / wp.sqrt(t * t + dtype(1.0))
+        return t, c, t * c
+
+    @wp.func
+    def svd3_jacobi(A: mat33):
+        S = wp.transpose(A) * A
+        a00 = S[0, 0]
+        a11 = S[1, 1]
+        a22 = S[2, 2]
+        a01 = S[0, 1]
+        a02 = S[0, 2]
+        a12 = S[1, 2]
+        v0 = vec3(dtype(1.0), dtype(0.0), dtype(0.0))
+        v1 = vec3(dtype(0.0), dtype(1.0), dtype(0.0))
+        v2 = vec3(dtype(0.0), dtype(0.0), dtype(1.0))
+        for _sweep in range(wp.static(sweeps)):
+            # plane (0, 1)
+            t, c, s = givens(a00, a11, a01)
+            a00 = a00 - t * a01
+            a11 = a11 + t * a01
+            a01 = dtype(0.0)
+            r = c * a02 - s * a12
+            a12 = s * a02 + c * a12
+            a02 = r
+            w = c * v0 - s * v1
+            v1 = s * v0 + c * v1
+            v0 = w
+            # plane (1, 2)
+            t, c, s = givens(a11, a22, a12)
+            a11 = a11 - t * a12
+            a22 = a22 + t * a12
+            a12 = dtype(0.0)
+            r = c * a01 - s * a02
+            a02 = s * a01 + c * a02
+            a01 = r
+            w = c * v1 - s * v2
+            v2 = s * v1 + c * v2
+            v1 = w
+            # plane (0, 2)
+            t, c, s = givens(a00, a22, a02)
+            a00 = a00 - t * a02
+            a22 = a22 + t * a02
+            a02 = dtype(0.0)
+            r = c * a01 - s * a12
+            a12 = s * a01 + c * a12
+            a01 = r
+            w = c * v0 - s * v2
+            v2 = s * v0 + c * v2
+            v0 = w
+        # eigenvalues descending; each swap negates one column so that V stays a rotation
+        if a00 < a11:
+            tmp = a00
+            a00 = a11
+            a11 = tmp
+            w = v0
+            v0 = -v1
+            v1 = w
+        if a00 < a22:
+            tmp = a00
+            a00 = a22
+            a22 = tmp
+            w = v0
+            v0 = -v2
+            v2 = w
+        if a11 < a22:
+            tmp = a11
+            a11 = a22
+            a22 = tmp
+            w = v1
+            v1 = -v2
+            v2 = w
+        # U by Gram-Schmidt on the columns of A·V; u2 = u0 × u1 keeps U a rotation, so sigma[2] carries det A
+        b0 = A * v0
+        b1 = A * v1
+        s0 = wp.length(b0)
+        u0 = vec3(dtype(1.0), dtype(0.0), dtype(0.0))
+        if s0 > dtype(1e-30):
+            u0 = b0 / s0
+        q = b1 - wp.dot(u0, b1) * u0
+        s1 = wp.length(q)
+        u1 = vec3()
+        if s1 > dtype(1e-30):
+            u1 = q / s1
+        else:  # rank < 2: any unit vector orthogonal to u0
+            e = vec3(dtype(0.0), dtype(1.0), dtype(0.0))
+            if wp.abs(u0[1]) > dtype(0.9):
+                e = vec3(dtype(1.0), dtype(0.0), dtype(0.0))
+            u1 = wp.normalize(e - wp.dot(u0, e) * u0)
+        u2 = wp.cross(u0, u1)
+        s2 = wp.dot(u2, A * v2)
+        return wp.matrix_from_cols(u0, u1, u2), vec3(s0, s1, s2), wp.matrix_from_cols(v0, v1, v2)
+
+    @wp.func_grad(svd3_jacobi)
+    def adj_svd3_jacobi(A: mat33, adj_U: mat33, adj_sigma: vec3, adj_V: mat33):
+        U, sigma, V = svd3_jacobi(A)
+        sx2 = sigma[0] * sigma[0]
+        sy2 = sigma[1] * sigma[1]
+        sz2 = sigma[2] * sigma[2]
+        f01 = dtype(1.0) / wp.min(sy2 - sx2, dtype(-guard))
+        f02 = dtype(1.0) / wp.min(sz2 - sx2, dtype(-guard))
+        f12 = dtype(1.0) / wp.min(sz2 - sy2, dtype(-guard))
+        Fm = mat33(dtype(0.0), f01, f02, -f01, dtype(0.0), f12, -f02, -f12, dtype(0.0))
+        s_mat = wp.diag(sigma)
+        UT = wp.transpose(U)
+        VT = wp.transpose(V)
+        sigma_term = U * wp.diag(adj_sigma) * VT
+        skew_u = wp.cw_mul(Fm, UT * adj_U - wp.transpose(adj_U) * U)
+        u_term = U * (skew_u * s_mat) * VT
+        skew_v = wp.cw_mul(Fm, VT * adj_V - wp.transpose(adj_V) * V)
+        v_term = U * (s_mat * (skew_v * VT))
+        wp.adjoint[A] += u_term + v_term + sigma_term
+
+    return svd3_jacobi
