@@ -15,6 +15,7 @@ from doughlab.evaluation.evaluate import (
     EvaluationError,
     evaluate,
     load_evaluation,
+    pending_configs,
     run_episode,
     run_evaluations,
     summarize_records,
@@ -23,6 +24,7 @@ from doughlab.evaluation.reproduce import (
     METHODS,
     PAPER_RESULTS,
     REPRODUCE_PRESETS,
+    STAGES,
     ReproduceError,
     ReproduceSettings,
     reproduce,
@@ -33,8 +35,8 @@ from doughlab.evaluation.stats import aggregate, bootstrap_ci
 from doughlab.evaluation.subsets import spread_configs
 
 __all__ = [
-    "METHODS", "REPRODUCE_PRESETS", "PAPER_RESULTS", "SPECIAL_AGENTS", "AgentError", "AgentSpec", "EvalSpec",
+    "METHODS", "PAPER_RESULTS", "REPRODUCE_PRESETS", "SPECIAL_AGENTS", "STAGES", "AgentError", "AgentSpec", "EvalSpec",
     "EvaluationError", "ReproduceError", "ReproduceSettings", "agent_spec", "aggregate", "bootstrap_ci", "evaluate",
-    "load_evaluation", "reproduce", "reproduce_settings", "resolve_checkpoint", "run_episode", "run_evaluations",
-    "score_final", "spread_configs", "summarize_records",
+    "load_evaluation", "pending_configs", "reproduce", "reproduce_settings", "resolve_checkpoint", "run_episode",
+    "run_evaluations", "score_final", "spread_configs", "summarize_records",
 ]

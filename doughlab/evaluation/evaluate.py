@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from doughlab.evaluation.agents import AgentSpec, agent_spec, build_agent
-from doughlab.evaluation.io import clean_partials, read_json, save_npz, write_json
 from doughlab.evaluation.scoring import score_final
 from doughlab.evaluation.subsets import resolve_configs
+from doughlab.io import clean_partials, read_json, save_npz, tmp_path, write_json
 from doughlab.tasks import get_preset, load_config
 
 EVAL_FORMAT = 1
@@ -161,7 +161,6 @@ def _write_video_atomic(frames: list, target: Path, fps: int) -> Path:
     import contextlib
     import os
 
-    from doughlab.evaluation.io import tmp_path
     from doughlab.tasks import write_video
 
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -180,27 +179,46 @@ def _write_video_atomic(frames: list, target: Path, fps: int) -> Path:
 # ----------------------------------------------------------------------------------------------------
 # parent side
 # ----------------------------------------------------------------------------------------------------
+def _check_identity(spec: EvalSpec) -> dict[str, Any] | None:
+    """The ``eval.json`` of ``spec.out`` (None if absent); raises if it holds another evaluation."""
+    ident = spec.identity()
+    old = read_json(spec.out / "eval.json")
+    if old is not None:
+        prev = {k: v for k, v in old.items() if k in ident}
+        if prev != ident:
+            diff = sorted(k for k in ident if prev.get(k) != ident[k])
+            raise EvaluationError(f"{spec.out} holds results of another evaluation (differs in {diff}); "
+                                  "use another --out or delete it")
+    return old
+
+
+def _finished_records(spec: EvalSpec) -> dict[str, dict]:
+    """Records of ``spec.out`` that belong to ``spec`` and whose final particles are on disk, by config."""
+    records = read_json(spec.out / "per_config.json", default=[])
+    return {r["config"]: r for r in records
+            if r.get("config") in spec.configs and (spec.out / r.get("final", "")).is_file()}
+
+
+def pending_configs(spec: EvalSpec) -> list[str]:
+    """The configurations of ``spec`` not yet evaluated, in order. Reads only: creates, deletes and writes
+    nothing (raises :class:`EvaluationError` if ``spec.out`` holds another evaluation)."""
+    _check_identity(spec)
+    done = _finished_records(spec)
+    return [c for c in spec.configs if c not in done]
+
+
 class _EvalState:
     """Records of one evaluation as they arrive; rewrites ``per_config.json`` atomically."""
 
     def __init__(self, spec: EvalSpec):
         self.spec = spec
         out = spec.out
-        ident = spec.identity()
-        old = read_json(out / "eval.json")
-        if old is not None:
-            prev = {k: v for k, v in old.items() if k in ident}
-            if prev != ident:
-                diff = sorted(k for k in ident if prev.get(k) != ident[k])
-                raise EvaluationError(f"{out} holds results of another evaluation (differs in {diff}); "
-                                      "use another --out or delete it")
+        old = _check_identity(spec)
         out.mkdir(parents=True, exist_ok=True)
         clean_partials(out)
         if old is None:
-            write_json(out / "eval.json", {**ident, "label": spec.agent.label, "meta": spec.meta})
-        records = read_json(out / "per_config.json", default=[])
-        self.records: dict[str, dict] = {r["config"]: r for r in records
-                                         if r.get("config") in spec.configs and (out / r.get("final", "")).is_file()}
+            write_json(out / "eval.json", {**spec.identity(), "label": spec.agent.label, "meta": spec.meta})
+        self.records: dict[str, dict] = _finished_records(spec)
         if self.pending and (out / "summary.json").is_file():  # a summary without all its records is stale
             (out / "summary.json").unlink()
         self.t0 = time.perf_counter()

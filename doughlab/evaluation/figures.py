@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.io import atomic_path
 from doughlab.evaluation.stats import SCORE_FLOOR
+from doughlab.io import atomic_path
 
 
 def _plt():

@@ -14,28 +14,29 @@ import csv
 import html
 import io
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, score_range
-from doughlab.evaluation.io import write_json, write_text
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
+from doughlab.io import copy_file, write_json, write_text
 
 
-def _labels():
-    from doughlab.evaluation.reproduce import BASELINES, LABELS, METHODS, PAPER_RESULTS
+def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Aggregate ``data`` into per-method numbers.
 
-    return METHODS, BASELINES, LABELS, PAPER_RESULTS
-
-
-def build_results(data: dict[str, Any], methods: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """Aggregate ``data`` (:func:`doughlab.evaluation.reproduce.collect`) into per-method numbers."""
-    METHODS, BASELINES, LABELS, PAPER_RESULTS = _labels()
+    data: per method, ``{"heldout": {seed: [records]}, "train": ..., "dirs": ...}``
+    (:func:`doughlab.evaluation.stages.report.collect`); methods: per method (in row order), its
+    ``label``, ``paper`` ([mean, std] or None), ``baseline`` (an extra row outside ``results.json``) and
+    ``rank`` (table position) — :meth:`doughlab.evaluation.methods.Method.describe`. Returns ``{"methods":
+    {name: row}, "table_order": [names], "baselines": [names]}``.
+    """
     out: dict[str, Any] = {}
-    for m in [m for m in METHODS + BASELINES if m in data and (methods is None or m in methods)]:
-        row: dict[str, Any] = {"label": LABELS[m]}
+    for m in [m for m in methods if m in data]:
+        row: dict[str, Any] = {"label": methods[m]["label"]}
         ms: list[float] = []
         for split in ("heldout", "train"):
             per_seed = data[m][split]
@@ -60,10 +61,11 @@ def build_results(data: dict[str, Any], methods: tuple[str, ...] | None = None) 
                 row["per_seed"].setdefault(str(sd), {})[f"{split}_mean"] = float(np.mean(sc)) if sc else math.nan
         row["seeds"] = sorted(int(s) for s in data[m]["heldout"])
         row["inference_ms_per_step"] = float(np.mean(ms)) if ms else math.nan
-        paper = PAPER_RESULTS.get(m)
-        row["paper_mean"], row["paper_std"] = paper if paper else (None, None)
+        paper = methods[m].get("paper")
+        row["paper_mean"], row["paper_std"] = tuple(paper) if paper else (None, None)
         out[m] = row
-    return {"methods": out}
+    order = sorted(out, key=lambda m: methods[m].get("rank", 50))  # stable: ties keep the row order
+    return {"methods": out, "table_order": order, "baselines": [m for m in out if methods[m].get("baseline")]}
 
 
 def _pm(mean: Any, std: Any, digits: int = 2) -> str:
@@ -89,15 +91,11 @@ TABLE_HEADER = ("Method", "Held-out (ours)", "95 % CI", "Paper (held-out)", "Tra
 
 
 def table_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
-    """Rows of the results table in the paper's order (explicit BC, SAC, IBC DFO, IBC Langevin, expert), Gaussian
-    BC after explicit BC and the scripted warm start last."""
-    METHODS, BASELINES, LABELS, PAPER_RESULTS = _labels()
-    order = ("bc", "bc-gaussian", "sac", "ibc-dfo", "ibc-langevin", "expert", "scripted")
+    """Rows of the results table in ``results["table_order"]`` (the paper's: explicit BC, SAC, IBC DFO, IBC
+    Langevin, expert; Gaussian BC after explicit BC and the scripted warm start last)."""
     rows = []
-    for m in order:
-        r = results["methods"].get(m)
-        if r is None:
-            continue
+    for m in results["table_order"]:
+        r = results["methods"][m]
         paper = _pm(r["paper_mean"], r["paper_std"]) if r["paper_mean"] is not None else "not reported"
         rows.append((r["label"], _pm(r["heldout_mean"], r["heldout_std"]), _ci(r["heldout_ci95"]), paper,
                      _pm(r["train_mean"], r["train_std"]), _ci(r["train_ci95"]), _ms(r["inference_ms_per_step"])))
@@ -179,8 +177,8 @@ def _all_records(data: dict[str, Any], m: str) -> list[dict]:
 def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], preset: str,
                   contact_configs: int) -> dict[str, Any]:
     """Heatmaps, contact sheet and rollout videos; returns their relative paths."""
-    METHODS, BASELINES, LABELS, _ = _labels()
-    present = [m for m in METHODS + BASELINES if m in data]
+    present = [m for m in results["methods"] if m in data]
+    LABELS = {m: results["methods"][m]["label"] for m in present}
     arts: dict[str, Any] = {"heatmaps": {}, "rollouts": {}}
     main = "ibc-langevin" if "ibc-langevin" in data else next((m for m in present if m not in ("expert", "scripted")),
                                                              present[0])
@@ -208,8 +206,6 @@ def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], pres
         contact_sheet(rows, out / "contact_sheet.png", preset)
         arts["contact_sheet"] = "contact_sheet.png"
     # rollouts
-    from doughlab.evaluation.reproduce import copy_atomic
-
     for m in present:
         seed = min(data[m]["heldout"])
         d = Path(data[m]["dirs"]["heldout"][seed])
@@ -218,26 +214,24 @@ def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], pres
                 src = d / r["video"]
                 dst = out / "rollouts" / f"{m}_{r['config']}{src.suffix}"
                 if not dst.is_file() or dst.stat().st_size != src.stat().st_size:
-                    copy_atomic(src, dst)
+                    copy_file(src, dst)
                 arts["rollouts"].setdefault(m, []).append({"config": r["config"], "path": str(dst.relative_to(out)),
                                                            "score": r.get("score")})
     return arts
 
 
 def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: dict[str, Any]) -> None:
-    """Every artifact of a reproduction (figures first, the table and report last)."""
-    METHODS, BASELINES, _, _ = _labels()
+    """Every artifact of a reproduction (figures first, the table and report last); a pure function of the
+    collected ``data``, the ``results`` and the run's metadata ``meta`` (settings, seeds, ``sac_steps``,
+    machine, timings, ...)."""
     s = meta["settings"]
-    from doughlab.evaluation.reproduce import ReproduceSettings
-
-    settings = ReproduceSettings(**{**s, "methods": tuple(s["methods"])})
-    meta["sac_steps"] = settings.sac_budget() if "sac" in settings.methods else None
     arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
-    table = {m: r for m, r in results["methods"].items() if m in METHODS}
+    baselines = set(results["baselines"])
+    table = {m: r for m, r in results["methods"].items() if m not in baselines}
     write_json(out / "results.json", table)
     write_text(out / "results.csv", results_csv(results))
     write_text(out / "results.md", results_markdown(results, meta))
-    write_json(out / "run.json", {**meta, "baselines": {m: r for m, r in results["methods"].items() if m in BASELINES},
+    write_json(out / "run.json", {**meta, "baselines": {m: r for m, r in results["methods"].items() if m in baselines},
                                   "artifacts": arts})
     write_text(out / "report.html", report_html(results, data, meta, arts))
 
@@ -262,7 +256,7 @@ def _table_html(header: tuple[str, ...], rows: list[tuple]) -> str:
 
 
 def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, Any], arts: dict[str, Any]) -> str:
-    _, _, LABELS, _ = _labels()
+    LABELS = {m: r["label"] for m, r in results["methods"].items()}
     s = meta["settings"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>doughlab reproduction ({s['preset']})</title>"
              f"<style>{CSS}</style></head><body>",

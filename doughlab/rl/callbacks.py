@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -12,16 +11,11 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from doughlab.io import atomic_path, write_json
+
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.json"
 BUFFER = "replay_buffer.pkl"
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (temp file + rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
 
 
 def run_episodes(act: Callable[[dict[str, np.ndarray]], np.ndarray], env, configs: Sequence[Any],
@@ -119,14 +113,12 @@ class CheckpointCallback(BaseCallback):
         self.dir.mkdir(parents=True, exist_ok=True)
         step = int(self.num_timesteps)
         name = f"sac_{step:09d}.zip"
-        tmp = self.dir / f"tmp_{name}"
-        self.model.save(tmp)
-        os.replace(tmp, self.dir / name)
+        with atomic_path(self.dir / name) as tmp:
+            self.model.save(tmp)
         latest: dict[str, Any] = {"step": step, "model": name, "buffer": None}
         if self.save_buffer:
-            btmp = self.dir / f"tmp_{BUFFER}"
-            self.model.save_replay_buffer(btmp)
-            os.replace(btmp, self.dir / BUFFER)
+            with atomic_path(self.dir / BUFFER) as btmp:
+                self.model.save_replay_buffer(btmp)
             latest["buffer"] = BUFFER
         if self.extra is not None:
             latest.update(self.extra())

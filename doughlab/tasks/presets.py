@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
+from doughlab.errors import UnknownNameError
 from doughlab.tasks.configs import (
     DOMAIN_XZ,
     DOMAIN_Y,
@@ -132,6 +133,10 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
+"""The one list of preset names: every layer's per-preset tables and the CLI's ``--preset`` choices use it."""
+
+
 def get_preset(preset: str | Preset) -> Preset:
     """A preset by name (``tiny``, ``quick``, ``paper``) or the Preset itself."""
     if isinstance(preset, Preset):
@@ -139,4 +144,4 @@ def get_preset(preset: str | Preset) -> Preset:
     try:
         return PRESETS[preset]
     except KeyError:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}") from None
+        raise UnknownNameError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}") from None

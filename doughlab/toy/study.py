@@ -9,7 +9,6 @@ same widths for the explicit head and the energy MLP) and returns ``{method: met
 from __future__ import annotations
 
 import dataclasses
-import json
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ from typing import Any
 
 import torch
 
+from doughlab import io
 from doughlab.policies import (
     KINDS,
     ArrayDataset,
@@ -118,8 +118,7 @@ def write_json(study: dict[str, Any], path: str | Path) -> dict[str, Any]:
     """Write ``{method: metrics}`` plus ``_meta`` (task, settings) as JSON; returns what was written."""
     doc: dict[str, Any] = dict(study["results"])
     doc["_meta"] = {"task": study["task"], "settings": study["settings"]}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(doc, indent=2))
+    io.write_json(path, doc, indent=2)
     return doc
 
 

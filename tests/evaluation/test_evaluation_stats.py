@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from doughlab.evaluation import reproduce_settings, spread_configs
-from doughlab.evaluation.io import write_json
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, bootstrap_ci
 from doughlab.evaluation.subsets import train_grid_spread
+from doughlab.io import write_json
 from doughlab.tasks.configs import TRAIN_DISTANCES, TRAIN_RADII
 
 

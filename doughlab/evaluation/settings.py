@@ -1,0 +1,145 @@
+"""The sizes of a reproduction run: :class:`ReproduceSettings`, one per preset (:data:`REPRODUCE_PRESETS`), and
+their conversion from the command line's ``--set key=value`` strings."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any
+
+from doughlab.errors import DoughlabError, UnknownNameError
+from doughlab.evaluation.methods import REGISTRY
+from doughlab.tasks.presets import PRESET_NAMES, get_preset
+
+EXECUTION_FIELDS = ("workers",)
+"""Fields a rerun into the same directory may change (they do not change any result)."""
+
+
+class SettingsError(DoughlabError, ValueError):
+    """A reproduce setting has a bad value or an unknown name."""
+
+
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """Sizes of one reproduction run.
+
+    demo_episodes: expert demonstrations (uniform over the 125 training configurations);
+    expert_iterations / expert_lr: trajectory-optimisation overrides (None: the preset's
+    :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: BC/IBC training
+    (gradient steps; the held-out *episodes* of the demonstrations pick the best checkpoint by action MSE);
+    sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`); heldout_configs: held-out
+    configurations evaluated (10 = all); train_configs: training configurations evaluated (a spread over
+    radius × distance preferring demonstrated ones, :mod:`doughlab.evaluation.subsets`; 125 = all);
+    expert_train: ``all`` evaluates the expert on every chosen training configuration (optimising the
+    undemonstrated ones), ``demonstrated`` only on those with a demonstration (their stored plans are
+    replayed: free; used at ``quick``, where one optimisation costs ~2 CPU-minutes);
+    videos: held-out configurations recorded per method (seed 0); contact_configs: columns of the contact
+    sheet; workers: parallel processes for demos, training and evaluation; methods: what to run (names of
+    :data:`doughlab.evaluation.methods.REGISTRY`).
+    """
+
+    preset: str
+    demo_episodes: int
+    train_steps: int
+    batch_size: int = 100
+    val_fraction: float = 0.1
+    expert_iterations: int | None = None
+    expert_lr: float | None = None
+    sac_steps: int | None = None
+    heldout_configs: int = 10
+    train_configs: int = 25
+    expert_train: str = "all"
+    videos: int = 3
+    contact_configs: int = 4
+    workers: int = 2
+    encoder: str = "pointnet2"
+    methods: tuple[str, ...] = tuple(REGISTRY)
+
+    def validate(self) -> ReproduceSettings:
+        get_preset(self.preset)
+        checks = [("demo_episodes", self.demo_episodes >= 2, "must be ≥ 2"),
+                  ("train_steps", self.train_steps >= 1, "must be ≥ 1"),
+                  ("batch_size", self.batch_size >= 1, "must be ≥ 1"),
+                  ("val_fraction", 0.0 <= self.val_fraction < 1.0, "must be in [0, 1)"),
+                  ("heldout_configs", 1 <= self.heldout_configs, "must be ≥ 1"),
+                  ("train_configs", 1 <= self.train_configs, "must be ≥ 1"),
+                  ("expert_train", self.expert_train in ("all", "demonstrated"), "must be 'all' or 'demonstrated'"),
+                  ("videos", self.videos >= 0, "must be ≥ 0"),
+                  ("contact_configs", self.contact_configs >= 0, "must be ≥ 0"),
+                  ("workers", self.workers >= 1, "must be ≥ 1"),
+                  ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
+                  ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
+                   f"must be a non-empty subset of {list(REGISTRY)}")]
+        for name, ok, why in checks:
+            if not ok:
+                raise SettingsError(f"reproduce setting {name} = {getattr(self, name)!r}: {why}")
+        return self
+
+    def expert_settings(self):
+        """The expert's :class:`doughlab.expert.ExpertSettings` at this preset with the overrides."""
+        from doughlab.expert import expert_settings
+
+        return expert_settings(self.preset, iterations=self.expert_iterations, lr=self.expert_lr)
+
+    def sac_budget(self) -> int:
+        """SAC environment steps: ``sac_steps`` or the preset's :func:`doughlab.rl.sac_budget`."""
+        from doughlab.rl import sac_budget
+
+        return int(self.sac_steps) if self.sac_steps else sac_budget(self.preset)
+
+    def with_overrides(self, overrides: dict[str, Any] | None) -> ReproduceSettings:
+        """A copy with fields replaced; string values (from the CLI) are converted to the field's type."""
+        if not overrides:
+            return self
+        known = {f.name: f for f in fields(self)}
+        changes = {}
+        for key, value in overrides.items():
+            if key not in known:
+                raise SettingsError(f"unknown reproduce setting {key!r}; known: {sorted(known)}")
+            changes[key] = convert(key, value, getattr(self, key))
+        return dataclasses.replace(self, **changes).validate()
+
+
+def convert(key: str, value: Any, current: Any) -> Any:
+    """``value`` (a CLI string, or already typed) as the type of the setting ``key`` (now ``current``)."""
+    if not isinstance(value, str):
+        return tuple(value) if isinstance(current, tuple) else value
+    text = value.strip()
+    if isinstance(current, tuple):
+        return tuple(v.strip() for v in text.split(",") if v.strip())
+    if text.lower() in ("none", "null", ""):
+        return None
+    try:
+        if isinstance(current, bool):
+            return text.lower() in ("1", "true", "yes")
+        if isinstance(current, int) or key.endswith(("_steps", "_iterations", "_configs", "_episodes")):
+            return int(text)
+        if isinstance(current, float) or key in ("expert_lr", "val_fraction"):
+            return float(text)
+    except ValueError:
+        raise SettingsError(f"reproduce setting {key}: cannot read {value!r} as a number") from None
+    return text
+
+
+REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
+    # CI: a few minutes on 2 cores (tests shrink it further with overrides).
+    "tiny": ReproduceSettings(preset="tiny", demo_episodes=8, train_steps=200, batch_size=50, heldout_configs=10,
+                              train_configs=10, videos=2, contact_configs=4),
+    # the CPU default: ≤ 60 minutes on 2 cores for one seed.
+    "quick": ReproduceSettings(preset="quick", demo_episodes=20, train_steps=400, batch_size=64, sac_steps=3000,
+                               heldout_configs=10, train_configs=25, expert_train="demonstrated", videos=3,
+                               contact_configs=5),
+    # the paper's sizes (150 demonstrations, all configurations): a GPU and many cores.
+    "paper": ReproduceSettings(preset="paper", demo_episodes=150, train_steps=20000, batch_size=100,
+                               heldout_configs=10, train_configs=125, videos=5, contact_configs=5, workers=8),
+}
+"""The run sizes of each task preset (:data:`doughlab.tasks.presets.PRESETS`: the same names)."""
+if tuple(REPRODUCE_PRESETS) != PRESET_NAMES:
+    raise RuntimeError(f"REPRODUCE_PRESETS {list(REPRODUCE_PRESETS)} must cover the task presets {PRESET_NAMES}")
+
+
+def reproduce_settings(preset: str, overrides: dict[str, Any] | None = None) -> ReproduceSettings:
+    """The :class:`ReproduceSettings` of a preset with overrides."""
+    if preset not in REPRODUCE_PRESETS:
+        raise UnknownNameError(f"unknown preset {preset!r}; choose one of {sorted(REPRODUCE_PRESETS)}")
+    return REPRODUCE_PRESETS[preset].with_overrides(overrides).validate()

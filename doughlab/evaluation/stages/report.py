@@ -1,0 +1,119 @@
+"""Stage ``report``: gathers the finished evaluations and the run's metadata and hands them, as plain data, to
+:func:`doughlab.evaluation.report.write_all` (``results.{md,json,csv}``, heatmaps, contact sheet, rollouts,
+``report.html``, ``run.json``); skipped when nothing it is made of changed."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from doughlab.evaluation import report
+from doughlab.evaluation.context import SPLITS, ReproduceError, RunContext
+from doughlab.evaluation.evaluate import load_evaluation
+from doughlab.evaluation.progress import num
+from doughlab.io import json_dumps, read_json
+
+REPORT_FILES = ("results.json", "results.md", "results.csv", "heatmap.png", "report.html", "run.json")
+
+
+def collect(ctx: RunContext) -> dict[str, Any]:
+    """Per method: ``{"heldout": {seed: [records]}, "train": ..., "dirs": {split: {seed: dir}}}`` of the
+    finished evaluations (in registry order)."""
+    data: dict[str, Any] = {}
+    for m in ctx.methods():
+        recs: dict[str, Any] = {"heldout": {}, "train": {}, "dirs": {"heldout": {}, "train": {}}}
+        for sd in ctx.method_seeds(m.name):
+            for split in SPLITS:
+                d = ctx.eval_dir(m.name, sd, split)
+                records, summary = load_evaluation(d)
+                if summary is None:
+                    raise ReproduceError(f"evaluation {d} is incomplete")
+                recs[split][sd] = records
+                recs["dirs"][split][sd] = d
+        data[m.name] = recs
+    return data
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, core count, memory, OS and library versions (for the report)."""
+    info: dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version(),
+                            "cpu_count": os.cpu_count()}
+    try:
+        info["cores_available"] = len(os.sched_getaffinity(0))
+    except AttributeError:
+        pass
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                info["memory_gb"] = round(int(line.split()[1]) / 2**20, 1)
+                break
+    except OSError:
+        pass
+    for mod in ("torch", "warp", "numpy"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001
+            pass
+    try:
+        import torch
+
+        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except Exception:  # noqa: BLE001
+        info["cuda"] = None
+    return info
+
+
+def inputs_digest(ctx: RunContext, data: dict[str, Any]) -> str:
+    """Hash of what the report is made of: settings, seeds and every evaluation's per-configuration file."""
+    h = hashlib.sha256(json_dumps({"settings": asdict(ctx.settings), "seeds": ctx.seeds}, sort_keys=True).encode())
+    for m in sorted(data):
+        for split in SPLITS:
+            for sd in sorted(data[m]["dirs"][split]):
+                h.update(f"{m}/{split}/{sd}".encode())
+                h.update((Path(data[m]["dirs"][split][sd]) / "per_config.json").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _train_meta(ctx: RunContext) -> dict[str, Any]:
+    return {m.name: {f"seed{sd}": read_json(ctx.done_marker(m.name, sd)) for sd in ctx.seeds}
+            for m in ctx.methods() if m.train is not None}
+
+
+def _demo_meta(ctx: RunContext) -> dict[str, Any]:
+    from doughlab.data import DemoStore
+
+    with DemoStore(ctx.demos, mode="r") as st:
+        s = st.summary()
+    return {k: s.get(k) for k in ("episodes", "steps", "expert_score_mean", "expert_score_std", "bytes")}
+
+
+def run(ctx: RunContext) -> dict[str, Any]:
+    """Write the report (unless it is up to date); returns the results (:func:`report.build_results`)."""
+    ctx.progress.stage("report")
+    data = collect(ctx)
+    methods = {m.name: m.describe() for m in ctx.methods()}
+    results = report.build_results(data, methods)
+    digest = inputs_digest(ctx, data)
+    old = read_json(ctx.out / "run.json", default={})
+    if old.get("inputs_digest") == digest and all((ctx.out / f).is_file() for f in REPORT_FILES):
+        ctx.progress.log("    the report is up to date with every evaluation: skipped")
+        return results
+    s = ctx.settings
+    run_meta = {"inputs_digest": digest, "preset": s.preset, "seeds": ctx.seeds, "settings": asdict(s),
+                "expert_settings": asdict(s.expert_settings()), "eval_configs": ctx.eval_configs(),
+                "machine": machine_info(), "timings": ctx.timings, "train": _train_meta(ctx),
+                "demos": _demo_meta(ctx), "methods": methods,
+                "sac_steps": s.sac_budget() if "sac" in s.methods else None}
+    report.write_all(ctx.out, results, data, run_meta)
+    for m, r in results["methods"].items():
+        ctx.progress.result(f"result {m}", f"held-out {num(r['heldout_mean'], 3)} ± {num(r['heldout_std'], 3)}, "
+                            f"train {num(r['train_mean'], 3)} ± {num(r['train_std'], 3)}")
+    return results
