@@ -1,27 +1,24 @@
 """Demonstration data: a zarr store with atomic episodes, resumable parallel generation, a torch Dataset.
 
-``DemoStore`` (store.py) reads and writes the store; ``generate_episodes`` (generate.py) fills it from
-``Job`` s on any executor of :mod:`doughlab.parallel`; ``DemoDataset`` (dataset.py, imports torch) serves
-``(obs, action)`` pairs. ``synthetic.py`` holds a cheap deterministic episode function for tests.
+``EpisodeStore`` (store.py) holds episodes of any arrays with the atomic commit protocol (its format checks and
+repair: format.py; one episode: episode.py); ``DemoStore`` (schema.py) is the rolling task's store, checked by
+its schema ``DEMO_SCHEMA``; ``generate_episodes`` (generate.py) fills it from ``Job`` s on any executor of
+:mod:`doughlab.parallel`; ``DemoDataset`` (dataset.py, imports torch) serves ``(obs, action)`` pairs.
+``synthetic.py`` holds a cheap deterministic episode function for tests.
 """
 
 from typing import Any
 
 from doughlab.data.errors import DatasetError
+from doughlab.data.format import FORMAT_VERSION, read_header
 from doughlab.data.generate import EpisodeResult, GenerationError, Job, generate_episodes, job_fingerprint
-from doughlab.data.store import (
-    FORMAT_VERSION,
-    REQUIRED_ARRAYS,
-    DemoStore,
-    Episode,
-    episode_digest,
-    read_header,
-)
+from doughlab.data.schema import DEMO_SCHEMA, REQUIRED_ARRAYS, DemoStore, EpisodeSchema
+from doughlab.data.store import Episode, EpisodeStore, episode_digest
 
 __all__ = [
-    "FORMAT_VERSION", "REQUIRED_ARRAYS", "PAPER_ACTION_NOISE_STD", "DatasetError", "DemoDataset", "DemoStore",
-    "Episode", "EpisodeResult", "GenerationError", "Job", "episode_digest", "generate_episodes",
-    "job_fingerprint", "read_header",
+    "DEMO_SCHEMA", "FORMAT_VERSION", "REQUIRED_ARRAYS", "PAPER_ACTION_NOISE_STD", "DatasetError", "DemoDataset",
+    "DemoStore", "Episode", "EpisodeResult", "EpisodeSchema", "EpisodeStore", "GenerationError", "Job",
+    "episode_digest", "generate_episodes", "job_fingerprint", "read_header",
 ]
 
 

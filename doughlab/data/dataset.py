@@ -10,7 +10,8 @@ import torch
 from torch.utils.data import Dataset
 
 from doughlab.data.errors import DatasetError
-from doughlab.data.store import DemoStore, episode_digest
+from doughlab.data.schema import DemoStore
+from doughlab.data.store import episode_digest
 
 OBS_KEYS = ("points", "goal", "tool")
 PAPER_ACTION_NOISE_STD = 0.01

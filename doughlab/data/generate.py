@@ -26,7 +26,8 @@ import numpy as np
 from tqdm import tqdm
 
 from doughlab.data.errors import DatasetError
-from doughlab.data.store import _KEY_RE, DemoStore, _jsonable
+from doughlab.data.schema import DemoStore
+from doughlab.data.store import _KEY_RE, _jsonable
 from doughlab.parallel import Executor, make_executor
 
 
