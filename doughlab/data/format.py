@@ -144,6 +144,32 @@ def read_header(path: str | os.PathLike, kind: str = "demos", noun: str = "demo 
     return head
 
 
+def open_hierarchy(zstore: Any, p: Path, writable: bool, noun: str, required: tuple[str, ...]
+                   ) -> tuple[Any, Any, np.ndarray, dict[str, Any]]:
+    """Open a store's zarr hierarchy and check it: ``(root group, episode_ends array, ends (E,) int64,
+    {name: data array})``."""
+    mode = "r+" if writable else "r"
+    try:
+        root = zarr.open_group(store=zstore, mode=mode, zarr_format=3)
+    except Exception as e:  # noqa: BLE001 - zarr raises many kinds
+        raise DatasetError(f"{p}: cannot open the zarr hierarchy ({type(e).__name__}: {e})") from e
+    for node in ("data", "meta", "meta/episodes", "meta/episode_ends"):
+        if not (p / node / "zarr.json").exists():
+            raise DatasetError(f"{p}: corrupt {noun}: {node} is missing")
+    try:
+        ends_arr = zarr.open_array(store=zstore, path="meta/episode_ends", mode=mode, zarr_format=3)
+        ends = np.asarray(ends_arr[:], dtype=np.int64)
+    except Exception as e:  # noqa: BLE001
+        raise DatasetError(f"{p}: corrupt {noun}: cannot read meta/episode_ends ({type(e).__name__}: {e})") from e
+    check_ends(p, ends)
+    try:
+        data = dict(zarr.open_group(store=zstore, path="data", mode=mode).arrays())
+    except Exception as e:  # noqa: BLE001
+        raise DatasetError(f"{p}: corrupt {noun}: cannot read data/ ({type(e).__name__}: {e})") from e
+    check_data(p, ends, data, required)
+    return root, ends_arr, ends, data
+
+
 def check_ends(p: Path, ends: np.ndarray) -> None:
     """``meta/episode_ends`` must be 1-d and strictly increasing from a positive value."""
     if ends.ndim != 1:

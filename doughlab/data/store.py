@@ -11,8 +11,7 @@ Layout (time first; S = steps of all committed episodes, E = committed episodes)
     DIR/meta/episodes/<i:06d>/zarr.json    zarr group per episode; attributes = {"key", "n_steps",
                                     "digest", "fingerprint", "meta": {...}, "provenance": {...}}
 
-``meta`` holds what the caller hands over (JSON); ``provenance`` holds run-dependent facts (wall time, host)
-kept apart so that ``meta`` and the arrays are identical between runs of the same job.
+``meta``: what the caller hands over (JSON); ``provenance``: run-dependent facts (wall time, host), kept apart.
 
 Commit protocol of :meth:`EpisodeStore.append_episode` (one writer, guarded by an flock on DIR; every file is
 written to a temporary name and moved into place with ``os.replace``, :mod:`doughlab.io`, so no file is ever
@@ -98,7 +97,7 @@ class EpisodeStore:
             if mode == "w":
                 self._wipe()
             if mode in ("a", "w") and (not self.path.exists() or self._is_empty_dir()):
-                self._create()
+                fmt.create(self.path, self.KIND, self.NOUN)
             fmt.read_header(self.path, self.KIND, self.NOUN)
             if mode != "r":
                 self._lock()
@@ -139,36 +138,11 @@ class EpisodeStore:
         self._lock_fd = None
         shutil.rmtree(trash, ignore_errors=True)
 
-    def _create(self) -> None:
-        fmt.create(self.path, self.KIND, self.NOUN)
-
     def _load(self) -> None:
-        p = self.path
-        writable = self.mode != "r"
-        self._zstore = fmt.AtomicLocalStore(p, read_only=not writable)
-        try:
-            self._root = zarr.open_group(store=self._zstore, mode="r+" if writable else "r", zarr_format=3)
-        except Exception as e:  # noqa: BLE001 - zarr raises many kinds
-            raise DatasetError(f"{p}: cannot open the zarr hierarchy ({type(e).__name__}: {e})") from e
-        for node in ("data", "meta", "meta/episodes", "meta/episode_ends"):
-            if not (p / node / "zarr.json").exists():
-                raise DatasetError(f"{p}: corrupt {self.NOUN}: {node} is missing")
-        try:
-            self._ends_arr = zarr.open_array(store=self._zstore, path="meta/episode_ends",
-                                             mode="r+" if writable else "r", zarr_format=3)
-            ends = np.asarray(self._ends_arr[:], dtype=np.int64)
-        except Exception as e:  # noqa: BLE001
-            raise DatasetError(f"{p}: corrupt {self.NOUN}: cannot read meta/episode_ends "
-                               f"({type(e).__name__}: {e})") from e
-        fmt.check_ends(p, ends)
-        self._ends = ends
-        try:
-            data_group = zarr.open_group(store=self._zstore, path="data", mode="r+" if writable else "r")
-            self._data = {name: arr for name, arr in data_group.arrays()}
-        except Exception as e:  # noqa: BLE001
-            raise DatasetError(f"{p}: corrupt {self.NOUN}: cannot read data/ ({type(e).__name__}: {e})") from e
-        fmt.check_data(p, ends, self._data, self.schema.required if self.schema else ())
-        self._attrs, self._index = fmt.load_episode_attrs(p, ends)
+        self._zstore = fmt.AtomicLocalStore(self.path, read_only=self.mode == "r")
+        self._root, self._ends_arr, self._ends, self._data = fmt.open_hierarchy(
+            self._zstore, self.path, self.mode != "r", self.NOUN, self.schema.required if self.schema else ())
+        self._attrs, self._index = fmt.load_episode_attrs(self.path, self._ends)
 
     def close(self) -> None:
         """Release the writer lock (idempotent)."""
@@ -228,16 +202,16 @@ class EpisodeStore:
     def __len__(self) -> int:
         return self.n_episodes
 
-    def __contains__(self, key: str) -> bool:
-        return key in self._index
 
     def __iter__(self) -> Iterator[Episode]:
         for i in range(self.n_episodes):
             yield self.episode(i)
 
     def has_episode(self, key: str) -> bool:
-        """Whether an episode with this key is committed."""
+        """Whether an episode with this key is committed (also ``key in store``)."""
         return key in self._index
+
+    __contains__ = has_episode
 
     def index_of(self, key: str) -> int:
         """Store index of the episode with this key."""

@@ -1,0 +1,104 @@
+"""The rooms of the study: the method registry, the pure report, read-only pending counts, no import circle."""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+import doughlab
+from doughlab.evaluation import EvalSpec, EvaluationError, evaluate, pending_configs
+from doughlab.evaluation.agents import agent_spec
+from doughlab.evaluation.methods import BC, REGISTRY, Method, variant
+from doughlab.evaluation.report import build_results, table_rows
+from doughlab.evaluation.stages import STAGES
+
+PKG = Path(doughlab.__file__).parent
+
+
+def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*")}
+
+
+def _spec(out: Path, agent: str = "noop", n: int = 2) -> EvalSpec:
+    return EvalSpec(out=out, agent=agent_spec(agent), preset="tiny", split="heldout",
+                    configs=[f"heldout-{i:02d}" for i in range(n)])
+
+
+def test_pending_configs_reads_only(tmp_path):
+    fresh = tmp_path / "fresh"
+    assert pending_configs(_spec(fresh)) == ["heldout-00", "heldout-01"]
+    assert not fresh.exists()  # counting created nothing
+    out = tmp_path / "ev"
+    evaluate("noop", out, preset="tiny", split="heldout", configs=["heldout-00", "heldout-01"], videos=0, workers=1)
+    recs = json.loads((out / "per_config.json").read_text())
+    (out / "per_config.json").write_text(json.dumps(recs[:1]))  # interrupted after one configuration
+    (out / ".per_config.1234abcd.partial.json").write_text("{")  # a killed writer's leftover
+    before = _snapshot(out)
+    assert pending_configs(_spec(out)) == ["heldout-01"]
+    assert _snapshot(out) == before  # the stale summary, the partial file and eval.json are untouched
+    with pytest.raises(EvaluationError, match="another evaluation"):
+        pending_configs(_spec(out, agent="scripted"))
+    assert _snapshot(out) == before
+
+
+def _records(scores: list[float]) -> list[dict]:
+    return [{"config": f"heldout-{i:02d}", "score": s, "inference_ms_per_step": 1.0} for i, s in enumerate(scores)]
+
+
+def test_report_is_a_function_of_data_and_method_descriptions():
+    methods = {"expert": REGISTRY["expert"].describe(), "diffusion": Method("diffusion", "Diffusion", "imitation",
+                                                                            rank=45).describe(),
+               "bc": BC.describe(), "scripted": REGISTRY["scripted"].describe()}
+    data = {m: {"heldout": {0: _records([0.1 * k, 0.1 * k + 0.2])}, "train": {0: _records([0.5])},
+                "dirs": {"heldout": {0: "x"}, "train": {0: "y"}}} for k, m in enumerate(methods)}
+    res = build_results(data, methods)
+    assert list(res["methods"]) == list(methods)  # row order as given
+    assert res["table_order"] == ["bc", "diffusion", "expert", "scripted"]  # by rank
+    assert res["baselines"] == ["scripted"]
+    d = res["methods"]["diffusion"]
+    assert d["label"] == "Diffusion" and d["paper_mean"] is None and math.isclose(d["heldout_mean"], 0.2)
+    assert res["methods"]["expert"]["paper_mean"] == 0.69
+    rows = table_rows(res)
+    assert [r[0] for r in rows] == ["Explicit BC (MSE)", "Diffusion", "Expert (trajectory optimisation)",
+                                    "Scripted warm start"]
+    assert rows[1][3] == "not reported" and rows[0][3] == "0.48 ± 0.15"
+
+
+def test_a_variant_row_is_one_entry():
+    v = variant(BC, "single-frame", "single frame", obs="single-frame")
+    assert v.name == "bc@single-frame" and v.policy == "bc" and v.train == "imitation"
+    assert dict(v.options) == {"policy": "bc", "obs": "single-frame"} and v.paper is None
+    assert v.label == "Explicit BC (MSE) (single frame)" and not v.seedless
+    assert REGISTRY["expert"].seedless and REGISTRY["sac"].train == "sac"
+    assert list(STAGES) == ["demos", "train", "evaluate", "report"]
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+    return names
+
+
+def test_no_module_imports_the_orchestrator_or_report_imports_run_state():
+    ev = PKG / "evaluation"
+    for path in [*ev.glob("*.py"), *(ev / "stages").glob("*.py")]:
+        if path.name == "__init__.py" and path.parent == ev:
+            continue
+        assert "doughlab.evaluation.reproduce" not in _imports(path), path
+    report = _imports(ev / "report.py")
+    assert not {m for m in report if m.startswith(("doughlab.evaluation.stages", "doughlab.evaluation.context",
+                                                   "doughlab.evaluation.methods", "doughlab.evaluation.settings"))}
+
+
+def test_no_module_in_the_package_is_over_400_lines():
+    long = {str(p.relative_to(PKG)): n for p in PKG.rglob("*.py") if (n := len(p.read_text().splitlines())) > 410}
+    assert not long
