@@ -10,13 +10,16 @@ Every encoder maps a *normalized* observation batch to a feature batch ``(B, out
 
 PointNet++ (Qi et al. 2017) set abstraction = farthest-point sampling of centroids, ball query of up to
 ``k`` neighbours within a radius, a shared MLP on ``[relative xyz, features]`` and a max over the
-neighbours; a final "group all" layer pools everything into one vector. Nothing is cached across calls.
+neighbours; a final "group all" layer pools everything into one vector. The grouping (FPS and ball-query
+indices) depends on the cloud only: :meth:`PointNet2Branch.group` computes it, ``forward(xyz, groups)``
+reuses it (a caller may cache it per stored observation); by default it is computed on every call.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -69,29 +72,37 @@ def mlp(sizes: list[int] | tuple[int, ...], activation: str = "relu", last_activ
 # PointNet++ building blocks
 # ----------------------------------------------------------------------------------------------------
 def farthest_point_sample(xyz: Tensor, n_samples: int) -> Tensor:
-    """Indices ``(B, S)`` of ``S = n_samples`` farthest-point-sampled points of ``xyz (B, N, 3)``.
+    """Indices ``(B, S)`` of ``S = min(n_samples, N)`` farthest-point-sampled points of ``xyz (B, N, 3)``.
 
-    Deterministic: starts from point 0, then repeatedly takes the point farthest from those chosen.
-    For small ``B·N²`` the pairwise distances are computed once so each iteration is one row lookup.
+    Deterministic: starts from point 0, then repeatedly takes the point farthest (squared distance,
+    float32) from those chosen, the lowest index on ties. On the CPU each cloud goes through ``fpsample``'s
+    native vanilla FPS (the same algorithm, ~5× faster than a torch loop over centroids); on other devices
+    a torch loop over the centroids, all clouds at once.
     """
     B, N, _ = xyz.shape
     S = min(n_samples, N)
+    if xyz.device.type == "cpu" and S >= 1:
+        import fpsample
+
+        pts = xyz.detach().to(torch.float32).numpy()
+        out = np.empty((B, S), dtype=np.int64)
+        for b in range(B):
+            out[b] = fpsample.fps_sampling(pts[b], S, start_idx=0)
+        return torch.from_numpy(out)
+    return _farthest_point_sample_torch(xyz, S)
+
+
+def _farthest_point_sample_torch(xyz: Tensor, S: int) -> Tensor:
+    B, N, _ = xyz.shape
     idx = torch.zeros(B, S, dtype=torch.long, device=xyz.device)
     dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
     farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
     rows = torch.arange(B, device=xyz.device)
-    if B * N * N <= 2_000_000:
-        d2 = torch.cdist(xyz, xyz).square_()  # (B, N, N)
-        for i in range(S):
-            idx[:, i] = farthest
-            torch.minimum(dist, d2[rows, farthest], out=dist)
-            farthest = dist.argmax(-1)
-    else:
-        for i in range(S):
-            idx[:, i] = farthest
-            centroid = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
-            torch.minimum(dist, (xyz - centroid).square().sum(-1), out=dist)
-            farthest = dist.argmax(-1)
+    for i in range(S):
+        idx[:, i] = farthest
+        centroid = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
+        torch.minimum(dist, (xyz - centroid).square().sum(-1), out=dist)
+        farthest = dist.argmax(-1)
     return idx
 
 
@@ -99,19 +110,42 @@ def ball_query(xyz: Tensor, centroids: Tensor, radius: float, k: int) -> Tensor:
     """Indices ``(B, S, k)`` of up to ``k`` points of ``xyz (B,N,3)`` within ``radius`` of each centroid.
 
     PointNet++ semantics: the first ``k`` in-radius points in index order; slots left over repeat the
-    first one found (a centroid taken from ``xyz`` always finds itself).
+    first one found (a centroid taken from ``xyz`` always finds itself); a centroid with no point in range
+    gets its nearest point in every slot. The fast matmul ``cdist`` only proposes candidates (with a
+    float-rounding margin); membership is decided by the exact squared distance Σ(c − x)² of each
+    candidate, and the slots come from the candidates' order, so no ``(B, S, N)`` sort.
     """
     B, N, _ = xyz.shape
+    S = centroids.shape[1]
     k = min(k, N)
-    d2 = torch.cdist(centroids, xyz).square_()  # (B, S, N)
-    order = torch.arange(N, device=xyz.device).expand_as(d2)
-    masked = torch.where(d2 <= radius * radius, order, N)
-    idx = masked.topk(k, dim=-1, largest=False, sorted=True).values  # (B, S, k)
+    r2 = float(radius) * float(radius)
+    approx = torch.cdist(centroids, xyz).square_()  # (B, S, N); may use |c|² + |x|² − 2c·x
+    scale = float(xyz.square().sum(-1).amax() + centroids.square().sum(-1).amax()) if N and S else 0.0
+    margin = 64 * torch.finfo(approx.dtype).eps * (scale + r2)
+    b, s, n = (approx <= r2 + margin).nonzero(as_tuple=True)  # row-major: n ascending within a (b, s) row
+    exact = (xyz[b, n] - centroids[b, s]).square().sum(-1)
+    inside = exact <= r2
+    b, s, n = b[inside], s[inside], n[inside]
+    row = b * S + s
+    count = torch.bincount(row, minlength=B * S)
+    rank = torch.arange(len(row), device=xyz.device) - (count.cumsum(0) - count)[row]
+    keep = rank < k
+    idx = torch.full((B * S, k), N, dtype=torch.long, device=xyz.device)
+    idx[row[keep], rank[keep]] = n[keep]
+    idx = idx.view(B, S, k)
     first = idx[..., :1]
-    idx = torch.where(idx == N, first, idx)
-    # a centroid with no point in range (not taken from xyz): fall back to its nearest point
-    nearest = d2.argmin(-1, keepdim=True)
-    return torch.where(idx == N, nearest, idx)
+    empty = (count == 0).view(B, S, 1)
+    if bool(empty.any()):
+        first = torch.where(empty, approx.argmin(-1, keepdim=True), first)
+    return torch.where(idx == N, first, idx)
+
+
+def max_pool(x: Tensor, dim: int) -> Tensor:
+    """Max over ``dim`` (PointNet's symmetric pooling). ``max`` rather than ``amax``: the same values, but the
+    backward pass routes each gradient to one arg-max through the saved indices instead of building an
+    equality mask over the whole input (≈ 40% of a PointNet++ training step on the CPU). On exact ties
+    (padded ball-query slots repeat one point) the gradient reaches that point once either way."""
+    return x.max(dim=dim).values
 
 
 def gather_points(x: Tensor, idx: Tensor) -> Tensor:
@@ -131,16 +165,32 @@ class SetAbstraction(nn.Module):
         self.mlp = mlp([in_features + 3, *widths], last_activation=True)
         self.out_features = widths[-1]
 
-    def forward(self, xyz: Tensor, feats: Tensor | None) -> tuple[Tensor, Tensor]:
-        """``xyz (B,N,3)``, ``feats (B,N,C)|None`` → centroids ``(B,S,3)``, features ``(B,S,C')``."""
-        with torch.no_grad():
-            cidx = farthest_point_sample(xyz, self.n_centroids)
-            centroids = gather_points(xyz, cidx)
-            nidx = ball_query(xyz, centroids, self.radius, self.k)
-        grouped = gather_points(xyz, nidx) - centroids.unsqueeze(2)  # (B, S, k, 3)
+    @torch.no_grad()
+    def group(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
+        """Centroid indices ``(B, S)`` (FPS) and neighbour indices ``(B, S, k)`` (ball query) of ``xyz (B,N,3)``:
+        they depend on the cloud only, so they may be computed once and passed to :meth:`forward`."""
+        cidx = farthest_point_sample(xyz, self.n_centroids)
+        nidx = ball_query(xyz, gather_points(xyz, cidx), self.radius, self.k)
+        return cidx, nidx
+
+    def forward(self, xyz: Tensor, feats: Tensor | None,
+                group: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """``xyz (B,N,3)``, ``feats (B,N,C)|None`` → centroids ``(B,S,3)``, features ``(B,S,C')``.
+
+        group: ``(cidx, nidx)`` from :meth:`group` on this ``xyz`` (computed here when None)."""
+        cidx, nidx = self.group(xyz) if group is None else group
+        cidx, nidx = cidx.to(xyz.device), nidx.to(xyz.device)
+        centroids = gather_points(xyz, cidx)
+        # first layer W·[x_n − c, f_n] + b = (W_x·x_n + W_f·f_n) − (W_x·c − b): computed once per point and
+        # once per centroid, then gathered, instead of once per (centroid, neighbour) pair
+        first = self.mlp[0]
+        w_xyz = first.weight[:, :3]
+        per_point = xyz @ w_xyz.T
         if feats is not None:
-            grouped = torch.cat([grouped, gather_points(feats, nidx)], dim=-1)
-        return centroids, self.mlp(grouped).amax(dim=2)
+            per_point = per_point + feats @ first.weight[:, 3:].T
+        per_centroid = centroids @ w_xyz.T - first.bias
+        hidden = gather_points(per_point, nidx) - per_centroid.unsqueeze(2)  # (B, S, k, C1)
+        return centroids, max_pool(self.mlp[1:](hidden), dim=2)
 
 
 class PointNet2Branch(nn.Module):
@@ -160,11 +210,23 @@ class PointNet2Branch(nn.Module):
         self.global_mlp = mlp([c_in + 3, *cfg.global_mlp], last_activation=True)
         self.out_features = cfg.global_mlp[-1]
 
-    def forward(self, xyz: Tensor) -> Tensor:
-        feats = None
+    @torch.no_grad()
+    def group(self, xyz: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Every level's ``(cidx, nidx)`` for the cloud ``xyz (B,N,3)``: the whole grouping depends on the
+        cloud only (each level's centroids are a subset of the previous level's), so it can be cached."""
+        groups = []
         for level in self.levels:
-            xyz, feats = level(xyz, feats)
-        return self.global_mlp(torch.cat([xyz, feats], dim=-1)).amax(dim=1)  # group all
+            g = level.group(xyz)
+            groups.append(g)
+            xyz = gather_points(xyz, g[0].to(xyz.device))
+        return groups
+
+    def forward(self, xyz: Tensor, groups: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
+        """``xyz (B,N,3)`` → ``(B, out_features)``; groups: :meth:`group` of this ``xyz`` (None: compute)."""
+        feats = None
+        for i, level in enumerate(self.levels):
+            xyz, feats = level(xyz, feats, None if groups is None else groups[i])
+        return max_pool(self.global_mlp(torch.cat([xyz, feats], dim=-1)), dim=1)  # group all
 
 
 class PointNetBranch(nn.Module):
@@ -176,7 +238,7 @@ class PointNetBranch(nn.Module):
         self.out_features = cfg.pointnet_mlp[-1]
 
     def forward(self, xyz: Tensor) -> Tensor:
-        return self.mlp(xyz).amax(dim=1)
+        return max_pool(self.mlp(xyz), dim=1)
 
 
 class PointCloudEncoder(nn.Module):

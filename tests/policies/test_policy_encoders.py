@@ -66,3 +66,66 @@ def test_encoders_give_state_vector_and_pointnet_is_order_invariant():
     assert torch.allclose(pn(obs), pn(shuffled), atol=1e-5)
     # each batch row is encoded independently
     assert torch.allclose(pn2({k: v[1:2] for k, v in obs.items()})[0], pn2(obs)[1], atol=1e-5)
+
+
+def test_fps_with_duplicate_points_picks_the_brute_force_centroids():
+    # the env repeats visible points when too few are visible: ties between exact duplicates may pick
+    # either copy, but the centroid coordinates (all the encoder uses) must be the brute-force ones
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(3, 120, 3, generator=g)
+    x[:, 60:] = x[:, :60]
+    idx = farthest_point_sample(x, 25)
+    for b in range(3):
+        assert torch.equal(x[b, idx[b]], x[b, brute_force_fps(x[b], 25)])
+
+
+def test_ball_query_far_centroid_gets_nearest_and_boundary_is_exact():
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(2, 200, 3, generator=g)
+    far = torch.full((2, 1, 3), 5.0)
+    near = x[:, 7:8] + torch.tensor([0.1, 0.0, 0.0])
+    c = torch.cat([far, near], dim=1)
+    # a radius exactly on one point's squared distance: that point is inside (<=), as in the loop below
+    r2 = float(((x[0, 3] - c[0, 1]) ** 2).sum())
+    idx = ball_query(x, c, radius=r2 ** 0.5, k=6)
+    for b in range(2):
+        nearest = int(((x[b] - far[b, 0]) ** 2).sum(-1).argmin())
+        assert idx[b, 0].tolist() == [nearest] * 6
+        d2 = ((x[b] - c[b, 1]) ** 2).sum(-1)
+        inside = (d2 <= r2 ** 0.5 * r2 ** 0.5).nonzero()[:, 0].tolist()
+        expect = inside[:6] + [inside[0]] * max(0, 6 - len(inside))
+        assert idx[b, 1].tolist() == expect
+
+
+def _naive_set_abstraction(level, xyz, feats):
+    """PointNet++ set abstraction written out: MLP on [x_n − c, f_n] per (centroid, neighbour), then max."""
+    cidx, nidx = level.group(xyz)
+    centroids = gather_points(xyz, cidx)
+    grouped = gather_points(xyz, nidx) - centroids.unsqueeze(2)
+    if feats is not None:
+        grouped = torch.cat([grouped, gather_points(feats, nidx)], dim=-1)
+    return centroids, level.mlp(grouped).amax(dim=2)
+
+
+def test_set_abstraction_equals_the_naive_formula_and_cached_groups_change_nothing():
+    from doughlab.policies.encoders import PointNet2Branch, SetAbstraction
+
+    g = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    xyz = torch.randn(3, 256, 3, generator=g)
+    feats = torch.randn(3, 256, 8, generator=g, requires_grad=True)
+    level = SetAbstraction(32, 0.6, 8, 8, (16, 24))
+    c1, f1 = level(xyz, feats)
+    c0, f0 = _naive_set_abstraction(level, xyz, feats)
+    assert torch.equal(c1, c0)
+    assert torch.allclose(f1, f0, atol=1e-5, rtol=1e-5)
+    g1 = torch.autograd.grad(f1.square().sum(), [feats, level.mlp[0].weight])
+    g0 = torch.autograd.grad(f0.square().sum(), [feats, level.mlp[0].weight])
+    for a, b in zip(g1, g0, strict=True):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+    # a whole branch: grouping computed once and passed in gives the identical output; repeated calls agree
+    branch = PointNet2Branch(encoder_config("tiny"), (32, 8), 1.0)
+    groups = branch.group(xyz)
+    assert [tuple(c.shape) for c, _ in groups] == [(3, 32), (3, 8)]
+    out = branch(xyz)
+    assert torch.equal(out, branch(xyz, groups)) and torch.equal(out, branch(xyz))
