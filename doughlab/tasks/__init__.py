@@ -31,7 +31,8 @@ from doughlab.tasks.video import load_actions, record_episode
 ENV_ID = "doughlab/RollDough-v0"
 
 if ENV_ID not in _gym.registry:
-    _gym.register(id=ENV_ID, entry_point="doughlab.tasks.env:RollDoughEnv")
+    _gym.register(id=ENV_ID, entry_point="doughlab.tasks.env:RollDoughEnv",
+                  vector_entry_point="doughlab.tasks.vector_env:RollDoughVectorEnv")
 
 __all__ = [
     "ENV_ID", "Camera", "ConfigError", "EnvState", "LossWeights", "PRESETS", "Preset", "RollDoughEnv",

@@ -54,6 +54,19 @@ class EnvState:
     rng_state: dict
 
 
+def env_spaces(preset: str | Preset) -> tuple[spaces.Dict, spaces.Box]:
+    """The env's observation space (``points`` (n_obs,3), ``goal`` (n_goal,3), ``tool`` (7,)) and action space."""
+    p = get_preset(preset)
+    lo, hi = np.asarray(p.origin, np.float32), np.asarray(p.sim_config().domain_high, np.float32)
+    obs = spaces.Dict({
+        "points": spaces.Box(np.broadcast_to(lo, (p.n_obs, 3)), np.broadcast_to(hi, (p.n_obs, 3)), dtype=np.float32),
+        "goal": spaces.Box(np.broadcast_to(lo, (p.n_goal, 3)), np.broadcast_to(hi, (p.n_goal, 3)), dtype=np.float32),
+        "tool": spaces.Box(np.array([-2, -2, -2, -1, -1, -1, -1], np.float32),
+                           np.array([3, 3, 3, 1, 1, 1, 1], np.float32), dtype=np.float32),
+    })
+    return obs, spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+
+
 class RollDoughEnv(gym.Env):
     """Roll a sphere of dough into the target disc with a rolling pin (see module docstring).
 
@@ -85,16 +98,7 @@ class RollDoughEnv(gym.Env):
                                                                             else softness)],
                           n_particles=p.n_particles)
         self.camera = Camera.oblique()
-        lo, hi = np.asarray(p.origin, np.float32), np.asarray(p.sim_config().domain_high, np.float32)
-        self.observation_space = spaces.Dict({
-            "points": spaces.Box(np.broadcast_to(lo, (p.n_obs, 3)), np.broadcast_to(hi, (p.n_obs, 3)),
-                                 dtype=np.float32),
-            "goal": spaces.Box(np.broadcast_to(lo, (p.n_goal, 3)), np.broadcast_to(hi, (p.n_goal, 3)),
-                               dtype=np.float32),
-            "tool": spaces.Box(np.array([-2, -2, -2, -1, -1, -1, -1], np.float32),
-                               np.array([3, 3, 3, 1, 1, 1, 1], np.float32), dtype=np.float32),
-        })
-        self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        self.observation_space, self.action_space = env_spaces(p)
         self._scale = torch.tensor(p.action_scale, dtype=self.sim.torch_dtype, device=self.sim.torch_device)
         self.config: TaskConfig | None = None
 
