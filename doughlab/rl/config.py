@@ -19,6 +19,7 @@ from doughlab.policies.presets import encoder_config
 
 PRESETS = ("tiny", "quick", "paper")
 ENCODERS = ("pointnet2", "pointnet")
+VEC_ENVS = ("batched", "subproc", "dummy")
 
 # environment steps of one training run (all parallel envs together)
 BUDGETS = {"tiny": 500, "quick": 5000, "paper": 1_000_000}
@@ -39,7 +40,8 @@ class SACConfig:
     """Everything a SAC run depends on (written to ``config.json`` of the run; resume checks it).
 
     steps: environment steps in total (over all parallel envs); n_envs: parallel training envs
-    (``vec_env``: ``subproc`` = one process each, ``dummy`` = in this process); encoder: the point-cloud
+    (``vec_env``: ``batched`` = all in one batched simulator, ``subproc`` = one process each, ``dummy`` = one
+    simulator each in this process); encoder: the point-cloud
     encoder of actor and critic (each their own copy unless ``share_features_extractor``);
     obs_points/obs_goal: clouds are subsampled to this many points before encoding and storage
     (0 = keep the env's); updates_per_step: gradient steps per environment step (0.5 with 2 envs = one
@@ -84,7 +86,7 @@ class SACConfig:
         checks = [
             ("steps", self.steps >= 1, "must be ≥ 1"),
             ("n_envs", self.n_envs >= 1, "must be ≥ 1"),
-            ("vec_env", self.vec_env in ("subproc", "dummy"), "must be 'subproc' or 'dummy'"),
+            ("vec_env", self.vec_env in VEC_ENVS, f"must be one of {list(VEC_ENVS)}"),
             ("encoder.kind", self.encoder.kind in ENCODERS, f"must be one of {list(ENCODERS)}"),
             ("obs_points", self.obs_points >= 0, "must be ≥ 0 (0 = the env's)"),
             ("obs_goal", self.obs_goal >= 0, "must be ≥ 0 (0 = the env's)"),

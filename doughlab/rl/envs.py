@@ -36,10 +36,19 @@ def env_cloud_sizes(preset: str) -> tuple[int, int]:
 
 
 def make_train_vec_env(cfg: SACConfig):
-    """``cfg.n_envs`` training envs (subprocesses or in-process) under a ``VecMonitor`` that records
-    episode return, length and the final normalized EMD."""
+    """``cfg.n_envs`` training envs under a ``VecMonitor`` that records episode return, length and the final
+    normalized EMD: ``batched`` = all scenes in one batched simulator in this process
+    (:class:`doughlab.rl.vec_env.BatchedRollDoughVecEnv`), ``subproc`` = one process each, ``dummy`` = one
+    simulator each in this process."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+    if cfg.vec_env == "batched":
+        from doughlab.rl.vec_env import BatchedRollDoughVecEnv
+
+        torch.set_num_threads(cfg.torch_threads)
+        venv = BatchedRollDoughVecEnv(cfg.n_envs, cfg.preset, cfg.obs_points, cfg.obs_goal, split="train",
+                                      device=cfg.env_device)
+        return VecMonitor(venv, info_keywords=("normalized_emd",))
     fn = functools.partial(make_env, cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads,
                            device=cfg.env_device)
     fns = [fn] * cfg.n_envs
