@@ -73,3 +73,27 @@ def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
                                              train_steps=train_steps, threads=threads), json_path)
     for kind, row in result["methods"].items():
         print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)
+
+
+@app.command("env")
+def env(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+        batch: int = typer.Option(16, help="scenes B in the one batched simulator"),
+        steps: int = typer.Option(0, help="vectorised steps (0: one episode, the preset's horizon)"),
+        baseline: bool = typer.Option(True, help="also measure B = 1 in the same run (speedup_vs_batch1)"),
+        device: str = typer.Option("cpu", help="simulator device: cpu | cuda"),
+        threads: int = typer.Option(1, help="torch CPU threads"),
+        seed: int = typer.Option(0, help="seed of the configurations and random actions"),
+        json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Vector-env steps/s (all scenes) and per-step ms: simulation, observation, loss, EMD, reset, other."""
+    from doughlab.bench.env import run_env_bench, write_result
+
+    try:
+        result = write_result(run_env_bench(preset, batch, steps or None, device, seed, threads, baseline), json_path)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    flat = {k: v for k, v in result.items() if not isinstance(v, dict | list)}
+    flat.update({f"per_step_ms.{k}": v for k, v in result["per_step_ms"].items()})
+    if "batch1" in result:
+        flat["batch1.env_steps_per_s"] = result["batch1"]["env_steps_per_s"]
+    print_table("doughlab bench env", flat)

@@ -100,6 +100,7 @@ class RollDoughVectorEnv(VectorEnv):
         self._spacing = np.zeros(B)
         self._d0: list[float | None] = [None] * B
         self._targets: dict[str, TorchTarget] = {}
+        self._initial_emd: dict[str, float] = {}
         self._mass = self._sdf = None  # stacked per-scene target grids (B, nx, ny, nz)
         self._autoreset = np.zeros(B, dtype=bool)
         self._last_obs: dict[int, dict[str, np.ndarray]] = {}
@@ -154,8 +155,11 @@ class RollDoughVectorEnv(VectorEnv):
     def _emd_info(self, i: int, x: np.ndarray) -> dict[str, float]:
         p, seed = self.preset, self.scene_configs[i].seed
         with self._timed("emd"):
-            if self._d0[i] is None:
-                self._d0[i] = emd(self._x0[i], self._target_np[i], p.emd_samples, seed)
+            if self._d0[i] is None:  # D(P_0, P_g) depends on the configuration only: once per configuration
+                name = self.scene_configs[i].name
+                if name not in self._initial_emd:
+                    self._initial_emd[name] = emd(self._x0[i], self._target_np[i], p.emd_samples, seed)
+                self._d0[i] = self._initial_emd[name]
             d = emd(x, self._target_np[i], p.emd_samples, seed)
         return {"emd": d, "emd_initial": self._d0[i], "normalized_emd": (self._d0[i] - d) / self._d0[i]}
 
