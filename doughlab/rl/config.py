@@ -56,7 +56,7 @@ class SACConfig:
     steps: int = BUDGETS["quick"]
     seed: int = 0
     n_envs: int = 2
-    vec_env: str = "subproc"
+    vec_env: str = "batched"
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     obs_points: int = 0
     obs_goal: int = 0
@@ -157,7 +157,7 @@ def sac_config(preset: str = "quick", encoder: str = "pointnet2", **overrides: A
     steps, 0.5 updates per step, initial entropy coefficient 0.1, budget 500 steps; ``quick``: 2
     subprocess envs, clouds subsampled to 256 + 256 points, batch 64, 0.5 updates per step, 500 warm-up
     steps, initial entropy coefficient 0.1, budget 5,000 steps; ``paper``: PL's values (batch 256, 2,500
-    warm-up, 1 update per step, SB3's automatic entropy from 1.0), 8 envs, 1M steps, a 1M-transition
+    warm-up, 1 update per step, SB3's automatic entropy from 1.0), 8 batched scenes, 1M steps, a 1M-transition
     buffer stored as float16 (18.5 GB). Every preset trains on all 125 training configurations.
     """
     _check_preset(preset)
@@ -168,11 +168,11 @@ def sac_config(preset: str = "quick", encoder: str = "pointnet2", **overrides: A
                     updates_per_step=0.5, buffer_size=10_000, eval_every=0, eval_configs=2, ckpt_every=250,
                     learning_rate=1e-3, ent_coef="auto_0.1")
     elif preset == "quick":
-        base.update(n_envs=2, vec_env="subproc", obs_points=256, obs_goal=256, batch_size=64,
+        base.update(n_envs=2, vec_env="batched", obs_points=256, obs_goal=256, batch_size=64,
                     learning_starts=500, updates_per_step=0.5, buffer_size=100_000, eval_every=2500,
                     ckpt_every=1000, ent_coef="auto_0.1")
     else:
-        base.update(n_envs=8, vec_env="subproc", batch_size=256, learning_starts=2500, updates_per_step=1.0,
+        base.update(n_envs=8, vec_env="batched", batch_size=256, learning_starts=2500, updates_per_step=1.0,
                     buffer_size=1_000_000, buffer_dtype="float16", eval_every=50_000, ckpt_every=50_000,
                     device="auto")
     unknown = set(overrides) - {f.name for f in dataclasses.fields(SACConfig)}
