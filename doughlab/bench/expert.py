@@ -4,17 +4,21 @@ For each of ``configs`` training configurations (spread over the 125) it optimis
 warm start and from zero actions for ``iterations`` Adam steps, scoring the best plan in the env
 every ``score_every`` iterations. Reported: seconds per demonstration, mean scores, and for each
 configuration the first iteration at which each initialisation reaches the *warm start's final score*
-(None if never) — the iterations the warm start saves.
+(None if never) — the iterations the warm start saves. With ``--batch B`` (:func:`run_batch_bench`) it
+measures the batched expert instead: seconds per demonstration and scores, batched vs one at a time.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from doughlab.expert.batch import optimize_batch
 from doughlab.expert.optimize import expert_settings, optimize_actions
 from doughlab.tasks import get_preset, train_configs
 
@@ -49,3 +53,78 @@ def run_expert_bench(preset: str = "tiny", configs: int = 4, iterations: int | N
             "score_mean_zero_init": mean("zero", "score"), "warm_start_score_mean": mean("scripted", "init_score"),
             "zero_reached_warm_final": sum(r["iterations_to_warm_final"]["zero"] is not None for r in rows),
             "rows": rows}
+
+
+def _spread(n: int) -> list:
+    pool = train_configs()
+    return [pool[i] for i in np.linspace(0, len(pool) - 1, n).round().astype(int)]
+
+
+def _write(path, result: dict) -> None:
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2))
+
+
+def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iterations: int | None = None,
+                    score_every: int | None = None, lr: float | None = None, sequential: bool = True,
+                    json_path: str | Path | None = None) -> dict:
+    """The batched expert against one configuration at a time, same warm start and iterations.
+
+    ``configs`` training configurations (spread over the 125) are optimised ``batch`` at a time by
+    :func:`~doughlab.expert.optimize_batch`; with ``sequential`` also one at a time by
+    :func:`~doughlab.expert.optimize_actions`. ``seconds_per_demo``: wall seconds of this one-core
+    process per demonstration (optimisation and scoring, as ``demos generate`` spends them before the
+    replay); ``cpu_seconds_per_demo``: the process's CPU seconds (less sensitive to a loaded machine).
+    The JSON at ``json_path`` is rewritten after every scoring, so an interrupted run keeps its curve.
+    """
+    if batch < 1 or configs < 1:
+        raise ValueError(f"batch and configs must be ≥ 1, got batch={batch}, configs={configs}")
+    torch.set_num_threads(1)
+    p = get_preset(preset)
+    s = expert_settings(p, iterations=iterations, lr=lr, score_every=score_every)
+    chosen = _spread(configs)
+    rows = [{"config": c.name, "batched": {"score_curve": []}} for c in chosen]
+    result = {"preset": p.name, "iterations": s.iterations, "lr": s.lr, "score_every": s.score_every,
+              "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,
+              "complete": False}
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    for start in range(0, len(chosen), batch):
+        group = chosen[start:start + batch]
+
+        def progress(it, losses, scores, start=start):
+            if scores is not None:
+                for b, sc in enumerate(scores):
+                    rows[start + b]["batched"]["score_curve"].append((it, float(sc)))
+                _write(json_path, result)
+
+        for b, r in enumerate(optimize_batch(group, p, s, callback=progress)):
+            rows[start + b]["batched"] = {"score": r.score, "init_score": r.init_score, "best_iteration":
+                                          r.best_iteration, "best_loss": r.best_loss, "loss_curve": r.loss_curve,
+                                          "score_curve": [(0, r.init_score), *r.score_curve]}
+    result["seconds_per_demo"] = (time.perf_counter() - t_wall) / len(chosen)
+    result["cpu_seconds_per_demo"] = (time.process_time() - t_cpu) / len(chosen)
+    result["score_mean"] = float(np.mean([r["batched"]["score"] for r in rows]))
+    curves = np.array([[sc for _, sc in r["batched"]["score_curve"]] for r in rows])
+    its = [it for it, _ in rows[0]["batched"]["score_curve"]]
+    result["mean_score_curve"] = [(it, float(v)) for it, v in zip(its, curves.mean(0), strict=True)]
+    result["mean_best_so_far_curve"] = [(it, float(v)) for it, v in
+                                        zip(its, np.maximum.accumulate(curves, axis=1).mean(0), strict=True)]
+    _write(json_path, result)
+    if sequential:
+        t_wall, t_cpu = time.perf_counter(), time.process_time()
+        for row, cfg in zip(rows, chosen, strict=True):
+            r = optimize_actions(cfg, p, s)
+            row["one_at_a_time"] = {"score": r.score, "init_score": r.init_score, "best_iteration": r.best_iteration,
+                                    "best_loss": r.best_loss, "loss_curve": r.loss_curve,
+                                    "score_curve": [(0, r.init_score), *r.score_curve]}
+            row["score_diff"] = row["batched"]["score"] - r.score
+            row["first_loss_rel_diff"] = abs(row["batched"]["loss_curve"][0] - r.loss_curve[0]) / r.loss_curve[0]
+        result["seconds_per_demo_one_at_a_time"] = (time.perf_counter() - t_wall) / len(chosen)
+        result["cpu_seconds_per_demo_one_at_a_time"] = (time.process_time() - t_cpu) / len(chosen)
+        result["score_mean_one_at_a_time"] = float(np.mean([r["one_at_a_time"]["score"] for r in rows]))
+        result["score_max_abs_diff"] = float(max(abs(r["score_diff"]) for r in rows))
+    result["complete"] = True
+    _write(json_path, result)
+    return result

@@ -41,11 +41,24 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
+           batch: int = typer.Option(None, help="batched expert: B configurations per batched simulation"),
+           sequential: bool = typer.Option(True, help="with --batch: also run one at a time and compare"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
-    """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init."""
+    """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
+
+    With --batch B: the batched expert, seconds per demo and scores, batched vs one at a time."""
     import json
 
-    from doughlab.bench.expert import run_expert_bench
+    from doughlab.bench.expert import run_batch_bench, run_expert_bench
+
+    if batch is not None:
+        if batch < 1:
+            typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
+            raise typer.Exit(2)
+        result = run_batch_bench(preset, configs, batch, iterations, score_every, lr, sequential, json_path)
+        print_table("doughlab bench expert --batch", {k: v for k, v in result.items()
+                                                       if not isinstance(v, list | dict)})
+        return
 
     result = run_expert_bench(preset, configs, iterations, score_every, lr)
     if json_path:

@@ -75,13 +75,18 @@ def generate(
     iterations: int = typer.Option(None, help="expert Adam iterations (default: the preset's)"),
     lr: float = typer.Option(None, help="expert learning rate (default: the preset's)"),
     init: str = typer.Option(None, help="expert warm start: scripted | zero"),
+    batch: int = typer.Option(1, help="demonstrations optimised together in one batched simulation per task"),
 ) -> None:
     """Generate expert demonstrations by trajectory optimisation (resumable; skips finished episodes)."""
     from doughlab.data.demos import generate_demos
     from doughlab.expert import expert_settings
 
     settings = expert_settings(preset, iterations=iterations, lr=lr, init=init)
-    summary = generate_demos(out, preset, split, episodes, workers, executor, address, seed, settings)
+    if batch < 1:
+        typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
+        raise typer.Exit(2)
+    summary = generate_demos(out, preset, split, episodes, workers, executor, address, seed, settings,
+                             batch=batch)
     typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "written", "skipped",
                                                     "expert_score_mean", "wall_s") if k in summary}, indent=2))
     if summary.get("failed"):

@@ -13,7 +13,7 @@ from dataclasses import asdict
 import numpy as np
 
 from doughlab.data.generate import EpisodeResult, Job, generate_episodes, job_fingerprint
-from doughlab.expert import DemoSpec, ExpertSettings, expert_settings, make_demo
+from doughlab.expert import DemoSpec, ExpertSettings, expert_settings, make_demo, make_demos
 from doughlab.parallel import make_executor
 from doughlab.tasks import configs_for_split, get_preset
 
@@ -41,13 +41,21 @@ def demo_episode(job: Job) -> EpisodeResult:
     return EpisodeResult(arrays=arrays, meta=meta)
 
 
+def demo_batch(jobs: list[Job]) -> list[EpisodeResult]:
+    """Worker side: B demonstrations optimised together in one batched simulation."""
+    return [EpisodeResult(arrays=a, meta=m) for a, m in make_demos([job.args for job in jobs])]
+
+
 def generate_demos(out: str | os.PathLike, preset: str = "quick", split: str = "train", episodes: int = 150,
                    workers: int | None = None, executor: str = "local", address: str | None = None,
                    seed: int = 0, settings: ExpertSettings | None = None, progress: bool = True,
-                   overwrite: bool = False) -> dict:
-    """Generate (or resume) a demonstration store at ``out``; returns the generation summary."""
+                   overwrite: bool = False, batch: int = 1) -> dict:
+    """Generate (or resume) a demonstration store at ``out``; returns the generation summary.
+
+    ``batch``: demonstrations per executor task, optimised together in one batched simulation."""
     jobs = demo_jobs(preset, split, episodes, seed, settings)
     attrs = {"preset": get_preset(preset).name, "split": split, "seed": seed,
              "settings": asdict(jobs[0].args.settings)}
     with make_executor(executor, workers=workers, address=address) as ex:
-        return generate_episodes(out, jobs, demo_episode, ex, progress=progress, attrs=attrs, overwrite=overwrite)
+        return generate_episodes(out, jobs, demo_episode, ex, progress=progress, attrs=attrs, overwrite=overwrite,
+                                 batch=batch, batch_fn=demo_batch if batch > 1 else None)

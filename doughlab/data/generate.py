@@ -7,6 +7,10 @@ tasks). :func:`generate_episodes` skips jobs whose key is already stored, runs t
 the store has one writer. With ``ordered=True`` (the default) results are committed in job order, holding
 back ones that finish early, so a dataset is identical — episode order included — whatever the executor,
 the number of workers, or how many times the run was interrupted and resumed.
+
+With ``batch=B`` and a ``batch_fn(jobs) -> list[EpisodeResult]``, each executor task is B consecutive
+jobs (e.g. B demonstrations optimised in one batched simulation); the episodes are still committed,
+skipped on resume and reported one at a time.
 """
 
 from __future__ import annotations
@@ -83,6 +87,42 @@ def _run_job(payload: tuple[Callable[[Job], Any], Job]) -> tuple[bool, Any, dict
     return ok, out, prov
 
 
+def _run_batch(payload: tuple[Callable[[list[Job]], list[Any]], list[Job]]) -> list[tuple[bool, Any, dict]]:
+    """Worker side: run B jobs in one call; a failure fails each of them with the same message."""
+    import traceback
+
+    batch_fn, jobs = payload
+    t0 = time.perf_counter()
+    try:
+        results = list(batch_fn(jobs))
+        if len(results) != len(jobs):
+            raise ValueError(f"batch_fn returned {len(results)} results for {len(jobs)} jobs")
+        outs = []
+        for res in results:
+            if isinstance(res, tuple) and len(res) == 2:
+                res = EpisodeResult(arrays=res[0], meta=res[1])
+            if not isinstance(res, EpisodeResult):
+                raise TypeError("batch_fn must return EpisodeResults (or (arrays, meta) pairs), "
+                                f"got {type(res).__name__}")
+            outs.append((True, res))
+    except Exception as e:  # noqa: BLE001 - reported per episode
+        outs = [(False, (f"{type(e).__name__}: {e}", traceback.format_exc()))] * len(jobs)
+    prov = {"wall_s": round((time.perf_counter() - t0) / len(jobs), 4), "batch": len(jobs),
+            "host": socket.gethostname(), "pid": os.getpid()}
+    return [(ok, out, prov) for ok, out in outs]
+
+
+def _outcomes(ex: Executor, todo: list[Job], episode_fn: Callable, batch_fn: Callable | None, batch: int):
+    """(position in todo, outcome) per job as tasks finish: one job per task, or ``batch`` jobs per task."""
+    if batch_fn is None or batch == 1:
+        yield from ex.imap_unordered(_run_job, [(episode_fn, job) for job in todo])
+        return
+    starts = list(range(0, len(todo), batch))
+    for i, outcomes in ex.imap_unordered(_run_batch, [(batch_fn, todo[s:s + batch]) for s in starts]):
+        for k, outcome in enumerate(outcomes):
+            yield starts[i] + k, outcome
+
+
 def generate_episodes(
     store_path: str | os.PathLike,
     jobs: Iterable[Job],
@@ -94,6 +134,8 @@ def generate_episodes(
     on_error: Literal["raise", "skip"] = "raise",
     overwrite: bool = False,
     attrs: dict[str, Any] | None = None,
+    batch: int = 1,
+    batch_fn: Callable[[list[Job]], list[EpisodeResult]] | None = None,
 ) -> dict[str, Any]:
     """Generate the episodes of ``jobs`` not yet in the store at ``store_path``; return a summary.
 
@@ -104,6 +146,8 @@ def generate_episodes(
     ``on_error``: ``"raise"`` stops at the first failing episode (finished ones stay stored) with
     :class:`GenerationError`; ``"skip"`` goes on and lists failures in the summary (a rerun retries them).
     ``overwrite``: start a fresh store instead of resuming. ``attrs``: store-level attributes to record.
+    ``batch``, ``batch_fn``: run B jobs per executor task through ``batch_fn(jobs)`` (B results, in order);
+    ``episode_fn`` is then unused except with ``batch=1`` or no ``batch_fn``.
 
     Summary keys: ``store, jobs, skipped, written, failed`` (key -> message), ``episodes, steps,
     expert_score_mean`` (whole store), ``wall_s``.
@@ -120,6 +164,10 @@ def generate_episodes(
         seen.add(job.key)
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+    if int(batch) != batch or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch}")
+    if batch > 1 and batch_fn is None:
+        raise ValueError("batch > 1 needs a batch_fn(jobs) that runs the jobs of one task together")
 
     t_start = time.perf_counter()
     with DemoStore(store_path, "w" if overwrite else "a") as store:
@@ -161,7 +209,7 @@ def generate_episodes(
         own = executor is None
         ex = executor if executor is not None else make_executor("local", workers=1)
         try:
-            for pos, outcome in ex.imap_unordered(_run_job, [(episode_fn, job) for job in todo]):
+            for pos, outcome in _outcomes(ex, todo, episode_fn, batch_fn, int(batch)):
                 ok, out, _ = outcome
                 bar.update(1)
                 if not ok:

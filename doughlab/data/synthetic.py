@@ -72,3 +72,8 @@ def synthetic_episode(job: Job) -> EpisodeResult:
         "seed": int(a["seed"]),
     }
     return EpisodeResult(arrays=arrays, meta=meta)
+
+
+def synthetic_batch(jobs: list[Job]) -> list[EpisodeResult]:
+    """:func:`synthetic_episode` of several jobs in one call (the batched path); any failure fails them all."""
+    return [synthetic_episode(job) for job in jobs]

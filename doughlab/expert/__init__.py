@@ -1,6 +1,7 @@
 """Experts by trajectory optimisation through the differentiable simulator (and the scripted warm start)."""
 
-from doughlab.expert.demo import DemoSpec, make_demo, replay
+from doughlab.expert.batch import BatchRollout, BatchScorer, optimize_batch
+from doughlab.expert.demo import DemoSpec, make_demo, make_demos, replay
 from doughlab.expert.optimize import (
     EXPERT_SETTINGS,
     ExpertResult,
@@ -10,5 +11,5 @@ from doughlab.expert.optimize import (
     optimize_actions,
 )
 
-__all__ = ["EXPERT_SETTINGS", "DemoSpec", "ExpertResult", "ExpertSettings", "env_score", "expert_settings",
-           "make_demo", "optimize_actions", "replay"]
+__all__ = ["EXPERT_SETTINGS", "BatchRollout", "BatchScorer", "DemoSpec", "ExpertResult", "ExpertSettings",
+           "env_score", "expert_settings", "make_demo", "make_demos", "optimize_actions", "optimize_batch", "replay"]

@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from doughlab.expert.optimize import ExpertSettings, optimize_actions
+from doughlab.expert.batch import optimize_batch
+from doughlab.expert.optimize import ExpertResult, ExpertSettings, optimize_actions
 from doughlab.tasks import load_config
 
 
@@ -47,17 +48,37 @@ def replay(config, actions: np.ndarray, preset: str, seed: int = 0, render: bool
     return {k: np.stack(v) for k, v in rec.items()}, info, frames
 
 
-def make_demo(spec: DemoSpec) -> tuple[dict[str, np.ndarray], dict]:
-    """Optimise and replay one demonstration (a picklable top-level function for the executors)."""
-    import torch
-
-    torch.set_num_threads(1)
+def _record(spec: DemoSpec, result: ExpertResult, batch: int = 1) -> tuple[dict[str, np.ndarray], dict]:
     cfg = load_config(spec.config)
-    result = optimize_actions(cfg, spec.preset, spec.settings, final_score=False)
     arrays, info, _ = replay(cfg, result.actions, spec.preset, seed=spec.seed)
     meta = {"config": cfg.to_dict(), "config_name": cfg.name, "seed": spec.seed, "preset": spec.preset,
             "expert_score": float(info["normalized_emd"]), "init_score": result.init_score,
             "loss_curve": result.loss_curve, "best_loss": result.best_loss, "best_iteration": result.best_iteration,
             "score_curve": [list(p) for p in result.score_curve], "settings": asdict(spec.settings),
-            "optimize_seconds": round(result.seconds, 3)}
+            "optimize_seconds": round(result.seconds, 3), "batch": batch}
     return arrays, meta
+
+
+def make_demo(spec: DemoSpec) -> tuple[dict[str, np.ndarray], dict]:
+    """Optimise and replay one demonstration (a picklable top-level function for the executors)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return _record(spec, optimize_actions(load_config(spec.config), spec.preset, spec.settings, final_score=False))
+
+
+def make_demos(specs: list[DemoSpec]) -> list[tuple[dict[str, np.ndarray], dict]]:
+    """Optimise B demonstrations at once in one batched simulation (:func:`optimize_batch`), then replay each.
+
+    All specs must share preset and settings. ``meta["optimize_seconds"]`` is the batch's time / B.
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    if not specs:
+        return []
+    if len({(s.preset, s.settings) for s in specs}) != 1:
+        raise ValueError("a batch of demonstrations must share one preset and one set of expert settings")
+    results = optimize_batch([load_config(s.config) for s in specs], specs[0].preset, specs[0].settings,
+                             final_score=False)
+    return [_record(s, r, len(specs)) for s, r in zip(specs, results, strict=True)]

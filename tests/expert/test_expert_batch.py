@@ -1,0 +1,81 @@
+"""The batched expert: B configurations in one batched simulation equal B one-at-a-time optimisations.
+
+Tolerances: the batched losses are bit-identical to the single scene's; the batched gradients differ from
+the single scene's by float32 rounding (≤ 4e-6 on entries of magnitude ~50, i.e. ~1e-7 relative: torch
+reduces the batched roller kinematics in another order). The optimisation amplifies such differences:
+measured at tiny, lr 0.1, a 1e-7 relative change of the warm start moves a configuration's score after
+12 iterations by up to 0.04 in the one-at-a-time expert itself, while after 3 iterations the batched and
+one-at-a-time scores agree to ~1e-5. So the test runs 3 iterations and asks for per-scene losses within
+1e-3 relative and scores within 2e-3 — far below any difference between configurations or settings.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from doughlab.expert import BatchRollout, BatchScorer, ExpertSettings, env_score, optimize_actions, optimize_batch
+from doughlab.expert.batch import _clip_per_scene
+from doughlab.tasks import Rollout, scripted_actions, train_configs
+
+CFGS = [train_configs()[i] for i in (0, 62, 124)]
+SETTINGS = ExpertSettings(iterations=3, lr=0.1, score_every=1, select="score")
+
+
+def test_batch_scorer_is_the_env_score():
+    plans = np.stack([scripted_actions(c, "tiny") for c in CFGS])
+    plans[1] = np.clip(plans[1] + 0.3, -1, 1)  # a different plan per scene
+    got = BatchScorer(CFGS, "tiny").scores(plans)
+    want = [env_score(c, plans[b], "tiny") for b, c in enumerate(CFGS)]
+    assert got == pytest.approx(want, abs=1e-9)
+    assert len(set(np.round(got, 3))) == 3  # three different scenes, three different scores
+
+
+def test_batch_losses_and_gradients_are_the_single_scenes():
+    plans = torch.tensor(np.stack([scripted_actions(c, "tiny") for c in CFGS]), dtype=torch.float32,
+                         requires_grad=True)
+    losses = BatchRollout(CFGS, "tiny").losses(plans)
+    losses.sum().backward()
+    for b, c in enumerate(CFGS):
+        a = plans.detach()[b].clone().requires_grad_(True)
+        loss = Rollout(c, "tiny", device="cpu").loss(a)
+        loss.backward()
+        assert float(losses[b].detach()) == pytest.approx(float(loss.detach()), rel=1e-6)
+        assert torch.allclose(plans.grad[b], a.grad, rtol=1e-5, atol=1e-5 * float(a.grad.abs().max()))
+        assert float(a.grad.abs().max()) > 1.0  # a real gradient
+
+
+def test_batched_expert_equals_one_at_a_time():
+    batched = optimize_batch(CFGS, "tiny", SETTINGS)
+    for c, rb in zip(CFGS, batched, strict=True):
+        rs = optimize_actions(c, "tiny", SETTINGS)
+        assert len(rb.loss_curve) == len(rs.loss_curve) == 4
+        assert rb.loss_curve == pytest.approx(rs.loss_curve, rel=1e-3)
+        assert rb.init_score == pytest.approx(rs.init_score, abs=1e-9)
+        assert [s for _, s in rb.score_curve] == pytest.approx([s for _, s in rs.score_curve], abs=2e-3)
+        assert rb.score == pytest.approx(rs.score, abs=2e-3)
+        # per-scene bookkeeping: the best scored iterate of this scene, its loss, its plan
+        assert rb.score == max(s for _, s in [(0, rb.init_score), *rb.score_curve])
+        assert rb.best_loss == rb.loss_curve[rb.best_iteration]
+        assert np.abs(rb.actions).max() <= 1.0
+    assert min(r.loss_curve[-1] - r.loss_curve[0] for r in batched) < -1.0  # it optimised
+
+
+def test_batched_select_by_loss_scores_the_lowest_loss_plan():
+    rs = optimize_batch(CFGS[:2], "tiny", ExpertSettings(iterations=2, lr=0.1))
+    for c, r in zip(CFGS[:2], rs, strict=True):
+        assert r.best_loss == min(r.loss_curve)
+        assert r.score == pytest.approx(env_score(c, r.actions, "tiny"), abs=1e-6)
+
+
+def test_gradient_clipping_is_per_scene():
+    g = torch.tensor([[[3.0, 4.0, 0.0]], [[0.3, 0.4, 0.0]]])  # norms 5 and 0.5
+    _clip_per_scene(g, 1.0)
+    assert torch.allclose(g[0].norm(), torch.tensor(1.0), atol=1e-5)  # clipped
+    assert torch.allclose(g[1], torch.tensor([[0.3, 0.4, 0.0]]))     # left alone
+
+
+def test_bad_batch_input_is_refused():
+    with pytest.raises(ValueError, match="at least one configuration"):
+        optimize_batch([], "tiny", SETTINGS)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        BatchScorer(CFGS[:2], "tiny").scores(np.zeros((3, 10, 3)))
