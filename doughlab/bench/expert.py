@@ -90,6 +90,7 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
               "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,
               "complete": False}
     t_wall, t_cpu = time.perf_counter(), time.process_time()
+    timings: dict[str, float] = {}
     for start in range(0, len(chosen), batch):
         group = chosen[start:start + batch]
 
@@ -99,12 +100,18 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
                     rows[start + b]["batched"]["score_curve"].append((it, float(sc)))
                 _write(json_path, result)
 
-        for b, r in enumerate(optimize_batch(group, p, s, callback=progress)):
+        for b, r in enumerate(optimize_batch(group, p, s, callback=progress, timings=timings)):
             rows[start + b]["batched"] = {"score": r.score, "init_score": r.init_score, "best_iteration":
                                           r.best_iteration, "best_loss": r.best_loss, "loss_curve": r.loss_curve,
                                           "score_curve": [(0, r.init_score), *r.score_curve]}
     result["seconds_per_demo"] = (time.perf_counter() - t_wall) / len(chosen)
     result["cpu_seconds_per_demo"] = (time.process_time() - t_cpu) / len(chosen)
+    n = len(chosen)
+    result["phase_seconds_per_demo"] = {k: v / n for k, v in timings.items()}
+    n_scores = len(rows[0]["batched"]["score_curve"])  # the warm start's and each scored iterate's
+    result["seconds_per_iteration_per_demo"] = sum(timings.get(k, 0.0) for k in ("forward", "loss", "backward")) \
+        / n / max(s.iterations, 1)
+    result["seconds_per_scoring_per_demo"] = timings.get("score", 0.0) / n / n_scores
     result["score_mean"] = float(np.mean([r["batched"]["score"] for r in rows]))
     curves = np.array([[sc for _, sc in r["batched"]["score_curve"]] for r in rows])
     its = [it for it, _ in rows[0]["batched"]["score_curve"]]

@@ -73,17 +73,24 @@ class BatchRollout(_BatchScenes):
         super().__init__(configs, p, p.opt_softness, device, dtype)
         self.targets = [TorchTarget.build(c, p, self.dtype, self.device) for c in self.configs]
 
-    def losses(self, actions: torch.Tensor) -> torch.Tensor:
-        """Per-scene episode loss Σ_{t=1..T} L_task (B,) of actions (B,T,3) (differentiable)."""
+    def losses(self, actions: torch.Tensor, timings: dict[str, float] | None = None) -> torch.Tensor:
+        """Per-scene episode loss Σ_{t=1..T} L_task (B,) of actions (B,T,3) (differentiable).
+
+        ``timings``: adds the seconds spent in the simulation (``forward``) and the loss (``loss``)."""
         from doughlab.sim import simulate
 
         self._check(actions)
+        t0 = time.perf_counter()
         pos, quat = self.poses(actions)
         xs = simulate(self.sim, self.state0, pos[:, :, None], quat[:, :, None])  # (T+1,B,N,3)
+        t1 = time.perf_counter()
         S = self.preset.substeps
         tp, tq = pos[::S], quat[::S]
         out = [state_loss(xs[:, b], tp[:, b], tq[:, b], self.targets[b], self.preset)["loss"][1:].sum()
                for b in range(self.B)]
+        if timings is not None:
+            timings["forward"] = timings.get("forward", 0.0) + t1 - t0
+            timings["loss"] = timings.get("loss", 0.0) + time.perf_counter() - t1
         return torch.stack(out).to(actions.dtype)
 
 
@@ -129,13 +136,17 @@ def _clip_per_scene(grad: torch.Tensor, max_norm: float) -> None:
 def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Preset = "quick",
                    settings: ExpertSettings | None = None, device: str | None = "cpu",
                    final_score: bool = True,
-                   callback: Callable[[int, np.ndarray, np.ndarray | None], None] | None = None) -> list[ExpertResult]:
+                   callback: Callable[[int, np.ndarray, np.ndarray | None], None] | None = None,
+                   timings: dict[str, float] | None = None) -> list[ExpertResult]:
     """Optimise the action sequences of B configurations at once; one :class:`ExpertResult` per configuration.
 
     The same algorithm as :func:`~doughlab.expert.optimize_actions`, per scene: Adam, clip to [−1, 1],
     best iterate by loss or by env score. ``seconds`` of each result is the batch's wall time / B.
     ``callback(iteration, losses (B,), scores (B,) or None)`` is called after every iteration's bookkeeping.
+    ``timings``: a dict that gets the batch's seconds by phase: ``setup`` (building the simulators),
+    ``forward`` (simulation), ``loss``, ``backward`` (loss + simulation adjoints), ``score`` (env scoring).
     """
+    tm = timings if timings is not None else {}
     p = get_preset(preset)
     s = settings or expert_settings(p)
     if s.select not in ("loss", "score"):
@@ -149,12 +160,20 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
     opt = torch.optim.Adam([actions], lr=s.lr)
     curves: list[list[float]] = [[] for _ in range(B)]
     best_loss, best_it, best = np.full(B, np.inf), np.full(B, -1), a0.copy()
-    init_score = scorer.scores(a0)
+    tm["setup"] = tm.get("setup", 0.0) + time.perf_counter() - t0
+
+    def score(plans: np.ndarray) -> np.ndarray:
+        ts = time.perf_counter()
+        out = scorer.scores(plans)
+        tm["score"] = tm.get("score", 0.0) + time.perf_counter() - ts
+        return out
+
+    init_score = score(a0)
     scores: list[list[tuple[int, float]]] = [[] for _ in range(B)]
     best_score, best_score_it, best_by_score = init_score.copy(), np.zeros(B, dtype=int), a0.copy()
     for it in range(s.iterations + 1):
         opt.zero_grad()
-        losses = rollout.losses(actions)
+        losses = rollout.losses(actions, tm)
         values = losses.detach().cpu().numpy().astype(float)
         bad = ~np.isfinite(values)
         if bad.any():
@@ -167,7 +186,7 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
                 best_loss[b], best_it[b], best[b] = values[b], it, current[b]
         sc = None
         if s.score_every and it > 0 and (it % s.score_every == 0 or it == s.iterations):
-            sc = scorer.scores(current if s.select == "score" else best)
+            sc = score(current if s.select == "score" else best)
             for b in range(B):
                 scores[b].append((it, float(sc[b])))
                 if s.select == "score" and sc[b] > best_score[b]:
@@ -176,7 +195,9 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
             callback(it, values, sc)
         if it == s.iterations:
             break
+        tb = time.perf_counter()
         losses.sum().backward()
+        tm["backward"] = tm.get("backward", 0.0) + time.perf_counter() - tb
         finite = torch.isfinite(actions.grad).flatten(1).all(1)
         if not finite.all():
             raise FloatingPointError(f"expert gradient is not finite at iteration {it} for "
@@ -190,7 +211,7 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
         best, best_it, final = best_by_score, best_score_it, best_score
         best_loss = np.array([curves[b][best_it[b]] for b in range(B)])
     elif final_score:
-        final = scorer.scores(best)
+        final = score(best)
         for b in range(B):
             scores[b].append((s.iterations, float(final[b])))
     else:

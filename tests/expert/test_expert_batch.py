@@ -61,7 +61,10 @@ def test_batched_expert_equals_one_at_a_time():
 
 
 def test_batched_select_by_loss_scores_the_lowest_loss_plan():
-    rs = optimize_batch(CFGS[:2], "tiny", ExpertSettings(iterations=2, lr=0.1))
+    timings = {}
+    rs = optimize_batch(CFGS[:2], "tiny", ExpertSettings(iterations=2, lr=0.1), timings=timings)
+    assert set(timings) == {"setup", "forward", "loss", "backward", "score"}
+    assert all(v > 0 for v in timings.values()) and sum(timings.values()) <= 2 * rs[0].seconds + 1e-6
     for c, r in zip(CFGS[:2], rs, strict=True):
         assert r.best_loss == min(r.loss_curve)
         assert r.score == pytest.approx(env_score(c, r.actions, "tiny"), abs=1e-6)
