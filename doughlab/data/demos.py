@@ -1,21 +1,30 @@
 """Expert demonstration datasets: which episodes to make, and making them (resumable, parallel).
 
-Episode ``i`` of a run with seed ``s`` uses the configuration ``split[rng(s, i).integers(len(split))]``
-(uniform over the split, independent of how many episodes are asked for, so growing a dataset keeps
-its first episodes) and is stored under the key ``ep_{i:05d}``.
+Coverage first: with ``n`` configurations in the split, episode ``i`` of a run with seed ``s`` uses
+configuration ``perm(s, i // n)[i % n]``, a seeded permutation per round. The first ``n`` episodes show every
+configuration once, the next ``n`` every one again (with another env sampling seed), and so on; a prefix of a
+dataset is a dataset (growing it keeps its first episodes) and is spread over the whole split. Each episode is
+stored under the key ``ep_{i:05d}`` and has its own env seed ``s·100003 + i`` (the camera's point resampling).
+
+With ``settings.iterations == 0`` the expert's plan *is* its warm start (the scripted press-and-roll plan when
+``init="scripted"``): :func:`demo_episode` then replays it without running the optimiser's scoring rollouts
+(same arrays, one env rollout per episode) — the cheap testbed of README "Observation and action settings".
 """
 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import asdict
 
 import numpy as np
 
 from doughlab.data.generate import EpisodeResult, Job, generate_episodes, job_fingerprint
 from doughlab.expert import DemoSpec, ExpertSettings, expert_settings, make_demo
+from doughlab.expert.demo import replay
+from doughlab.expert.optimize import initial_actions
 from doughlab.parallel import make_executor
-from doughlab.tasks import configs_for_split, get_preset
+from doughlab.tasks import configs_for_split, get_preset, load_config
 
 
 def demo_jobs(preset: str, split: str = "train", episodes: int = 150, seed: int = 0,
@@ -28,17 +37,47 @@ def demo_jobs(preset: str, split: str = "train", episodes: int = 150, seed: int 
     configs = configs_for_split(split)  # type: ignore[arg-type]
     jobs = []
     for i in range(episodes):
-        cfg = configs[int(np.random.default_rng([seed, i]).integers(len(configs)))]
+        cfg = configs[config_order(len(configs), i, seed)]
         spec = DemoSpec(preset=p.name, config=cfg.to_dict(), seed=seed * 100_003 + i, settings=settings)
         jobs.append(Job(key=f"ep_{i:05d}", args=spec,
                         fingerprint=job_fingerprint({"preset": p.summary(), "spec": asdict(spec)})))
     return jobs
 
 
+def config_order(n_configs: int, episode: int, seed: int = 0) -> int:
+    """Index of the configuration of ``episode``: round ``episode // n_configs`` is a permutation of all
+    ``n_configs`` configurations seeded by ``(seed, round)``, so every one appears before any repeats."""
+    if n_configs < 1:
+        raise ValueError(f"need at least one configuration, got {n_configs}")
+    rnd, pos = divmod(int(episode), int(n_configs))
+    return int(np.random.default_rng([seed, rnd, 7919]).permutation(n_configs)[pos])
+
+
 def demo_episode(job: Job) -> EpisodeResult:
     """Worker side: one demonstration (``job.args`` is a :class:`~doughlab.expert.DemoSpec`)."""
-    arrays, meta = make_demo(job.args)
+    spec = job.args
+    if spec.settings.iterations == 0:
+        arrays, meta = _warm_start_demo(spec)
+    else:
+        arrays, meta = make_demo(spec)
     return EpisodeResult(arrays=arrays, meta=meta)
+
+
+def _warm_start_demo(spec: DemoSpec) -> tuple[dict, dict]:
+    """A demonstration whose plan is the expert's warm start (0 optimiser iterations), replayed once."""
+    import torch
+
+    torch.set_num_threads(1)
+    cfg, p = load_config(spec.config), get_preset(spec.preset)
+    t0 = time.perf_counter()
+    plan = initial_actions(cfg, p, spec.settings.init).astype(np.float32)
+    arrays, info, _ = replay(cfg, plan, spec.preset, seed=spec.seed)
+    score = float(info["normalized_emd"])
+    meta = {"config": cfg.to_dict(), "config_name": cfg.name, "seed": spec.seed, "preset": spec.preset,
+            "expert_score": score, "init_score": score, "loss_curve": [], "best_loss": None, "best_iteration": 0,
+            "score_curve": [], "settings": asdict(spec.settings),
+            "optimize_seconds": round(time.perf_counter() - t0, 3)}
+    return arrays, meta
 
 
 def generate_demos(out: str | os.PathLike, preset: str = "quick", split: str = "train", episodes: int = 150,

@@ -2,8 +2,10 @@
 ``oracle``.
 
 - checkpoint: a directory written by ``Policy.save`` (or a training run's directory holding ``policy/``,
-  ``best/``, ``final/`` or ``last/``, first found); closed loop, one observation per step, batched with a leading
-  dimension of 1 (``policy.predict({k: v[None]})``); SAC checkpoints (kind ``sac``) load the same way.
+  ``best/``, ``final/`` or ``last/``, first found); closed loop through the policy's runner
+  (:class:`doughlab.policies.runner.PolicyRunner`: frame history, previous actions, action chunks re-planned
+  every ``execute`` steps; a single-frame policy is queried once per step with a batch of 1); SAC checkpoints
+  (kind ``sac``) load the same way.
 - ``expert``: per configuration, trajectory optimisation (:func:`doughlab.expert.optimize_actions`) and
   open-loop replay of its plan. With ``plan_cache`` (a demo store), a configuration that was demonstrated
   with the same preset and expert settings replays the stored plan instead of re-optimising (the
@@ -32,7 +34,8 @@ from doughlab.tasks import Preset, TaskConfig, scripted_actions
 SPECIAL_AGENTS = ("expert", "scripted", "noop", "oracle")
 CHECKPOINT_SUBDIRS = ("policy", "best", "final", "last")
 """Where a run directory's checkpoint is looked for: SAC's final actor (``policy/``; its ``best/`` is chosen on
-held-out configurations, monitoring only), BC/IBC's ``best/`` (validation action MSE), then others."""
+held-out configurations, monitoring only), BC/IBC's ``best/`` (closed-loop score on validation configurations, or
+validation action MSE), then others."""
 
 
 class AgentError(ValueError):
@@ -233,7 +236,9 @@ class ExpertAgent(PlanAgent):
 
 
 class PolicyAgent(Agent):
-    """A trained policy, closed loop: ``predict({k: v[None]})[0]`` per step (inference seeded per episode)."""
+    """A trained policy, closed loop through :class:`doughlab.policies.runner.PolicyRunner`: it keeps the
+    policy's frame history and previous actions and re-plans every ``setting.execute`` steps (every step for
+    a single-frame policy: ``predict({k: v[None]})[0]``); inference seeded per episode."""
 
     closed_loop = True
 
@@ -241,6 +246,7 @@ class PolicyAgent(Agent):
         import torch
 
         from doughlab.policies import load_policy
+        from doughlab.policies.runner import PolicyRunner
 
         kind = _checkpoint_kind(Path(spec.path))
         if kind == "sac":
@@ -248,24 +254,19 @@ class PolicyAgent(Agent):
         self.policy = load_policy(spec.path, map_location="cpu")
         self.policy.eval()
         self._torch = torch
-        import inspect
-
-        self._takes_generator = "generator" in inspect.signature(self.policy.predict).parameters
+        self.runner = PolicyRunner(self.policy)
         self.kind = kind
 
     def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
         super().reset(config, preset, seed)
-        self._gen = self._torch.Generator().manual_seed(int(seed))
+        self.runner.reset(self._torch.Generator().manual_seed(int(seed)))
+        self.info.update(setting=self.policy.setting.name)
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        batch = {k: np.asarray(v)[None] for k, v in obs.items()}
-        if self._takes_generator:
-            a = self.policy.predict(batch, generator=self._gen)
-        else:
-            a = self.policy.predict(batch)
-        a = np.asarray(a, dtype=np.float64).reshape(-1)
+        a = np.asarray(self.runner.act(obs), dtype=np.float64).reshape(-1)
         if a.shape != (3,):
             raise AgentError(f"policy {self.kind} returned an action of shape {a.shape}, expected (3,)")
+        self.info["replans"] = self.runner.replans
         return a
 
 

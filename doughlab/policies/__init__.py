@@ -1,8 +1,10 @@
 """Policies: explicit BC (MSE, Gaussian NLL) and implicit BC (energy model; DFO or Langevin inference).
 
-Common interface (``base.Policy``): ``predict(obs_batch) -> actions (B, A)``, ``loss(obs, action)``,
+Common interface (``base.Policy``): ``predict(obs_batch) -> actions (B, H·A)``, ``loss(obs, action)``,
 ``save(dir)`` and :func:`load_policy` ``(dir)``. Observations are vectors ``(B, D)`` or point-cloud dicts
-``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,7)}`` (PointNet++ or PointNet encoder).
+``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,7)}`` (PointNet++ or PointNet encoder), or windows of an
+observation/action setting (``policies.setting``, ``policies.processing``) run closed loop by
+``policies.runner.PolicyRunner``.
 """
 
 from doughlab.policies.base import (
@@ -25,6 +27,7 @@ from doughlab.policies.implicit import (
     info_nce_loss,
 )
 from doughlab.policies.presets import KINDS, PRESETS, default_config, encoder_config, make_policy
+from doughlab.policies.runner import PolicyRunner, rollout_scores
 from doughlab.policies.samplers import (
     DFOConfig,
     LangevinConfig,
@@ -33,9 +36,11 @@ from doughlab.policies.samplers import (
     langevin_sample,
     polynomial_schedule,
 )
+from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, Setting, SettingError, get_setting
 from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, build_policy, train
 
 __all__ = [
+    "DEFAULT_SETTING", "SETTINGS", "PolicyRunner", "Setting", "SettingError", "get_setting", "rollout_scores",
     "KINDS", "PRESETS", "ArrayDataset", "BCConfig", "BCPolicy", "CheckpointError", "DFOConfig", "DFOPolicy",
     "DFOPolicyConfig", "EncoderConfig", "EnergyConfig", "EnergyMLP", "GaussianBCPolicy", "LangevinConfig",
     "LangevinPolicy", "LangevinPolicyConfig", "Normalizer", "ObsSpec", "ObservationError", "PointCloudEncoder",

@@ -2,9 +2,12 @@
 
 A policy is an ``nn.Module`` that
 
-- ``predict(obs_batch) -> actions (B, A)``: numpy in → numpy out, torch in → torch out; accepts a
-  vector batch ``(B, D)`` or a point-cloud dict ``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,7)}``
-  (an unbatched observation gives an unbatched action);
+- ``predict(obs_batch) -> actions (B, H·A)``: numpy in → numpy out, torch in → torch out; accepts a
+  vector batch ``(B, D)`` or a point-cloud window of its setting (``policies.processing``; single-frame:
+  ``{"points": (B,N,3), "goal": (B,M,3), "tool": (B,7)}``); an unbatched observation gives an unbatched action.
+  ``self.setting`` is the observation/action setting (``policies.setting``), ``self.chunk`` = H the number of
+  actions it predicts per call, flattened row-major from ``(H, A)``: ``self.action_dim`` = H·A (what a head
+  outputs), ``self.env_action_dim`` = A. The closed-loop ``policies.runner.PolicyRunner`` executes them;
 - ``loss(obs, action) -> (loss, metrics)``: the training objective on a raw (unnormalized) batch;
 - ``save(dir)`` / :func:`load_policy` ``(dir)``: a checkpoint directory holding ``model.safetensors``
   (weights), ``config.json`` (format, version, kind, observation spec, hyper-parameters) and
@@ -12,9 +15,11 @@ A policy is an ``nn.Module`` that
   :class:`CheckpointError`.
 
 Normalization (:class:`Normalizer`): actions map to [−1, 1] with bounds = data min/max ± 5 % of the range
-(IBC); vector observations are standardized per dimension; point clouds (observed and goal) and the tool
-position are centred on the dataset's mean point and divided by one isotropic scale (geometry is kept),
-the tool's remaining entries (the quaternion) are left as they are.
+(IBC), computed per env action dimension over every step of every chunk and tiled H times (a chunk's actions
+share one scale; previous actions in the input use the same per-dimension bounds); vector observations are
+standardized per dimension; point clouds (observed and goal) and the tool position are centred on the dataset's
+mean point (in the setting's frame) and divided by one isotropic scale (geometry is kept), the tool's remaining
+entries (quaternion or cos/sin of the yaw) are left as they are.
 """
 
 from __future__ import annotations
@@ -31,7 +36,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from doughlab.policies import processing
 from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder, VectorEncoder
+from doughlab.policies.setting import SETTINGS, Setting, SettingError
 
 CHECKPOINT_FORMAT = "doughlab.policy"
 CHECKPOINT_VERSION = 1
@@ -55,7 +62,8 @@ class ObservationError(ValueError):
 class ObsSpec:
     """What a policy observes: ``kind="vector"`` with ``dim``, or ``kind="pointcloud"`` with cloud sizes.
 
-    Point-cloud encoders accept any cloud size; ``n_points``/``n_goal`` record what the data had.
+    Point-cloud encoders accept any cloud size; ``n_points``/``n_goal`` record what the data had, ``tool_dim``
+    the raw width of one frame's tool vector, ``frames`` k and ``prev_actions`` p the window (1 and 0: one frame).
     """
 
     kind: str
@@ -63,19 +71,27 @@ class ObsSpec:
     n_points: int = 0
     n_goal: int = 0
     tool_dim: int = 0
+    frames: int = 1
+    prev_actions: int = 0
 
     @staticmethod
     def from_sample(obs: Obs) -> ObsSpec:
-        """Spec of one *unbatched* observation (a dataset item's ``obs``)."""
+        """Spec of one *unbatched* observation (a dataset item's ``obs``): one frame, or a window with a frame
+        axis (``points (k,N,3)``, ``tool (k,T)``) and/or previous actions (``prev_action (p,A)``)."""
         if isinstance(obs, dict):
             missing = [k for k in POINT_KEYS if k not in obs]
             if missing:
                 raise ObservationError(f"point-cloud observation lacks keys {missing} (has {sorted(obs)})")
             p, g, t = (np.shape(obs[k]) for k in POINT_KEYS)
-            if len(p) != 2 or p[1] != 3 or len(g) != 2 or g[1] != 3 or len(t) != 1:
+            prev = np.shape(obs["prev_action"]) if "prev_action" in obs else (0, 0)
+            one = len(p) == 2 and p[1] == 3 and len(t) == 1
+            window = len(p) == 3 and p[2] == 3 and len(t) == 2 and t[0] == p[0]
+            if not (one or window) or len(g) != 2 or g[1] != 3 or len(prev) != 2:
                 raise ObservationError(f"point-cloud observation shapes points {p}, goal {g}, tool {t}; "
-                                       "expected (N,3), (M,3), (T,)")
-            return ObsSpec("pointcloud", n_points=p[0], n_goal=g[0], tool_dim=t[0])
+                                       "expected (N,3), (M,3), (T,) or a window (k,N,3), (M,3), (k,T)")
+            frames = 1 if one else p[0]
+            return ObsSpec("pointcloud", n_points=p[-2], n_goal=g[0], tool_dim=t[-1], frames=frames,
+                           prev_actions=prev[0])
         shape = np.shape(obs)
         if len(shape) != 1:
             raise ObservationError(f"vector observation must have shape (D,), got {shape}")
@@ -87,12 +103,14 @@ class ObsSpec:
             return False
         if self.kind == "vector":
             return self.dim == other.dim
-        return self.tool_dim == other.tool_dim
+        return (self.tool_dim, self.frames, self.prev_actions) == (other.tool_dim, other.frames, other.prev_actions)
 
     def describe(self) -> str:
         if self.kind == "vector":
             return f"vector observations of dimension {self.dim}"
-        return f"point clouds ({self.n_points} points, {self.n_goal} goal points, tool {self.tool_dim})"
+        window = f", {self.frames} frames, {self.prev_actions} previous actions" \
+            if (self.frames, self.prev_actions) != (1, 0) else ""
+        return f"point clouds ({self.n_points} points, {self.n_goal} goal points, tool {self.tool_dim}{window})"
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -117,16 +135,21 @@ class Normalizer(nn.Module):
 
     # -- construction -----------------------------------------------------------------------------
     @staticmethod
-    def compute(actions: Tensor, obs: Tensor | dict[str, Tensor], margin: float = 0.05) -> Normalizer:
-        """Statistics from actions ``(N, A)`` and observations ``(N, D)`` or a dict of ``(N, …)`` arrays."""
+    def compute(actions: Tensor, obs: Tensor | dict[str, Tensor], margin: float = 0.05, chunk: int = 1
+                ) -> Normalizer:
+        """Statistics from actions ``(N, H·A)`` (``chunk`` = H) and observations ``(N, D)`` or a dict of ``(N, …)``
+        arrays (point clouds: in the frame the policy sees them, :func:`processing.stats_view`)."""
         actions = torch.as_tensor(actions, dtype=torch.float64)
-        if actions.ndim != 2 or len(actions) == 0:
-            raise ValueError(f"need a non-empty (N, A) action array, got shape {tuple(actions.shape)}")
-        lo, hi = actions.amin(0), actions.amax(0)
+        if actions.ndim != 2 or len(actions) == 0 or actions.shape[1] % chunk:
+            raise ValueError(f"need a non-empty (N, H·A) action array with H = {chunk}, got shape "
+                             f"{tuple(actions.shape)}")
+        steps = actions.reshape(-1, actions.shape[1] // chunk)  # (N·H, A)
+        lo, hi = steps.amin(0), steps.amax(0)
         half = ((hi - lo) / 2).clamp_min(1e-3)  # a constant action dimension still gets a range
         mid = (hi + lo) / 2
         half = half * (1 + 2 * margin)  # ± margin of the full range on each side
-        stats: dict[str, Any] = {"action_low": (mid - half).tolist(), "action_high": (mid + half).tolist()}
+        stats: dict[str, Any] = {"action_low": (mid - half).repeat(chunk).tolist(),
+                                 "action_high": (mid + half).repeat(chunk).tolist()}
         if isinstance(obs, dict):
             pts = torch.as_tensor(obs["points"], dtype=torch.float64)  # (N, P, 3)
             center = pts.reshape(-1, 3).mean(0)
@@ -152,6 +175,12 @@ class Normalizer(nn.Module):
 
     def unnormalize_action(self, a: Tensor) -> Tensor:
         return (a + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+
+    def normalize_step_action(self, a: Tensor) -> Tensor:
+        """Single env actions ``(..., A)`` (e.g. previous actions) with the per-dimension bounds of one step."""
+        n = a.shape[-1]
+        lo, hi = self.action_low[:n], self.action_high[:n]
+        return 2 * (a - lo) / (hi - lo) - 1
 
     def normalize_obs(self, obs: Tensor | dict[str, Tensor]) -> Tensor | dict[str, Tensor]:
         if self.kind == "vector":
@@ -210,11 +239,25 @@ class Policy(nn.Module):
         if normalizer.kind != spec.kind:
             raise ValueError(f"normalizer is for {normalizer.kind} observations but the spec is {spec.kind}")
         self.spec, self.action_dim, self.normalizer, self.config = spec, action_dim, normalizer, config
+        self.setting: Setting = getattr(config, "setting", None) or SETTINGS["single-frame"]
+        self.chunk: int = self.setting.chunk
+        if action_dim % self.chunk:
+            raise SettingError(f"{action_dim}-d actions cannot be a chunk of {self.chunk} actions")
+        self.env_action_dim: int = action_dim // self.chunk
+        s = self.setting
         if spec.kind == "vector":
+            if (s.obs_frames, s.prev_actions, s.tool_features, s.frame) != (1, 0, "quat", "world"):
+                raise SettingError(f"vector observations take no frames, previous actions, tool features or goal "
+                                   f"frame; setting {s.name!r} asks for them")
             self.encoder: nn.Module = VectorEncoder(spec.dim)
         else:
+            if (spec.frames, spec.prev_actions) != (s.obs_frames, s.prev_actions):
+                raise SettingError(f"setting {s.name!r} observes {s.obs_frames} frames and {s.prev_actions} previous "
+                                   f"actions but the data has {spec.describe()}")
             enc_cfg: EncoderConfig = config.encoder
-            self.encoder = PointCloudEncoder(enc_cfg, spec.tool_dim, radius_scale=normalizer.cloud_radius)
+            tool_width = spec.tool_dim if s.tool_features == "quat" else s.tool_width
+            self.encoder = PointCloudEncoder(enc_cfg, s.obs_frames * tool_width + s.prev_actions * self.env_action_dim,
+                                             radius_scale=normalizer.cloud_radius, frames=s.obs_frames)
         self.feature_dim: int = self.encoder.out_dim
 
     # -- to implement ---------------------------------------------------------------------------------
@@ -226,6 +269,9 @@ class Policy(nn.Module):
     def _act(self, feats: Tensor, generator: torch.Generator | None) -> Tensor:
         """Normalized actions ``(B, A)`` in [−1, 1] units from encoder features ``(B, F)``."""
         raise NotImplementedError
+
+    def on_train_step(self) -> None:
+        """Called by the trainer after every optimizer step (no-op; e.g. an EMA of the weights)."""
 
     # -- shared machinery -------------------------------------------------------------------------------
     @property
@@ -246,21 +292,17 @@ class Policy(nn.Module):
             return self.normalizer.normalize_obs(x), batched
         if not isinstance(obs, dict):
             raise ObservationError(f"policy expects {self.spec.describe()} as a dict, got {type(obs).__name__}")
-        missing = [k for k in POINT_KEYS if k not in obs]
-        if missing:
-            raise ObservationError(f"observation lacks keys {missing}")
-        t = {k: torch.as_tensor(obs[k], dtype=torch.float32, device=dev) for k in POINT_KEYS}
-        batched = t["tool"].ndim == 2
-        if not batched:
-            t = {k: v.unsqueeze(0) for k, v in t.items()}
-        B = t["tool"].shape[0]
-        if (t["points"].ndim != 3 or t["points"].shape[2] != 3 or t["goal"].ndim != 3 or t["goal"].shape[2] != 3
-                or t["tool"].shape[1] != self.spec.tool_dim or t["points"].shape[0] != B or t["goal"].shape[0] != B):
-            shapes = {k: tuple(v.shape) for k, v in t.items()}
-            raise ObservationError(f"policy expects {self.spec.describe()}; got batch shapes {shapes}")
-        return self.normalizer.normalize_obs(t), batched
+        try:
+            t, batched = processing.as_batch(obs, self.setting, self.env_action_dim, dev, self.spec.tool_dim)
+        except processing.WindowError as e:
+            raise ObservationError(f"policy expects {self.spec.describe()}: {e}") from e
+        geom = processing.geometry(t, self.setting)
+        prev = geom.pop("prev_action", None)
+        prev = self.normalizer.normalize_step_action(prev) if prev is not None else None
+        return processing.model_inputs(self.normalizer.normalize_obs(geom), prev), batched
 
     def prepare_action(self, action: Tensor | np.ndarray) -> Tensor:
+        """Raw flat action chunks ``(B, H·A)`` → normalized, on the policy's device."""
         a = torch.as_tensor(action, dtype=torch.float32, device=self.device)
         if a.ndim != 2 or a.shape[1] != self.action_dim:
             raise ObservationError(f"actions must be (B, {self.action_dim}), got {tuple(a.shape)}")
@@ -268,7 +310,7 @@ class Policy(nn.Module):
 
     @torch.no_grad()
     def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor | np.ndarray:
-        """Actions ``(B, A)`` for an observation batch (numpy in → numpy out). Sets eval mode."""
+        """Flat action chunks ``(B, H·A)`` for an observation batch (numpy in → numpy out). Sets eval mode."""
         self.eval()
         is_numpy = not isinstance(obs.get("tool") if isinstance(obs, dict) else obs, Tensor)
         x, batched = self.prepare_obs(obs)

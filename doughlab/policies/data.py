@@ -1,7 +1,8 @@
 """Training on a demonstration store (the only module of ``policies`` that imports ``doughlab.data``).
 
-:func:`load_demo_splits` holds out whole episodes for validation; :func:`train_from_store` is what
-``doughlab train`` runs: check the data, build (or resume) the policy, train.
+:func:`load_demo_splits` holds out whole *configurations* for validation (every episode of a validation
+configuration); :func:`train_from_store` is what ``doughlab train`` runs: check the data, build (or resume) the
+policy, train with the checkpoint chosen by closed-loop normalized EMD on validation configurations.
 """
 
 from __future__ import annotations
@@ -9,52 +10,99 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from doughlab.policies.base import CheckpointError, Policy, load_policy, read_checkpoint_meta
+from doughlab.policies.runner import rollout_scores
+from doughlab.policies.setting import SETTINGS, Setting
 from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, build_policy, check_dataset, train
 
 
-def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0
-                     ) -> tuple[ArrayDataset, ArrayDataset | None, dict[str, Any]]:
-    """Train/validation datasets of the store at ``path``, split by whole episodes (seeded).
+def split_configurations(names: list[str], val_fraction: float, seed: int = 0) -> tuple[list[str], list[str]]:
+    """Distinct configuration names → (training, validation) names, a seeded split with at least one validation
+    configuration when ``val_fraction > 0`` and there are two or more."""
+    distinct = sorted(set(names))
+    n = len(distinct)
+    n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(n * val_fraction)))
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
+    val = sorted(distinct[i] for i in perm[:n_val])
+    return sorted(set(distinct) - set(val)), val
 
-    At least one episode is held out when ``val_fraction > 0`` and the store has two or more; the
-    datasets share the store's tensors (no copy). Raises :class:`TrainDataError` for a missing or empty
-    store, or one the data layer refuses (its message is kept).
+
+def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0, setting: Setting | None = None
+                     ) -> tuple[ArrayDataset, ArrayDataset | None, dict[str, Any]]:
+    """Train/validation datasets (windows of ``setting``) of the store at ``path``, split by configuration.
+
+    A seeded ``val_fraction`` of the distinct configurations is held out with all of its episodes, so no
+    validation configuration is also a training one. ``info`` lists the episodes and configuration names of
+    both sides and ``val_configs`` (one configuration dict per validation configuration, for rollouts).
+    Raises :class:`TrainDataError` for a missing or empty store, or one the data layer refuses.
     """
     from doughlab.data import DatasetError, DemoDataset, DemoStore
 
+    s = setting or SETTINGS["single-frame"]
     p = Path(path)
     if not p.exists():
         raise TrainDataError(f"no demonstration store at {p} (the directory does not exist)")
     try:
         with DemoStore(p, mode="r") as store:
             n = store.n_episodes
+            metas = [store.meta(i) for i in range(n)]
         if n == 0:
             raise TrainDataError(f"{p}: the demonstration store has no episodes")
-        n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(n * val_fraction)))
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
-        val_eps, train_eps = sorted(perm[:n_val]), sorted(perm[n_val:])
-        tr = DemoDataset(p, episodes=train_eps)
-        va = DemoDataset(p, episodes=val_eps) if val_eps else None
+        names = [str(m.get("config_name") or (m.get("config") or {}).get("name") or f"episode-{i}")
+                 for i, m in enumerate(metas)]
+        train_names, val_names = split_configurations(names, val_fraction, seed)
+        val_set = set(val_names)
+        val_eps = [i for i, nm in enumerate(names) if nm in val_set]
+        train_eps = [i for i, nm in enumerate(names) if nm not in val_set]
+        window = dict(obs_frames=s.obs_frames, prev_actions=s.prev_actions, chunk=s.chunk)
+        tr = DemoDataset(p, episodes=train_eps, **window)
+        va = DemoDataset(p, episodes=val_eps, **window) if val_eps else None
     except DatasetError as e:
         raise TrainDataError(str(e)) from e
+    val_configs = []
+    for nm in val_names:
+        meta = metas[names.index(nm)]
+        if "config" in meta:
+            val_configs.append(meta["config"])
     info = {"store": str(p), "episodes": n, "train_episodes": train_eps, "val_episodes": val_eps,
-            "train_samples": len(tr), "val_samples": len(va) if va is not None else 0}
+            "train_configs": train_names, "val_config_names": val_names, "val_configs": val_configs,
+            "train_samples": len(tr), "val_samples": len(va) if va is not None else 0,
+            "preset": metas[0].get("preset") if metas else None}
+
     def as_arrays(d: Any) -> ArrayDataset:
         return ArrayDataset(d.obs, d.actions)
 
     return as_arrays(tr), (as_arrays(va) if va is not None else None), info
 
 
-def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainConfig, val_fraction: float = 0.1,
-                     preset: str = "quick", encoder: str = "pointnet2", **overrides: Any) -> tuple[Policy, dict]:
-    """``doughlab train``: split ``data`` by episodes, build the policy (or resume ``out/last``), train.
+def closed_loop_metric(configs: list[dict], preset: str, seed: int = 0):
+    """Validation metric for :func:`~doughlab.policies.train.train`: minus the mean final normalized EMD of
+    closed-loop rollouts on ``configs`` (lower is better), with the per-configuration scores to log."""
+    def metric(policy: Policy) -> tuple[float, dict[str, Any]]:
+        scores = rollout_scores(policy, configs, preset, seed)
+        mean = float(np.mean(scores))
+        return -mean, {"score": mean, "scores": [round(x, 4) for x in scores]}
 
-    Everything about the data is checked before the first step. Returns the policy and the training log.
+    return metric
+
+
+def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainConfig, val_fraction: float = 0.1,
+                     preset: str = "quick", encoder: str = "pointnet2", setting: Setting | str | None = None,
+                     val_rollouts: int = 4, **overrides: Any) -> tuple[Policy, dict]:
+    """``doughlab train``: split ``data`` by configuration, build the policy (or resume ``out/last``), train.
+
+    ``setting``: the observation/action setting (name or :class:`Setting`; default ``single-frame``).
+    ``val_rollouts`` > 0: the checkpoint is chosen by the closed-loop normalized EMD of rollouts on (up to) that
+    many validation configurations at the store's preset; 0: by validation action MSE. Everything about the data
+    is checked before the first step. Returns the policy and the training log.
     """
-    train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed)
+    if isinstance(setting, str) or setting is None:
+        from doughlab.policies.setting import get_setting
+
+        setting = get_setting(setting or "single-frame")
     out = Path(out)
     last = out / "last"
     if cfg.resume and (last / "train_state.pt").is_file():
@@ -63,9 +111,33 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
             raise CheckpointError(f"{out} holds a {meta['kind']!r} training run; cannot resume it as {kind!r} "
                                   "(use another --out or delete it)")
         policy = load_policy(last, kind=kind)
+        if policy.setting != setting:
+            raise CheckpointError(f"{out} was trained with setting {policy.setting.name!r} ({policy.setting}); "
+                                  f"cannot resume it with {setting.name!r} (use another --out or delete it)")
+        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting)
         check_dataset(train_set, policy.spec, policy.action_dim, "training")
     else:
+        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting)
         torch.manual_seed(cfg.seed)  # the initial weights
-        policy = build_policy(kind, train_set, preset, encoder, **overrides)
-    log = train(policy, train_set, val_set, out, cfg, log_extra={"data": info})
+        policy = build_policy(kind, train_set, preset, encoder, setting=setting, **overrides)
+    metric, rollout_configs = None, _task_configs(info["val_configs"])[:max(0, val_rollouts)]
+    if rollout_configs:
+        metric = closed_loop_metric(rollout_configs, info.get("preset") or preset, cfg.seed)
+    log = train(policy, train_set, val_set, out, cfg, val_metric=metric,
+                log_extra={"data": info, "val_rollouts": len(rollout_configs),
+                           "val_metric": "-normalized_emd (closed loop)" if metric else "action_mse"})
     return policy, log
+
+
+def _task_configs(configs: list[dict]) -> list[dict]:
+    """The stored configurations that are task configurations (a synthetic store's are not: no rollouts)."""
+    from doughlab.tasks import ConfigError, load_config
+
+    out = []
+    for c in configs:
+        try:
+            load_config(c)
+        except (ConfigError, TypeError, ValueError):
+            return []
+        out.append(c)
+    return out

@@ -180,14 +180,20 @@ class PointNetBranch(nn.Module):
 
 
 class PointCloudEncoder(nn.Module):
-    """``{"points","goal","tool"}`` (normalized) → feature ``(B, cfg.feature_dim)``.
+    """``{"points": (B,k,N,3) or (B,N,3), "goal": (B,M,3), "tool": (B,tool_dim)}`` (normalized) → feature
+    ``(B, cfg.feature_dim)``.
 
-    The observed and goal clouds get their own branch (PointNet++ or PointNet), the tool pose a small
-    MLP; a linear layer + ReLU fuses the three into the state vector.
+    Each of the ``frames`` = k observed clouds goes through one shared branch (PointNet++ or PointNet) and
+    their features are concatenated, oldest first; the goal cloud has its own branch; the tool vector (the
+    k frames' tool features and any previous actions, ``policies.processing``) a small MLP; a linear layer +
+    ReLU fuses them into the state vector. With k = 1 this is the paper's encoder.
     """
 
-    def __init__(self, cfg: EncoderConfig, tool_dim: int = 7, radius_scale: float = 1.0):
+    def __init__(self, cfg: EncoderConfig, tool_dim: int = 7, radius_scale: float = 1.0, frames: int = 1):
         super().__init__()
+        if frames < 1:
+            raise ValueError(f"frames must be ≥ 1, got {frames}")
+        self.frames = frames
         if cfg.kind == "pointnet2":
             self.points_branch = PointNet2Branch(cfg, tuple(cfg.sa_centroids), radius_scale)
             self.goal_branch = PointNet2Branch(cfg, tuple(cfg.goal_centroids), radius_scale)
@@ -197,12 +203,19 @@ class PointCloudEncoder(nn.Module):
         else:
             raise ValueError(f"unknown encoder kind {cfg.kind!r}; choose 'pointnet2' or 'pointnet'")
         self.tool_mlp = mlp([tool_dim, cfg.tool_hidden, cfg.tool_hidden], last_activation=True)
-        fused = self.points_branch.out_features + self.goal_branch.out_features + cfg.tool_hidden
+        fused = frames * self.points_branch.out_features + self.goal_branch.out_features + cfg.tool_hidden
         self.fuse = nn.Sequential(nn.Linear(fused, cfg.feature_dim), nn.ReLU())
         self.out_dim = cfg.feature_dim
 
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
-        parts = [self.points_branch(obs["points"]), self.goal_branch(obs["goal"]), self.tool_mlp(obs["tool"])]
+        pts = obs["points"]
+        if pts.ndim == 3:
+            pts = pts.unsqueeze(1)
+        B, k = pts.shape[:2]
+        if k != self.frames:
+            raise ValueError(f"encoder built for {self.frames} frames got {k}")
+        frames = self.points_branch(pts.flatten(0, 1)).reshape(B, -1)  # (B, k·F), oldest frame first
+        parts = [frames, self.goal_branch(obs["goal"]), self.tool_mlp(obs["tool"])]
         return self.fuse(torch.cat(parts, dim=-1))
 
 

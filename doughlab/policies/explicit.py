@@ -17,13 +17,16 @@ from torch import Tensor
 
 from doughlab.policies.base import Obs, Policy, register
 from doughlab.policies.encoders import EncoderConfig, mlp
+from doughlab.policies.setting import Setting
 
 
 @dataclass
 class BCConfig:
-    """Explicit BC hyper-parameters (``hidden``: widths of the head's hidden layers)."""
+    """Explicit BC hyper-parameters (``hidden``: widths of the head's hidden layers; ``setting``: observation
+    window and action chunk, the head outputs the whole flat chunk)."""
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    setting: Setting = field(default_factory=Setting)
     hidden: tuple[int, ...] = (256, 256, 256)
     activation: str = "relu"
     # Gaussian head only: log σ is clamped to this range (normalized action units)

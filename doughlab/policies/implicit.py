@@ -34,6 +34,7 @@ from doughlab.policies.samplers import (
     langevin_sample,
     uniform_actions,
 )
+from doughlab.policies.setting import Setting
 
 CANDIDATE_BUDGET = 1 << 18  # inference: at most this many (observation, candidate) pairs at once
 
@@ -115,6 +116,7 @@ class DFOPolicyConfig:
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     energy: EnergyConfig = field(default_factory=EnergyConfig)
+    setting: Setting = field(default_factory=Setting)  # the energy is over the whole flat chunk (H·A)
     n_negatives: int = 256
     temperature: float = 1.0
     dfo: DFOConfig = field(default_factory=DFOConfig)
@@ -155,6 +157,7 @@ class LangevinPolicyConfig:
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     energy: EnergyConfig = field(default_factory=EnergyConfig)
+    setting: Setting = field(default_factory=Setting)  # the energy is over the whole flat chunk (H·A)
     n_negatives: int = 32
     temperature: float = 1.0
     langevin: LangevinConfig = field(default_factory=LangevinConfig)

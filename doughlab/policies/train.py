@@ -1,15 +1,21 @@
 """Training loop shared by every policy kind.
 
 Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a vector ``(D,)`` or a point-cloud
-dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}``. AdamW with linear warm-up then cosine decay,
-seeded, gradient clipping, the paper's N(0, σ) action noise (``noise_std``, raw action units), a
-validation metric every ``eval_every`` steps (default: MSE of ``predict`` against the held-out actions,
-because IBC's training loss oscillates) keeping ``best/``, ``last/`` every ``ckpt_every`` steps with the
-optimizer state for resuming, ``train_log.json``, TensorBoard logs in ``tb/`` and a progress bar.
+dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}`` (or a window of the policy's setting,
+``policies.processing``). A budget in steps or in ``epochs`` (passes over the training set), optionally cut
+short at a plateau of the validation metric (``plateau_patience`` evaluations without a ``plateau_min_delta``
+improvement); AdamW with a linear warm-up of at most 5 % of the run (``warmup_fraction``) then cosine decay,
+seeded, gradient clipping, the paper's N(0, σ) action noise (``noise_std``, raw action units), a validation
+metric every ``eval_every`` steps (``doughlab train``: closed-loop normalized EMD of rollouts on validation
+configurations; default here: MSE of ``predict`` against the held-out actions) keeping ``best/``, ``last/``
+every ``ckpt_every`` steps with the optimizer state for resuming, ``Policy.on_train_step()`` after each
+optimizer step, learning curves in ``train_log.json`` (``history``: training loss per ``log_every`` steps;
+``val``: validation metric per evaluation) and in TensorBoard (``tb/``), and a progress bar.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -24,6 +30,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from doughlab.policies import processing
 from doughlab.policies.base import (
     CheckpointError,
     Normalizer,
@@ -34,6 +41,7 @@ from doughlab.policies.base import (
     read_checkpoint_meta,
 )
 from doughlab.policies.presets import make_policy
+from doughlab.policies.setting import SETTINGS, Setting
 
 
 class TrainDataError(ValueError):
@@ -45,10 +53,14 @@ class TrainConfig:
     """Optimisation settings (seed: batch 100; AdamW lr 1e-3 as IBC's Adam 1e-3)."""
 
     steps: int = 5000
+    epochs: float = 0.0  # > 0: the budget is this many passes over the training set (replaces ``steps``)
     batch_size: int = 100
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    warmup_steps: int = 100
+    warmup_steps: int = 0  # 0: warmup_fraction of the run; never more than 5 % of it
+    warmup_fraction: float = 0.05
+    plateau_patience: int = 0  # stop after this many evaluations without improvement (0: run the budget)
+    plateau_min_delta: float = 0.0
     lr_schedule: str = "cosine"  # "cosine" (to min_lr_ratio·lr) | "constant"
     min_lr_ratio: float = 0.05
     grad_clip: float = 1.0  # max gradient norm; <= 0 disables
@@ -63,6 +75,27 @@ class TrainConfig:
     progress: bool = True
     resume: bool = True
     stop_after: int = 0  # stop this invocation after this many steps (0: run to ``steps``); resume later
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 and self.epochs <= 0:
+            raise TrainDataError(f"the budget must be ≥ 1 step or > 0 epochs (steps {self.steps}, "
+                                 f"epochs {self.epochs})")
+        if not 0 <= self.warmup_fraction <= 0.05:
+            raise TrainDataError(f"warmup_fraction must be in [0, 0.05], got {self.warmup_fraction}")
+        if self.plateau_patience < 0:
+            raise TrainDataError(f"plateau_patience must be ≥ 0, got {self.plateau_patience}")
+
+    def resolved(self, n_train: int) -> TrainConfig:
+        """The config with ``steps`` from ``epochs`` (at ``n_train`` samples) and the warm-up steps fixed."""
+        from dataclasses import replace
+
+        steps = self.steps
+        if self.epochs > 0:
+            per_epoch = max(1, n_train // max(1, min(self.batch_size, n_train)))
+            steps = max(1, math.ceil(self.epochs * per_epoch))
+        cap = int(0.05 * steps)
+        warm = min(self.warmup_steps, cap) if self.warmup_steps > 0 else int(round(self.warmup_fraction * steps))
+        return replace(self, steps=steps, epochs=0.0, warmup_steps=min(warm, cap))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -182,11 +215,26 @@ def dataset_arrays(dataset: Dataset, max_obs: int = 2000, seed: int = 0
 
 
 def build_policy(kind: str, dataset: Dataset, preset: str = "quick", encoder: str = "pointnet2",
-                 config: Any = None, **overrides: Any) -> Policy:
-    """A fresh policy of ``kind`` whose spec and normalization come from ``dataset``."""
+                 config: Any = None, setting: Setting | None = None, **overrides: Any) -> Policy:
+    """A fresh policy of ``kind`` whose spec and normalization come from ``dataset`` (whose items are windows
+    of ``setting``, default: the config's, else ``single-frame``)."""
     spec, action_dim = _item_spec(dataset, "training")
+    if setting is None:
+        setting = getattr(config, "setting", None) or SETTINGS["single-frame"]
+    if action_dim % setting.chunk:
+        raise TrainDataError(f"{action_dim}-d actions are not chunks of {setting.chunk} (setting {setting.name!r})")
     actions, obs = dataset_arrays(dataset)
-    return make_policy(kind, spec, action_dim, Normalizer.compute(actions, obs), config, preset, encoder, **overrides)
+    if spec.kind == "pointcloud":
+        try:
+            batch, _ = processing.as_batch(obs, setting, action_dim // setting.chunk, "cpu", spec.tool_dim)
+        except processing.WindowError as e:
+            raise TrainDataError(f"training dataset: {e}") from e
+        obs = processing.stats_view(processing.geometry(batch, setting))
+    normalizer = Normalizer.compute(actions, obs, chunk=setting.chunk)
+    if config is not None:
+        config = dataclasses.replace(config, setting=setting) if hasattr(config, "setting") else config
+        return make_policy(kind, spec, action_dim, normalizer, config, preset, encoder, **overrides)
+    return make_policy(kind, spec, action_dim, normalizer, None, preset, encoder, setting=setting, **overrides)
 
 
 def iterate_batches(dataset: Dataset, batch_size: int, seed: int, start_step: int = 0
@@ -269,13 +317,15 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
           log_extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train ``policy`` in place; returns the log written to ``out_dir/train_log.json``.
 
-    ``val_metric(policy) -> float`` (lower is better) overrides the default validation (action MSE on
-    ``val_set``); with neither, ``best/`` is the last evaluated checkpoint. If ``cfg.resume`` and
+    ``val_metric(policy) -> float`` (lower is better; or ``(float, dict)`` with more numbers to log) overrides
+    the default validation (action MSE on ``val_set``); with neither, ``best/`` is the last evaluated checkpoint
+    and a plateau is judged on the smoothed training loss. If ``cfg.resume`` and
     ``out_dir/last`` holds a training state of the same kind, training continues from it. ``log_extra``
     is merged into the log (e.g. which episodes were held out).
     """
     out = Path(out_dir)
     check_dataset(train_set, policy.spec, policy.action_dim, "training")
+    cfg = cfg.resolved(len(train_set))
     if val_set is not None:
         check_dataset(val_set, policy.spec, policy.action_dim, "validation")
     device = torch.device(cfg.device)
@@ -286,7 +336,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     dgen = torch.Generator(device=device).manual_seed(cfg.seed + 1)  # negatives / chains / noise
     log: dict[str, Any] = {"kind": policy.kind, "train_config": asdict(cfg), "n_train": len(train_set),
                            "n_val": len(val_set) if val_set is not None else 0, "history": [], "val": [],
-                           "best": None}
+                           "best": None, "setting": policy.setting.to_dict()}
     step, best = 0, math.inf
     state_path = out / "last" / "train_state.pt"
     if cfg.resume and state_path.is_file():
@@ -310,7 +360,8 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     batches = iterate_batches(train_set, cfg.batch_size, cfg.seed, step)
     t0, seen, ema = time.perf_counter(), 0, None
     stop = min(cfg.steps, step + cfg.stop_after) if cfg.stop_after > 0 else cfg.steps
-    while step < stop:
+    stale = int(log.get("stale_evals", 0))
+    while step < stop and not log.get("plateau_stop"):
         policy.train()
         obs, action = next(batches)
         obs, action = _to_device(obs, device), torch.as_tensor(action, dtype=torch.float32).to(device)
@@ -324,6 +375,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         if cfg.grad_clip > 0:
             metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip))
         opt.step()
+        policy.on_train_step()
         sched.step()
         step += 1
         seen += len(action)
@@ -343,13 +395,31 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
             bar.update(1)
         final = step == stop
         if step % eval_every == 0 or final:
-            value = float(val_metric(policy)) if val_metric is not None else math.nan
-            log["val"].append({"step": step, "metric": value})
+            extra: dict[str, Any] = {}
+            if val_metric is not None:
+                got = val_metric(policy)
+                value, extra = (float(got[0]), dict(got[1])) if isinstance(got, tuple) else (float(got), {})
+            else:
+                value = math.nan
+            log["val"].append({"step": step, "metric": value, "train_loss_ema": ema, **extra})
             if writer is not None and val_metric is not None:
                 writer.add_scalar("val/metric", value, step)
+                for k, v in extra.items():
+                    if isinstance(v, int | float):
+                        writer.add_scalar(f"val/{k}", v, step)
+            judged = value if val_metric is not None else (ema if ema is not None else math.inf)
+            improved = judged < log.get("plateau_best", math.inf) - cfg.plateau_min_delta
+            if improved:
+                log["plateau_best"], stale = judged, 0
+            else:
+                stale += 1
+            log["stale_evals"] = stale
+            if cfg.plateau_patience and stale >= cfg.plateau_patience and not final:
+                log["plateau_stop"] = {"step": step, "evaluations_without_improvement": stale}
+                final = True
             if val_metric is None or value < best or log["best"] is None:
                 best = value if val_metric is not None else best
-                log["best"] = {"step": step, "metric": value}
+                log["best"] = {"step": step, "metric": value, **extra}
                 policy.save(out / "best")
         if step % cfg.ckpt_every == 0 or final:
             _save_last(policy, opt, sched, dgen, step, best, log, out)

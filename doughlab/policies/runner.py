@@ -1,0 +1,111 @@
+"""Closed-loop execution of a policy of any setting: frame history, previous actions, action chunks.
+
+:class:`PolicyRunner` (diffusion_policy's env runner, stateful): ``reset()`` before an episode, then
+``act(obs) -> (A,)`` with the env's raw observation each step (or ``act_batch(obs) -> (B, A)`` for B envs
+stepped together). It keeps the last k observations (the first one repeated at the start, as the dataset
+pads), the last p executed actions (zeros at the start) and a queue of planned actions: when the queue is
+empty it predicts a chunk of H actions and queues the first K (``setting.execute``), so the policy is
+queried every K steps. :func:`rollout_scores` rolls a policy out on task configurations with it (the
+trainer's closed-loop validation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from doughlab.policies.base import Policy
+from doughlab.policies.setting import Setting
+
+
+class PolicyRunner:
+    """Closed-loop state for one policy over B envs (see the module docstring)."""
+
+    def __init__(self, policy: Policy, generator: torch.Generator | None = None):
+        self.policy = policy
+        self.setting: Setting = policy.setting
+        self.generator = generator
+        self.A = policy.env_action_dim
+        self.replans = 0  # how many times the policy was queried since reset()
+        self.reset()
+
+    def reset(self, generator: torch.Generator | None = None) -> None:
+        """Forget the history and the queued actions (call before each episode)."""
+        if generator is not None:
+            self.generator = generator
+        self._points: list[np.ndarray] = []
+        self._tools: list[np.ndarray] = []
+        self._prev: np.ndarray | None = None  # (B, p, A)
+        self._queue: list[np.ndarray] = []  # each (B, A)
+        self.replans = 0
+
+    def window(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Record the batched raw observation ``obs`` (``points (B,N,3)``, ``goal (B,M,3)``, ``tool (B,T)``) and
+        return the policy's input window (``policies.processing`` layout, batched)."""
+        s = self.setting
+        pts, tool = np.asarray(obs["points"], np.float32), np.asarray(obs["tool"], np.float32)
+        if not self._points:  # episode start: the first frame fills the history
+            self._points, self._tools = [pts] * s.obs_frames, [tool] * s.obs_frames
+            self._prev = np.zeros((len(tool), s.prev_actions, self.A), np.float32)
+        else:
+            self._points = [*self._points[1:], pts]
+            self._tools = [*self._tools[1:], tool]
+        win: dict[str, np.ndarray] = {"goal": np.asarray(obs["goal"], np.float32)}
+        if s.obs_frames == 1:
+            win["points"], win["tool"] = pts, tool
+        else:
+            win["points"], win["tool"] = np.stack(self._points, 1), np.stack(self._tools, 1)
+        if s.prev_actions > 0:
+            win["prev_action"] = self._prev.copy()
+        return win
+
+    def act_batch(self, obs: dict[str, Any]) -> np.ndarray:
+        """Actions ``(B, A)`` for the raw observations of B envs at the current step."""
+        win = self.window(obs)
+        if not self._queue:
+            chunk = self.policy.predict(win, generator=self.generator)
+            chunk = np.asarray(chunk, dtype=np.float64).reshape(len(win["goal"]), self.setting.chunk, self.A)
+            self._queue = [chunk[:, i] for i in range(self.setting.execute)]
+            self.replans += 1
+        a = self._queue.pop(0)
+        if self.setting.prev_actions > 0:
+            self._prev = np.concatenate([self._prev[:, 1:], a[:, None].astype(np.float32)], axis=1)
+        return a
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        """One env's action ``(A,)`` for its raw (unbatched) observation."""
+        return self.act_batch({k: np.asarray(v)[None] for k, v in obs.items()})[0]
+
+
+def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick", seed: int = 0
+                   ) -> list[float]:
+    """Final normalized EMD of closed-loop episodes of ``policy`` on each of ``configs`` (task configurations,
+    names or dicts), all B envs stepped together so the policy sees one batch per step. Actions are clipped to
+    [−1, 1]; an episode whose simulation fails scores −1. Inference is seeded by ``seed``."""
+    from doughlab.tasks import RollDoughEnv, get_preset, load_config
+
+    p = get_preset(preset)
+    envs = [RollDoughEnv(preset=p, config=load_config(c)) for c in configs]
+    obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+    gen = torch.Generator(device=policy.device).manual_seed(seed)
+    runner = PolicyRunner(policy, gen)
+    scores = [float("nan")] * len(envs)
+    alive = list(range(len(envs)))
+    for _ in range(p.horizon):
+        batch = {k: np.stack([obs[i][k] for i in range(len(envs))]) for k in obs[0]}
+        actions = np.clip(runner.act_batch(batch), -1.0, 1.0)
+        for i in list(alive):
+            o, _, terminated, truncated, info = envs[i].step(actions[i])
+            obs[i] = o
+            if terminated:
+                scores[i] = -1.0
+                alive.remove(i)
+            elif truncated:
+                scores[i] = float(info["normalized_emd"])
+                alive.remove(i)
+        if not alive:
+            break
+    return scores

@@ -1,0 +1,124 @@
+"""Observation/action settings: what a policy sees (frames, previous actions, tool features, frame of reference)
+and what it outputs (an action chunk, of which the runner executes the first actions before it re-plans).
+
+A :class:`Setting` is part of every learner's config (saved in its checkpoint; a checkpoint without one is
+``single-frame``). Named settings live in :data:`SETTINGS`:
+
+- ``single-frame`` — the paper: one frame, no previous action, one action per step, the tool as raw position
+  + quaternion, world coordinates (exactly the inputs of a policy trained before settings existed);
+- ``history`` — chosen by measurement (README "Observation and action settings", ``docs/settings/``).
+
+Fields: ``obs_frames`` k ≥ 1 (frames ending at the current step), ``prev_actions`` p ≥ 0 (actions executed before
+the current step), ``chunk`` H ≥ 1 (actions predicted from the current step), ``execute`` K, 1 ≤ K ≤ H (actions
+executed before re-planning), ``tool_features`` ``quat`` (centre (3) + quaternion xyzw (4)) or ``pose`` (centre
+(3) + cos/sin of the yaw (2); the roll about the capsule's own axis is left out: the capsule is symmetric about
+it), ``frame`` ``world`` or ``goal`` (clouds and tool centre relative to the goal cloud's horizontal centre, so
+one frame is shared by configurations that differ by a horizontal translation; heights stay above the floor).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+TOOL_FEATURES = {"quat": 7, "pose": 5}
+"""Width of one frame's tool features."""
+FRAMES = ("world", "goal")
+
+
+class SettingError(ValueError):
+    """An observation/action setting that is unknown or inconsistent."""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One observation/action setting (see the module docstring)."""
+
+    name: str = "single-frame"
+    obs_frames: int = 1
+    prev_actions: int = 0
+    chunk: int = 1
+    execute: int = 1
+    tool_features: str = "quat"
+    frame: str = "world"
+
+    def __post_init__(self) -> None:
+        for f in ("obs_frames", "prev_actions", "chunk", "execute"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise SettingError(f"setting {self.name!r}: {f} must be an integer, got {v!r}")
+        if self.obs_frames < 1:
+            raise SettingError(f"setting {self.name!r}: obs_frames must be ≥ 1, got {self.obs_frames}")
+        if self.prev_actions < 0:
+            raise SettingError(f"setting {self.name!r}: prev_actions must be ≥ 0, got {self.prev_actions}")
+        if self.chunk < 1:
+            raise SettingError(f"setting {self.name!r}: chunk must be ≥ 1, got {self.chunk}")
+        if not 1 <= self.execute <= self.chunk:
+            raise SettingError(f"setting {self.name!r}: execute must be in [1, chunk={self.chunk}], "
+                               f"got {self.execute}")
+        if self.tool_features not in TOOL_FEATURES:
+            raise SettingError(f"setting {self.name!r}: tool_features must be one of {sorted(TOOL_FEATURES)}, "
+                               f"got {self.tool_features!r}")
+        if self.frame not in FRAMES:
+            raise SettingError(f"setting {self.name!r}: frame must be one of {list(FRAMES)}, got {self.frame!r}")
+
+    @property
+    def tool_width(self) -> int:
+        """Width of one frame's tool features (7 for ``quat``, 5 for ``pose``)."""
+        return TOOL_FEATURES[self.tool_features]
+
+    def tool_input_dim(self, action_dim: int) -> int:
+        """Width of the tool MLP's input: k frames of tool features + p previous actions of ``action_dim``."""
+        return self.obs_frames * self.tool_width + self.prev_actions * action_dim
+
+    @property
+    def is_paper(self) -> bool:
+        """True when this is the paper's setting in everything but the name."""
+        return dataclasses.replace(self, name="single-frame") == SETTINGS["single-frame"]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+SETTINGS: dict[str, Setting] = {
+    "single-frame": Setting(),
+    # chosen by the measurement in docs/settings/ (README "Observation and action settings")
+    "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
+                       frame="goal"),
+}
+DEFAULT_SETTING = "history"
+"""The study's default (the paper-faithful one is ``single-frame``)."""
+
+
+def get_setting(name: str | Setting = "single-frame", **overrides: Any) -> Setting:
+    """A named setting with some fields replaced (``None`` values are ignored).
+
+    A setting with overrides that change it keeps its name with a ``+`` suffix listing them, e.g.
+    ``history+chunk=16``, so a checkpoint says what it was trained with.
+    """
+    if isinstance(name, Setting):
+        base = name
+    else:
+        if name not in SETTINGS:
+            raise SettingError(f"unknown setting {name!r}; choose one of {sorted(SETTINGS)}")
+        base = SETTINGS[name]
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    unknown = set(changes) - {f.name for f in dataclasses.fields(Setting)} - {"name"}
+    if unknown:
+        raise SettingError(f"settings have no fields {sorted(unknown)}")
+    changed = {k: v for k, v in changes.items() if getattr(base, k) != v and k != "name"}
+    if not changed:
+        return base
+    label = changes.get("name") or base.name + "+" + ",".join(f"{k}={v}" for k, v in sorted(changed.items()))
+    return dataclasses.replace(base, **changed, name=label)
+
+
+def setting_from_dict(data: dict[str, Any] | None) -> Setting:
+    """The setting saved in a checkpoint's config (``None``/absent: ``single-frame``)."""
+    if not data:
+        return SETTINGS["single-frame"]
+    try:
+        return Setting(**data)
+    except TypeError as e:
+        raise SettingError(f"bad saved setting {data}: {e}") from e
