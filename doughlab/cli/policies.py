@@ -31,33 +31,55 @@ def train_cmd(
     kind: Kind = typer.Argument(..., help="policy kind"),
     data: Path = typer.Option(..., "--data", help="demonstration store (doughlab demos ...)"),
     out: Path = typer.Option(..., "--out", help="run directory: best/, last/, train_log.json, tb/"),
-    steps: int = typer.Option(5000, help="optimizer steps"),
+    setting: str = typer.Option("single-frame", "--setting",
+                                help="observation/action setting: single-frame (the paper) | history"),
+    obs_frames: int = typer.Option(None, "--obs-frames", help="override: observation frames k"),
+    prev_actions: int = typer.Option(None, "--prev-actions", help="override: previous actions p in the input"),
+    chunk: int = typer.Option(None, "--chunk", help="override: actions predicted per query H"),
+    execute: int = typer.Option(None, "--execute", help="override: actions executed before re-planning K"),
+    tool_features: str = typer.Option(None, "--tool-features", help="override: quat | pose"),
+    frame: str = typer.Option(None, "--frame", help="override: world | goal"),
+    steps: int = typer.Option(5000, help="optimizer steps (ignored with --epochs)"),
+    epochs: float = typer.Option(0.0, help="budget in passes over the training set (> 0 replaces --steps)"),
+    plateau_patience: int = typer.Option(0, help="stop after this many evaluations without improvement (0: off)"),
+    plateau_min_delta: float = typer.Option(0.0, help="smallest improvement of the validation metric that counts"),
     batch_size: int = typer.Option(100, help="batch size (seed: 100)"),
     lr: float = typer.Option(1e-3, help="AdamW learning rate (cosine decay after warm-up)"),
+    warmup_fraction: float = typer.Option(0.05, help="linear warm-up, fraction of the run (at most 0.05)"),
     seed: int = typer.Option(0, help="seed (split, init, data order, negatives)"),
     device: str = typer.Option("cpu", help="cpu | cuda"),
     encoder: Encoder = typer.Option(Encoder.pointnet2, help="point-cloud encoder"),
     preset: Preset = typer.Option(Preset.quick, help="model sizes / sampler budgets"),
-    val_fraction: float = typer.Option(0.1, help="fraction of episodes held out for validation"),
+    val_fraction: float = typer.Option(0.1, help="fraction of configurations held out (all their episodes)"),
+    val_rollouts: int = typer.Option(4, help="closed-loop rollouts on this many validation configurations choose "
+                                             "the checkpoint (0: validation action MSE)"),
     ckpt_every: int = typer.Option(500, help="save last/ and evaluate for best/ every N steps"),
     noise_std: float = typer.Option(0.01, help="std of the Gaussian noise added to actions (seed: 0.01)"),
     resume: bool = typer.Option(True, help="continue from OUT/last if it holds a run of this kind"),
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
 ) -> None:
-    """Train a policy on a demonstration store; keeps the best checkpoint by held-out action MSE."""
+    """Train a policy on a demonstration store; keeps the best checkpoint by closed-loop validation score."""
     import torch
 
     from doughlab.policies.data import train_from_store
-    from doughlab.policies.train import TrainConfig
+    from doughlab.policies.setting import SettingError, get_setting
+    from doughlab.policies.train import TrainConfig, TrainDataError
 
     if threads > 0:
         torch.set_num_threads(threads)
-    cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, ckpt_every=ckpt_every,
-                      noise_std=noise_std, resume=resume)
-    _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value)
+    try:
+        chosen = get_setting(setting, obs_frames=obs_frames, prev_actions=prev_actions, chunk=chunk,
+                             execute=execute, tool_features=tool_features, frame=frame)
+        cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
+                          ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
+                          plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta)
+    except (SettingError, TrainDataError) as e:
+        raise typer.BadParameter(str(e)) from None
+    _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,
+                              val_rollouts=val_rollouts)
     best = log.get("best") or {}
-    Console().print(f"[bold]{kind.value}[/]: {log['n_train']} training / {log['n_val']} validation samples; "
-                    f"best step {best.get('step')} (val action MSE {best.get('metric')}); "
+    Console().print(f"[bold]{kind.value}[/] ({chosen.name}): {log['n_train']} training / {log['n_val']} validation "
+                    f"samples; best step {best.get('step')} ({log.get('val_metric')} {best.get('metric')}); "
                     f"{log.get('samples_per_s') or 0:.0f} samples/s → {out}")
 
 

@@ -43,7 +43,7 @@ def window_indices(lengths: Sequence[int], obs_frames: int = 1, prev_actions: in
         prev.append(np.where(back >= 0, start + back, -1))
         ahead.append(start + np.minimum(t + np.arange(chunk)[None], n - 1))
         start += n
-    return (np.concatenate(frames).astype(np.int64), np.concatenate(prev).astype(np.int64).reshape(-1, prev_actions),
+    return (np.concatenate(frames).astype(np.int64), np.concatenate(prev).astype(np.int64),
             np.concatenate(ahead).astype(np.int64))
 
 

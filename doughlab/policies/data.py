@@ -36,7 +36,8 @@ def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0,
 
     A seeded ``val_fraction`` of the distinct configurations is held out with all of its episodes, so no
     validation configuration is also a training one. ``info`` lists the episodes and configuration names of
-    both sides and ``val_configs`` (one configuration dict per validation configuration, for rollouts).
+    both sides, ``val_configs`` (one configuration dict per validation configuration, for rollouts) and
+    ``config_dicts`` (name → configuration dict of every stored configuration).
     Raises :class:`TrainDataError` for a missing or empty store, or one the data layer refuses.
     """
     from doughlab.data import DatasetError, DemoDataset, DemoStore
@@ -62,13 +63,14 @@ def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0,
         va = DemoDataset(p, episodes=val_eps, **window) if val_eps else None
     except DatasetError as e:
         raise TrainDataError(str(e)) from e
-    val_configs = []
-    for nm in val_names:
-        meta = metas[names.index(nm)]
+    config_dicts = {}
+    for nm, meta in zip(names, metas, strict=True):
         if "config" in meta:
-            val_configs.append(meta["config"])
+            config_dicts.setdefault(nm, meta["config"])
+    val_configs = [config_dicts[nm] for nm in val_names if nm in config_dicts]
     info = {"store": str(p), "episodes": n, "train_episodes": train_eps, "val_episodes": val_eps,
             "train_configs": train_names, "val_config_names": val_names, "val_configs": val_configs,
+            "config_dicts": config_dicts,
             "train_samples": len(tr), "val_samples": len(va) if va is not None else 0,
             "preset": metas[0].get("preset") if metas else None}
 

@@ -11,7 +11,7 @@ trainer's closed-loop validation).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -80,11 +80,13 @@ class PolicyRunner:
         return self.act_batch({k: np.asarray(v)[None] for k, v in obs.items()})[0]
 
 
-def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick", seed: int = 0
+def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick", seed: int = 0,
+                   obs_transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None
                    ) -> list[float]:
     """Final normalized EMD of closed-loop episodes of ``policy`` on each of ``configs`` (task configurations,
     names or dicts), all B envs stepped together so the policy sees one batch per step. Actions are clipped to
-    [−1, 1]; an episode whose simulation fails scores −1. Inference is seeded by ``seed``."""
+    [−1, 1]; an episode whose simulation fails scores −1. Inference is seeded by ``seed``; ``obs_transform``
+    (optional) maps each batched raw observation before the runner sees it (e.g. subsampling the clouds)."""
     from doughlab.tasks import RollDoughEnv, get_preset, load_config
 
     p = get_preset(preset)
@@ -96,6 +98,8 @@ def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick"
     alive = list(range(len(envs)))
     for _ in range(p.horizon):
         batch = {k: np.stack([obs[i][k] for i in range(len(envs))]) for k in obs[0]}
+        if obs_transform is not None:
+            batch = obs_transform(batch)
         actions = np.clip(runner.act_batch(batch), -1.0, 1.0)
         for i in list(alive):
             o, _, terminated, truncated, info = envs[i].step(actions[i])

@@ -122,3 +122,15 @@ def setting_from_dict(data: dict[str, Any] | None) -> Setting:
         return Setting(**data)
     except TypeError as e:
         raise SettingError(f"bad saved setting {data}: {e}") from e
+
+
+def parse_setting(text: str) -> Setting:
+    """``NAME`` or ``NAME:field=value,...`` (e.g. ``history:chunk=1,execute=1``) → :func:`get_setting`."""
+    name, _, rest = text.strip().partition(":")
+    overrides: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in rest.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise SettingError(f"bad setting override {item!r} in {text!r}; expected field=value")
+        overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else value.strip()
+    return get_setting(name, **overrides)
