@@ -1,9 +1,11 @@
 """``doughlab bench policies``: action-selection latency and training throughput of every policy kind.
 
 Latency: one observation per call (512 observed + 256 goal points + tool pose), point-cloud encoding
-included, torch on one CPU thread, median over ``calls`` after warm-up. Throughput: training samples/s
-of the full loss + backward + AdamW step at the paper's batch size (100). Synthetic clouds (a flattened
-blob and a disc), so the numbers do not depend on the data layer.
+included, torch on one CPU thread, median over ``calls`` after warm-up. With action chunks (``chunk`` H
+actions predicted per call, the first ``execute`` K of them executed before re-planning) the latency per
+executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it).
+Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100).
+Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ import torch
 
 from doughlab.policies import KINDS, ArrayDataset, build_policy
 
-TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0}
+TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
+"""Latency targets per executed action (ms, one core)."""
 
 
-def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int = 0) -> ArrayDataset:
-    """``n`` dough-like observations (blob, goal disc, tool pose) with random actions in [−1, 1]³."""
+def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int = 0, chunk: int = 1) -> ArrayDataset:
+    """``n`` dough-like observations (blob, goal disc, tool pose) with random chunks of ``chunk`` actions
+    in [−1, 1]³ (flat, ``(n, chunk·3)``)."""
     g = torch.Generator().manual_seed(seed)
     centre = torch.rand(n, 1, 3, generator=g) * torch.tensor([0.4, 0.0, 0.4]) + torch.tensor([0.3, 0.05, 0.3])
     pts = centre + torch.randn(n, n_points, 3, generator=g) * torch.tensor([0.06, 0.02, 0.06])
@@ -34,7 +38,7 @@ def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int =
     yaw = torch.rand(n, generator=g) * 6.2832
     tool = torch.cat([torch.rand(n, 3, generator=g) * 0.5 + 0.25, torch.zeros(n, 1), (yaw / 2).sin()[:, None],
                       torch.zeros(n, 1), (yaw / 2).cos()[:, None]], -1)
-    actions = torch.rand(n, 3, generator=g) * 2 - 1
+    actions = torch.rand(n, 3 * chunk, generator=g) * 2 - 1
     return ArrayDataset({"points": pts, "goal": goal, "tool": tool}, actions)
 
 
@@ -63,6 +67,7 @@ def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> floa
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        policy.on_train_step()
 
     one(0)  # warm-up
     t0 = time.perf_counter()
@@ -73,21 +78,33 @@ def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> floa
 
 def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds: tuple[str, ...] = KINDS,
                        n_points: int = 512, n_goal: int = 256, calls: int = 50, warmup: int = 5,
-                       train_steps: int = 3, batch_size: int = 100, threads: int = 1) -> dict[str, Any]:
-    """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s)."""
+                       train_steps: int = 3, batch_size: int = 100, threads: int = 1, chunk: int = 1,
+                       execute: int = 1) -> dict[str, Any]:
+    """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s).
+
+    ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk; ``diffusion`` is built
+    with ``horizon=H``); ``execute`` K ≤ H: actions executed per inference.
+    """
+    if chunk < 1 or not 1 <= execute <= chunk:
+        raise ValueError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal)
+    data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal, chunk=chunk)
     out: dict[str, Any] = {"preset": preset, "encoder": encoder, "n_points": n_points, "n_goal": n_goal,
-                           "obs_per_call": 1, "threads": threads, "torch": torch.__version__,
+                           "obs_per_call": 1, "chunk": chunk, "execute": execute, "threads": threads,
+                           "torch": torch.__version__,
                            "machine": platform.processor() or platform.machine(), "methods": {}}
     for kind in kinds:
-        policy = build_policy(kind, data, preset=preset, encoder=encoder)
+        overrides = {"horizon": chunk} if kind == "diffusion" else {}
+        policy = build_policy(kind, data, preset=preset, encoder=encoder, **overrides)
         ms = _latency(policy, data, calls, warmup)
         row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
                                "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],
+                               "latency_ms_per_action": statistics.median(ms) / execute,
                                "target_ms": TARGET_MS.get(kind)}
-        row["meets_target"] = row["target_ms"] is None or row["latency_ms_median"] <= row["target_ms"]
+        if kind == "diffusion":
+            row["denoiser"] = policy.denoiser_kind
+        row["meets_target"] = row["target_ms"] is None or row["latency_ms_per_action"] <= row["target_ms"]
         row["train_samples_per_s"] = _throughput(policy, data, batch_size, train_steps)
         row["train_batch_size"] = batch_size
         row["parameters"] = sum(p.numel() for p in policy.parameters())

@@ -61,7 +61,11 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
 @app.command("policies")
 def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
              encoder: str = typer.Option("pointnet2", help="pointnet2 | pointnet"),
-             kinds: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated policy kinds"),
+             kinds: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin,diffusion",
+                                       help="comma-separated policy kinds"),
+             chunk: int = typer.Option(1, help="actions predicted per inference (H)"),
+             execute: int = typer.Option(1, help="actions executed per inference (K ≤ H); latency per action = "
+                                                 "latency per inference / K"),
              calls: int = typer.Option(50, help="timed predict calls per kind"),
              train_steps: int = typer.Option(3, help="timed training steps per kind"),
              threads: int = typer.Option(1, help="torch CPU threads"),
@@ -70,6 +74,7 @@ def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
     from doughlab.bench.policies import run_policies_bench, write_result
 
     result = write_result(run_policies_bench(preset, encoder, tuple(k.strip() for k in kinds.split(",")), calls=calls,
-                                             train_steps=train_steps, threads=threads), json_path)
+                                             train_steps=train_steps, threads=threads, chunk=chunk,
+                                             execute=execute), json_path)
     for kind, row in result["methods"].items():
         print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)

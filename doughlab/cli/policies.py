@@ -19,6 +19,7 @@ class Kind(StrEnum):
     bc_gaussian = "bc-gaussian"
     ibc_dfo = "ibc-dfo"
     ibc_langevin = "ibc-langevin"
+    diffusion = "diffusion"
 
 
 class ToyTask(StrEnum):
@@ -70,8 +71,9 @@ def toy_cmd(
     n_train: int = typer.Option(None, help="training points (default: the task's)"),
     n_test: int = typer.Option(None, help="test points (default: the task's)"),
     seed: int = typer.Option(0, help="seed (data and training)"),
-    methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated methods"),
+    methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin,diffusion", help="comma-separated methods"),
     langevin_noise: str = typer.Option("paper", help="paper | true: Langevin noise scaling"),
+    diffusion_steps: int = typer.Option(10, help="diffusion: DDIM steps at inference"),
     threads: int = typer.Option(1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
@@ -82,7 +84,7 @@ def toy_cmd(
     torch.set_num_threads(threads)
     chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
     s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
-                    langevin_noise=langevin_noise)
+                    langevin_noise=langevin_noise, diffusion_steps=diffusion_steps)
     study = run_study(task.value, s)
     write_json(study, json_path)
     if plot is not None:
@@ -102,7 +104,7 @@ def toy_cmd(
 def register(app: typer.Typer) -> None:
     """Add the ``train`` group (one command per imitation kind: ``train bc --data ...``) and ``toy``."""
     train_app = typer.Typer(help="Train a policy: imitation on demonstrations (bc, bc-gaussian, ibc-dfo, "
-                                 "ibc-langevin) or SAC in the env (sac).", no_args_is_help=True)
+                                 "ibc-langevin, diffusion) or SAC in the env (sac).", no_args_is_help=True)
     for kind, fn in _per_kind_commands(train_cmd):
         train_app.command(kind)(fn)
     app.add_typer(train_app, name="train")

@@ -1,4 +1,4 @@
-"""Policies: explicit BC (MSE, Gaussian NLL) and implicit BC (energy model; DFO or Langevin inference).
+"""Policies: explicit BC (MSE, Gaussian NLL), implicit BC (energy model; DFO or Langevin inference), diffusion.
 
 Common interface (``base.Policy``): ``predict(obs_batch) -> actions (B, A)``, ``loss(obs, action)``,
 ``save(dir)`` and :func:`load_policy` ``(dir)``. Observations are vectors ``(B, D)`` or point-cloud dicts
@@ -13,6 +13,7 @@ from doughlab.policies.base import (
     Policy,
     load_policy,
 )
+from doughlab.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder, PointNet2Branch, PointNetBranch
 from doughlab.policies.explicit import BCConfig, BCPolicy, GaussianBCPolicy
 from doughlab.policies.implicit import (
@@ -37,7 +38,8 @@ from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, b
 
 __all__ = [
     "KINDS", "PRESETS", "ArrayDataset", "BCConfig", "BCPolicy", "CheckpointError", "DFOConfig", "DFOPolicy",
-    "DFOPolicyConfig", "EncoderConfig", "EnergyConfig", "EnergyMLP", "GaussianBCPolicy", "LangevinConfig",
+    "DFOPolicyConfig", "DiffusionConfig", "DiffusionPolicy", "EncoderConfig", "EnergyConfig", "EnergyMLP",
+    "GaussianBCPolicy", "LangevinConfig",
     "LangevinPolicy", "LangevinPolicyConfig", "Normalizer", "ObsSpec", "ObservationError", "PointCloudEncoder",
     "PointNet2Branch", "PointNetBranch", "Policy", "TrainConfig", "TrainDataError", "build_policy",
     "default_config", "dfo_optimize", "encoder_config", "gradient_penalty", "info_nce_loss", "langevin_sample",

@@ -227,6 +227,9 @@ class Policy(nn.Module):
         """Normalized actions ``(B, A)`` in [−1, 1] units from encoder features ``(B, F)``."""
         raise NotImplementedError
 
+    def on_train_step(self) -> None:
+        """Called by the trainer after each optimizer step (e.g. an EMA of the weights); no-op here."""
+
     # -- shared machinery -------------------------------------------------------------------------------
     @property
     def device(self) -> torch.device:

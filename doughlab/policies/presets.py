@@ -4,7 +4,7 @@ Presets (DESIGN §4): ``tiny`` (tests: seconds), ``quick`` (CPU default; sized t
 ``doughlab bench policies``: one observation of 512 + 256 points on one core: 1,024 DFO samples,
 30 Langevin steps with 32 negatives), ``paper`` (the paper/IBC hyper-parameters: 256 uniform negatives,
 16,384 DFO samples × 3 iterations; Langevin 100 steps, 8 negatives, gradient penalty 1, 512 chains at
-inference; meant for a GPU).
+inference; meant for a GPU). ``diffusion``: 100 DDPM timesteps, 10 DDIM steps at inference (4 at ``tiny``).
 """
 
 from __future__ import annotations
@@ -13,12 +13,13 @@ import dataclasses
 from typing import Any
 
 from doughlab.policies.base import POLICY_REGISTRY, Normalizer, ObsSpec, Policy
+from doughlab.policies.diffusion import DiffusionConfig
 from doughlab.policies.encoders import EncoderConfig
 from doughlab.policies.explicit import BCConfig
 from doughlab.policies.implicit import DFOPolicyConfig, EnergyConfig, LangevinPolicyConfig
 from doughlab.policies.samplers import DFOConfig, LangevinConfig
 
-KINDS = ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin")
+KINDS = ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin", "diffusion")
 PRESETS = ("tiny", "quick", "paper")
 
 
@@ -43,6 +44,11 @@ def default_config(kind: str, preset: str = "quick", encoder: str = "pointnet2")
     if kind in ("bc", "bc-gaussian"):
         hidden = {"tiny": (64, 64), "quick": (256, 256, 256), "paper": (512, 512, 512)}[preset]
         return BCConfig(encoder=enc, hidden=hidden)
+    if kind == "diffusion":  # the MLP denoiser has the BC head's widths; DDIM steps sized to the latency target
+        hidden = {"tiny": (64, 64), "quick": (256, 256, 256), "paper": (512, 512, 512)}[preset]
+        channels = {"tiny": (16, 32), "quick": (64, 128), "paper": (128, 256, 512)}[preset]
+        steps = {"tiny": 4, "quick": 10, "paper": 10}[preset]
+        return DiffusionConfig(encoder=enc, hidden=hidden, unet_channels=channels, inference_steps=steps)
     energy = {"tiny": EnergyConfig((64, 64)), "quick": EnergyConfig((256, 256, 256)),
               "paper": EnergyConfig((512, 512, 512, 512))}[preset]
     if kind == "ibc-dfo":

@@ -324,6 +324,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         if cfg.grad_clip > 0:
             metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip))
         opt.step()
+        policy.on_train_step()
         sched.step()
         step += 1
         seen += len(action)

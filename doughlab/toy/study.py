@@ -1,8 +1,8 @@
 """Toy studies: train every policy kind on the same toy data, measure, plot.
 
-``run_study(task)`` trains ``bc``, ``bc-gaussian``, ``ibc-dfo`` and ``ibc-langevin`` on one
+``run_study(task)`` trains ``bc``, ``bc-gaussian``, ``ibc-dfo``, ``ibc-langevin`` and ``diffusion`` on one
 :func:`doughlab.toy.tasks.make_task` instance with :class:`ToySettings` (same data, same optimiser, the
-same widths for the explicit head and the energy MLP) and returns ``{method: metrics}`` (see
+same widths for the explicit head, the energy MLP and the diffusion MLP) and returns ``{method: metrics}`` (see
 ``tasks.evaluate_predictions``) plus the predictions for :func:`plot_study`.
 """
 
@@ -37,7 +37,7 @@ from doughlab.toy.tasks import ToyData, evaluate_predictions, make_task
 class ToySettings:
     """Training/model settings shared by all methods of a toy study (CPU-sized defaults).
 
-    ``hidden`` is used both for the explicit BC head and the energy MLP.
+    ``hidden`` is used for the explicit BC head, the energy MLP and the diffusion MLP denoiser.
     """
 
     steps: int = 2000
@@ -51,6 +51,7 @@ class ToySettings:
     langevin_steps: int = 20
     langevin_chains: int = 64
     langevin_noise: str = "paper"
+    diffusion_steps: int = 10  # DDIM steps at inference
     n_train: int | None = None
     n_test: int | None = None
     dim: int = 2
@@ -68,6 +69,8 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
     elif kind == "ibc-dfo":
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.dfo_negatives,
                                   dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
+    elif kind == "diffusion":
+        cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps)
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,

@@ -1,0 +1,184 @@
+"""Diffusion policy (Chi et al. 2023): conditional denoising diffusion over action chunks.
+
+The action is a chunk of H actions of A dimensions, a flat vector ``(B, H·A)`` (row-major ``(H, A)``) in
+normalized [−1, 1] units; H is the policy's ``chunk`` (``DiffusionConfig.horizon`` overrides it). A
+denoiser ε_θ(aₜ, t, f) conditioned on the shared encoder's features f (:mod:`temporal_unet`: an MLP or a
+1-D temporal U-Net with FiLM) is trained with the DDPM objective (ε-prediction):
+
+    L = E_{a₀, ε ~ N(0, I), t ~ U{0..T−1}} ‖ε − ε_θ(√ᾱₜ·a₀ + √(1−ᾱₜ)·ε, t, f(o))‖²
+
+and sampled with DDIM (η = 0, ``inference_steps`` steps from Gaussian noise, predicted a₀ clipped to
+[−1, 1]). Schedules come from ``diffusers`` (DDPMScheduler for training, DDIMScheduler for sampling; it is
+imported when a policy is built, not with :mod:`doughlab.policies`: importing it takes seconds).
+
+An exponential moving average of the encoder and denoiser weights (the ``ema.`` entries of the state
+dict, saved with the checkpoint) is updated by :meth:`DiffusionPolicy.on_train_step` after every optimizer
+step with decay min(``ema_decay``, (1+n)/(10+n)) after n updates; :meth:`predict` uses the EMA weights.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from doughlab.policies.base import Obs, Policy, register
+from doughlab.policies.encoders import ACTIVATIONS, EncoderConfig
+from doughlab.policies.temporal_unet import MLPDenoiser, TemporalUNet
+
+DENOISERS = ("auto", "mlp", "unet")
+PREDICTIONS = ("epsilon", "sample")
+BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
+
+
+@dataclass
+class DiffusionConfig:
+    """``diffusion`` hyper-parameters.
+
+    ``denoiser``: ``mlp``, ``unet`` or ``auto`` (the U-Net for chunks of ``unet_min_horizon`` or more steps,
+    else the MLP; chosen with ``doughlab toy``, see README "Diffusion policy"). ``hidden``: the MLP's widths;
+    ``unet_*``: channels per level, kernel size and GroupNorm groups. ``train_timesteps`` T of the DDPM
+    schedule, ``inference_steps`` DDIM steps. ``horizon``: chunk length H (0: the policy's ``chunk``).
+    """
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    denoiser: str = "auto"
+    unet_min_horizon: int = 8
+    hidden: tuple[int, ...] = (256, 256, 256)
+    activation: str = "relu"
+    unet_channels: tuple[int, ...] = (64, 128)
+    unet_kernel: int = 5
+    unet_groups: int = 8
+    time_dim: int = 64
+    train_timesteps: int = 100
+    inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    prediction: str = "epsilon"
+    ema_decay: float = 0.995
+    horizon: int = 0
+
+    def __post_init__(self) -> None:
+        if self.denoiser not in DENOISERS:
+            raise ValueError(f"diffusion denoiser must be one of {list(DENOISERS)}, got {self.denoiser!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {list(PREDICTIONS)}, got {self.prediction!r}")
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise ValueError(f"beta_schedule must be one of {list(BETA_SCHEDULES)}, got {self.beta_schedule!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}; choose one of {sorted(ACTIVATIONS)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden widths must be positive, got {self.hidden}")
+        if not self.unet_channels or any(c < 1 or c % self.unet_groups for c in self.unet_channels):
+            raise ValueError(f"unet_channels {self.unet_channels} must be positive multiples of "
+                             f"unet_groups={self.unet_groups}")
+        if self.unet_kernel < 1 or self.unet_kernel % 2 == 0:
+            raise ValueError(f"unet_kernel must be odd and positive, got {self.unet_kernel}")
+        if self.train_timesteps < 2:
+            raise ValueError(f"train_timesteps must be ≥ 2, got {self.train_timesteps}")
+        if not 1 <= self.inference_steps <= self.train_timesteps:
+            raise ValueError(f"inference_steps must be in [1, train_timesteps={self.train_timesteps}], "
+                             f"got {self.inference_steps}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.horizon < 0 or self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
+            raise ValueError(f"need horizon ≥ 0, unet_min_horizon ≥ 1 and an even time_dim ≥ 4; got "
+                             f"{self.horizon}, {self.unet_min_horizon}, {self.time_dim}")
+
+
+def _schedulers(cfg: DiffusionConfig):
+    """(DDPM training scheduler, DDIM sampling scheduler with ``inference_steps`` set)."""
+    from diffusers.schedulers.scheduling_ddim import DDIMScheduler
+    from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
+
+    kw = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
+              clip_sample=cfg.clip_sample, prediction_type=cfg.prediction)
+    ddpm = DDPMScheduler(**kw)
+    ddim = DDIMScheduler(**kw, set_alpha_to_one=True, timestep_spacing="trailing")
+    ddim.set_timesteps(cfg.inference_steps)
+    return ddpm, ddim
+
+
+@register
+class DiffusionPolicy(Policy):
+    """DDPM-trained, DDIM-sampled action-chunk diffusion with an EMA of the weights."""
+
+    kind = "diffusion"
+    config_cls = DiffusionConfig
+
+    def __init__(self, spec, action_dim, normalizer, config: DiffusionConfig):
+        super().__init__(spec, action_dim, normalizer, config)
+        H = config.horizon or int(getattr(self, "chunk", 1))
+        if action_dim % H:
+            raise ValueError(f"diffusion: action dimension {action_dim} is not a multiple of the chunk H={H}")
+        self.horizon = H
+        use_unet = config.denoiser == "unet" or (config.denoiser == "auto" and H >= config.unet_min_horizon)
+        self.denoiser_kind = "unet" if use_unet else "mlp"
+        if use_unet:
+            self.denoiser: nn.Module = TemporalUNet(H, action_dim // H, self.feature_dim, tuple(config.unet_channels),
+                                                    config.unet_kernel, config.unet_groups, config.time_dim)
+        else:
+            self.denoiser = MLPDenoiser(action_dim, self.feature_dim, tuple(config.hidden), config.time_dim,
+                                        config.activation)
+        self.ema = copy.deepcopy(nn.ModuleDict({"encoder": self.encoder, "denoiser": self.denoiser}))
+        self.ema.requires_grad_(False)
+        self.register_buffer("ema_updates", torch.zeros((), dtype=torch.int64))
+        self.train_scheduler, self.sampler = _schedulers(config)
+
+    # -- training -------------------------------------------------------------------------------------
+    def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
+        x, _ = self.prepare_obs(obs)
+        a0 = self.prepare_action(action)  # (B, H·A)
+        feats = self.encoder(x)
+        noise = torch.randn(a0.shape, generator=generator, device=a0.device)
+        t = torch.randint(0, self.config.train_timesteps, (a0.shape[0],), generator=generator, device=a0.device)
+        noisy = self.train_scheduler.add_noise(a0, noise, t)
+        target = noise if self.config.prediction == "epsilon" else a0
+        loss = F.mse_loss(self.denoiser(noisy, t, feats), target)
+        return loss, {f"{self.config.prediction}_mse": loss.item()}
+
+    def _raw_and_ema(self) -> Iterator[tuple[Tensor, Tensor]]:
+        raw = [*self.encoder.parameters(), *self.denoiser.parameters()]
+        ema = [*self.ema["encoder"].parameters(), *self.ema["denoiser"].parameters()]
+        return zip(raw, ema, strict=True)
+
+    @torch.no_grad()
+    def on_train_step(self) -> None:
+        """EMA update: ema ← decay·ema + (1−decay)·raw, decay = min(ema_decay, (1+n)/(10+n))."""
+        n = int(self.ema_updates)
+        decay = min(self.config.ema_decay, (1 + n) / (10 + n))
+        for p, e in self._raw_and_ema():
+            e.lerp_(p, 1.0 - decay)
+        self.ema_updates += 1
+
+    @contextmanager
+    def ema_weights(self):
+        """Within the block the encoder and denoiser hold the EMA weights (tensors swapped, not copied)."""
+        pairs = list(self._raw_and_ema())
+        for p, e in pairs:
+            p.data, e.data = e.data, p.data
+        try:
+            yield self
+        finally:
+            for p, e in pairs:
+                p.data, e.data = e.data, p.data
+
+    # -- inference -----------------------------------------------------------------------------------
+    def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor:
+        """As :meth:`Policy.predict` (chunks ``(B, H·A)``), with the EMA weights."""
+        with self.ema_weights():
+            return super().predict(obs, generator)
+
+    def _act(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """DDIM sample of normalized chunks ``(B, H·A)`` from Gaussian noise given features ``(B, F)``."""
+        B = feats.shape[0]
+        x = torch.randn((B, self.action_dim), generator=generator, device=feats.device)
+        for t in self.sampler.timesteps:
+            eps = self.denoiser(x, t.to(feats.device).expand(B), feats)
+            x = self.sampler.step(eps, t, x, eta=0.0).prev_sample
+        return x
