@@ -222,11 +222,53 @@ class PointNet2Branch(nn.Module):
         return groups
 
     def forward(self, xyz: Tensor, groups: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
-        """``xyz (B,N,3)`` → ``(B, out_features)``; groups: :meth:`group` of this ``xyz`` (None: compute)."""
+        """``xyz (B,N,3)`` → ``(B, out_features)``; groups: :meth:`group` of this ``xyz`` (None: looked up in
+        :data:`GROUPING_CACHE` or computed)."""
+        if groups is None:
+            groups = GROUPING_CACHE.get(self, xyz)
         feats = None
         for i, level in enumerate(self.levels):
             xyz, feats = level(xyz, feats, None if groups is None else groups[i])
         return max_pool(self.global_mlp(torch.cat([xyz, feats], dim=-1)), dim=1)  # group all
+
+
+class GroupingCache:
+    """The last few groupings (:meth:`PointNet2Branch.group`), keyed by the branch's levels (centroids, radius,
+    neighbours) and the cloud's exact content.
+
+    A grouping is a pure function of the cloud, so a hit is exact. It pays where the same batch is encoded
+    several times: one SAC update runs the actor's and the critics' encoders five times on two batches
+    (observations, next observations), which are grouped twice instead of five times. ``size = 0`` turns
+    it off. A lookup compares the cloud with at most ``size`` stored ones (``torch.equal``).
+    """
+
+    def __init__(self, size: int = 4):
+        self.size = int(size)
+        self.entries: list[tuple[tuple, Tensor, list[tuple[Tensor, Tensor]]]] = []
+        self.hits = self.misses = 0
+
+    def get(self, branch: PointNet2Branch, xyz: Tensor) -> list[tuple[Tensor, Tensor]]:
+        if self.size <= 0:
+            return branch.group(xyz)
+        key = (tuple((lv.n_centroids, lv.radius, lv.k) for lv in branch.levels), tuple(xyz.shape), xyz.dtype,
+               xyz.device)
+        for i, (k, cloud, groups) in enumerate(self.entries):
+            if k == key and torch.equal(cloud, xyz):
+                self.hits += 1
+                self.entries.insert(0, self.entries.pop(i))
+                return groups
+        self.misses += 1
+        groups = branch.group(xyz)
+        self.entries.insert(0, (key, xyz.detach().clone(), groups))
+        del self.entries[self.size:]
+        return groups
+
+    def clear(self) -> None:
+        self.entries.clear()
+        self.hits = self.misses = 0
+
+
+GROUPING_CACHE = GroupingCache()
 
 
 class PointNetBranch(nn.Module):

@@ -129,3 +129,29 @@ def test_set_abstraction_equals_the_naive_formula_and_cached_groups_change_nothi
     assert [tuple(c.shape) for c, _ in groups] == [(3, 32), (3, 8)]
     out = branch(xyz)
     assert torch.equal(out, branch(xyz, groups)) and torch.equal(out, branch(xyz))
+
+
+def test_grouping_cache_hits_only_on_the_same_cloud_and_changes_nothing():
+    from doughlab.policies.encoders import GROUPING_CACHE, PointNet2Branch
+
+    g = torch.Generator().manual_seed(6)
+    cfg = encoder_config("tiny")
+    a, b = PointNet2Branch(cfg, (32, 8), 1.0), PointNet2Branch(cfg, (32, 8), 1.0)  # e.g. actor and critic
+    x = torch.randn(2, 128, 3, generator=g)
+    GROUPING_CACHE.clear()
+    out_a = a(x)
+    out_b = b(x.clone())  # same content, another tensor: a hit
+    assert (GROUPING_CACHE.hits, GROUPING_CACHE.misses) == (1, 1)
+    assert torch.equal(out_b, b(x, b.group(x)))
+    y = x.clone()
+    y[0, 5, 1] += 1e-3  # one coordinate differs: a miss, and the right grouping
+    assert torch.equal(a(y), a(y, a.group(y)))
+    assert GROUPING_CACHE.misses == 2
+    PointNet2Branch(cfg, (16, 8), 1.0)(x)  # other centroid counts: a miss
+    assert GROUPING_CACHE.misses == 3 and torch.equal(out_a, a(x))
+    GROUPING_CACHE.size = 0
+    try:
+        a(x)
+        assert GROUPING_CACHE.hits == 2  # unchanged: off
+    finally:
+        GROUPING_CACHE.size = 4
