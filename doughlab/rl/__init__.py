@@ -23,6 +23,7 @@ _LAZY = {
     "PointCloudReplayBuffer": "doughlab.rl.buffer", "BufferTooLargeError": "doughlab.rl.buffer",
     "estimate_buffer": "doughlab.rl.buffer", "check_buffer_fits": "doughlab.rl.buffer",
     "make_env": "doughlab.rl.envs", "run_episodes": "doughlab.rl.callbacks",
+    "BatchedRollDoughVecEnv": "doughlab.rl.vec_env",
 }
 
 

@@ -26,6 +26,7 @@ from doughlab.tasks.render import render_frame, write_video
 from doughlab.tasks.rollout import Rollout, RolloutResult, get_rollout, rollout_loss
 from doughlab.tasks.scene import Target, dough_particles, make_target, target_particles
 from doughlab.tasks.scripted import scripted_actions
+from doughlab.tasks.vector_env import RollDoughVectorEnv
 from doughlab.tasks.video import load_actions, record_episode
 
 ENV_ID = "doughlab/RollDough-v0"
@@ -36,7 +37,7 @@ if ENV_ID not in _gym.registry:
 
 __all__ = [
     "ENV_ID", "Camera", "ConfigError", "EnvState", "LossWeights", "PRESETS", "Preset", "RollDoughEnv",
-    "Rollout", "RolloutResult", "Target",
+    "RollDoughVectorEnv", "Rollout", "RolloutResult", "Target",
     "TaskConfig", "TorchTarget", "configs_for_split", "dough_particles", "emd", "get_preset", "get_rollout",
     "heldout_configs", "load_config", "make_config", "make_target", "normalized_emd", "partial_point_cloud",
     "render_frame", "roller_spec", "rollout_loss", "scripted_actions", "state_loss", "target_particles",
