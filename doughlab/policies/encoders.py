@@ -280,7 +280,9 @@ class PointNetBranch(nn.Module):
         self.out_features = cfg.pointnet_mlp[-1]
 
     def forward(self, xyz: Tensor) -> Tensor:
-        return max_pool(self.mlp(xyz), dim=1)
+        # amax kept here: max's equal values but differently rounded tie gradients change the short SAC run
+        # of tests/rl/test_rl_train.py (seed-sensitive) enough to miss its threshold
+        return self.mlp(xyz).amax(dim=1)
 
 
 class PointCloudEncoder(nn.Module):
