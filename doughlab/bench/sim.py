@@ -4,9 +4,12 @@ The scene is a block of dough on the floor under a rolling pin that rolls and pr
 task's regime). Forward speed counts substeps of ``MPMSim.step``; the gradient is a whole episode of
 ``substeps`` substeps through :func:`doughlab.sim.simulate` with checkpoints every
 ``segment`` substeps, and ``grad_over_forward`` = (forward + backward time) / forward time.
-``p2g_ms``, ``grid_ms``, ``g2p_ms`` and ``clear_ms`` split a forward substep by phase (each kernel launch
-timed on its own, in a separate pass); ``other_ms`` is the rest of a substep (Python, launch overhead,
-the per-step checks). :func:`compare_svd` runs the benchmark for each SVD method, interleaved.
+The ``cpu_*`` fields are the same figures in CPU seconds of the benchmark's thread (Warp runs CPU
+kernels in the calling thread), which other processes' load inflates far less than wall time;
+``load_avg_1min`` is the machine's load while it ran. ``p2g_ms``, ``grid_ms``, ``g2p_ms`` and
+``clear_ms`` split a forward substep by phase (each kernel launch timed on its own, CPU time, in a
+separate pass); ``other_ms`` is the rest of a substep's CPU time (Python, launch overhead, the per-step
+checks). :func:`compare_svd` runs the benchmark for each SVD method, interleaved.
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ class SimBenchResult:
     forward_episode_s: float
     grad_episode_s: float
     grad_over_forward: float
+    cpu_substeps_per_s: float
+    cpu_forward_episode_s: float
+    cpu_grad_episode_s: float
+    cpu_grad_over_forward: float
+    load_avg_1min: float
     p2g_ms: float
     grid_ms: float
     g2p_ms: float
@@ -109,13 +117,15 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
     _, pos, quat = _poses(sim, centre, steps)
     sim.set_state(state0)
     sim.step(pos[:segment + 1], quat[:segment + 1])  # compile / load kernels
-    best_fwd = float("inf")
+    load_before = os.getloadavg()[0]
+    best_fwd = best_fwd_cpu = float("inf")
     for _ in range(repeats):
         sim.set_state(state0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for t in range(steps):
             sim.step(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
         best_fwd = min(best_fwd, time.perf_counter() - t0)
+        best_fwd_cpu = min(best_fwd_cpu, time.thread_time() - c0)
     sim.set_state(state0)
     phases: dict[str, float] = {}
     for t in range(steps):  # the same forward pass, each launch timed on its own
@@ -124,23 +134,26 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         sim.check_segment(t)
         sim.roll_over()
     rss_before = _rss_mb()
-    best_grad = float("inf")
+    best_grad = best_grad_cpu = float("inf")
     with _PeakRSS() as peak:
         for _ in range(repeats):
             actions, pos, quat = _poses(sim, centre, steps, requires_grad=True)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             xs = simulate(sim, state0, pos, quat)
             (xs[-1, ..., 1].mean() + xs[1:, ..., 0].var()).backward()
             best_grad = min(best_grad, time.perf_counter() - t0)
+            best_grad_cpu = min(best_grad_cpu, time.thread_time() - c0)
             assert torch.isfinite(actions.grad).all()
     total = steps * segment
     ms = {k: 1e3 * v / total for k, v in phases.items()}
     return SimBenchResult(
         n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, substeps=total,
         segment=segment, p2g_ms=ms["p2g"], grid_ms=ms["grid"], g2p_ms=ms["g2p"], clear_ms=ms["clear"],
-        other_ms=1e3 * best_fwd / total - sum(ms.values()), substeps_per_s=total / best_fwd,
+        other_ms=1e3 * best_fwd_cpu / total - sum(ms.values()), substeps_per_s=total / best_fwd,
         particle_substeps_per_s=total * particles * batch / best_fwd,
         forward_episode_s=best_fwd, grad_episode_s=best_grad, grad_over_forward=best_grad / best_fwd,
+        cpu_substeps_per_s=total / best_fwd_cpu, cpu_forward_episode_s=best_fwd_cpu, cpu_grad_episode_s=best_grad_cpu,
+        cpu_grad_over_forward=best_grad_cpu / best_fwd_cpu, load_avg_1min=max(load_before, os.getloadavg()[0]),
         peak_rss_mb=peak.peak, grad_rss_increase_mb=peak.peak - rss_before,
         workspace_mb=sim.memory_bytes() / 2**20, machine=f"{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores")
@@ -156,18 +169,24 @@ def compare_svd(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32)
     """
     best: dict[str, SimBenchResult] = {}
     best_grad: dict[str, float] = {}
+    best_grad_cpu: dict[str, float] = {}
     for _ in range(rounds):
         for svd in ("warp", "jacobi"):
             r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, svd=svd)
             if svd not in best or r.forward_episode_s < best[svd].forward_episode_s:
                 best[svd] = r
             best_grad[svd] = min(best_grad.get(svd, float("inf")), r.grad_episode_s)
+            best_grad_cpu[svd] = min(best_grad_cpu.get(svd, float("inf")), r.cpu_grad_episode_s)
     for svd, r in best.items():
         r.grad_episode_s = best_grad[svd]
         r.grad_over_forward = r.grad_episode_s / r.forward_episode_s
+        r.cpu_grad_episode_s = best_grad_cpu[svd]
+        r.cpu_grad_over_forward = r.cpu_grad_episode_s / r.cpu_forward_episode_s
     out = {svd: asdict(r) for svd, r in best.items()}
     out["speedup_forward"] = best["warp"].forward_episode_s / best["jacobi"].forward_episode_s
     out["speedup_grad"] = best["warp"].grad_episode_s / best["jacobi"].grad_episode_s
+    out["cpu_speedup_forward"] = best["warp"].cpu_forward_episode_s / best["jacobi"].cpu_forward_episode_s
+    out["cpu_speedup_grad"] = best["warp"].cpu_grad_episode_s / best["jacobi"].cpu_grad_episode_s
     return out
 
 

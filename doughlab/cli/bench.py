@@ -38,7 +38,7 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         result = write_result(compare_svd(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
         for name in ("warp", "jacobi"):
             print_table(f"doughlab bench sim (svd={name})", result[name])
-        print_table("jacobi vs warp", {k: v for k, v in result.items() if k.startswith("speedup")})
+        print_table("jacobi vs warp", {k: v for k, v in result.items() if "speedup" in k})
         return
     result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd),
                           json_path)

@@ -1,16 +1,16 @@
 """A whole episode as a `torch.autograd.Function`, with checkpointed reverse mode.
 
-Forward runs T env steps without a tape and keeps only the T+1 boundary states. Backward walks the
-segments in reverse: reload boundary state t, re-run its S substeps under a fresh `wp.Tape`, seed the
-adjoint of the segment's end state with (gradient from the loss at t+1) + (adjoint handed back by
-segment t+1), replay the tape, and hand the start state's adjoint to segment t−1. Memory is
+Forward runs T env steps and keeps only the T+1 boundary states. Backward walks the segments in
+reverse: reload boundary state t, re-run its S substeps (refilling the segment's per-substep slots),
+seed the adjoint of the segment's end state with (gradient from the loss at t+1) + (adjoint handed back
+by segment t+1), replay the segment's adjoint kernels (`MPMSim.backward_segment`), and hand the start
+state's adjoint to segment t−1. Memory is
 O(T·N) for the boundaries plus one segment's workspace, not O(T·S·(N + cells)).
 """
 
 from __future__ import annotations
 
 import torch
-import warp as wp
 
 from doughlab.sim.engine import MPMSim, SimState
 
@@ -57,13 +57,11 @@ class _Episode(torch.autograd.Function):
             sim.set_state(_at(ctx.bounds, t))
             if sim.K:
                 sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
-            tape = wp.Tape()
-            sim.run_segment(tape)
-            adj, dpos, dquat = sim.backward_segment(tape, SimState(adj.x + grad_xs[t + 1], adj.v, adj.C, adj.F))
+            sim.run_segment()
+            adj, dpos, dquat = sim.backward_segment(SimState(adj.x + grad_xs[t + 1], adj.v, adj.C, adj.F))
             if sim.K:
                 g_pos[t * S:(t + 1) * S + 1] += dpos
                 g_quat[t * S:(t + 1) * S + 1] += dquat
-            tape.reset()
         return (None, adj.x + grad_xs[0], adj.v, adj.C, adj.F, g_pos, g_quat)
 
 

@@ -2,7 +2,7 @@
 
 One environment step = ``config.substeps`` substeps = one *segment*. A segment runs in a
 :class:`~doughlab.sim.workspace.Workspace` holding a slot per substep for the particle state (x, v, C, F:
-S+1 slots) and the grid (S slots), so a Warp tape over the segment can replay its adjoints exactly. Across
+S+1 slots) and the grid (S slots), so the segment's adjoint kernels can be replayed exactly. Across
 segments only the boundary state is kept, which is what makes the episode gradient
 (:mod:`doughlab.sim.autograd`) checkpointed. The segment operations are public: ``load_tool_poses``,
 ``run_segment``, ``check_segment``, ``segment_end``, ``roll_over`` and ``backward_segment``; ``step`` is
@@ -96,6 +96,7 @@ class MPMSim:
         self.min_node_mass = self.p_mass * (1e-6 if config.dtype == "float32" else 1e-12)
         self._alloc()
         self._params()
+        self._cmds = None  # recorded launches, built on the first segment
         self.steps_taken = 0
 
     # ------------------------------------------------------------------ buffers
@@ -196,43 +197,76 @@ class MPMSim:
         q = quat.detach().reshape(S + 1, B * K, 4)
         tools.quat.copy_(q / q.norm(dim=-1, keepdim=True))
 
-    def _launch_substep(self, s: int, timings: dict[str, float] | None = None) -> None:
+    def _launches(self, s: int) -> list[tuple[str, object, int, list]]:
         k, a = self.kernels, self._arrays
         p, g, t = a.particles, a.grid, a.tools
-        launches = (
+        return [
             ("p2g", k.p2g, self.B * self.N,
              [s, self._grid_params, self._material_params, p.x, p.v, p.C, p.F, g.mv, g.m, self._out_of_grid]),
             ("grid", k.grid_update, self.B * self.config.n_cells,
              [s, self._grid_params, self._boundary_params, self._tool_params, g.mv, g.m, g.v, t.pos, t.quat]),
             ("g2p", k.g2p, self.B * self.N, [s, self._grid_params, p.x, p.v, p.C, g.v]),
-        )
-        for name, kernel, dim, inputs in launches:
-            t0 = time.perf_counter() if timings is not None else 0.0
-            wp.launch(kernel, dim=dim, device=self.device, inputs=inputs)
+        ]
+
+    @staticmethod
+    def _adjoint_of(value):
+        # what wp.Tape passes as the adjoint of a kernel argument: the array's grad, a zero struct, a zero scalar
+        if isinstance(value, wp.array):
+            return value.grad
+        if hasattr(value, "_cls"):  # a @wp.struct instance
+            return value._cls()
+        return type(value)()
+
+    def _commands(self) -> tuple[list, list]:
+        """Per substep, the recorded forward and adjoint launches (name, wp.Launch) of its three kernels.
+
+        The buffers never move (they are only written in place), so each launch is packed once and replayed:
+        ``wp.launch`` packs its arguments anew on every call, ~10× the cost of replaying a ``wp.Launch``.
+        """
+        if self._cmds is None:
+            fwd, adj = [], []
+            for s in range(self.S):
+                launches = self._launches(s)
+                fwd.append([(name, wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True))
+                            for name, kernel, dim, inputs in launches])
+                adj.append([(name, wp.launch(kernel, dim=dim, inputs=inputs,
+                                             adj_inputs=[self._adjoint_of(v) for v in inputs], adjoint=True,
+                                             device=self.device, record_cmd=True))
+                            for name, kernel, dim, inputs in launches])
+            self._cmds = (fwd, adj)
+        return self._cmds
+
+    def _clock(self) -> float:
+        # CPU seconds of this thread on the CPU device (Warp runs CPU kernels in the calling thread), so a
+        # phase split stays meaningful on a loaded machine; wall seconds on CUDA
+        return time.perf_counter() if self.device.startswith("cuda") else time.thread_time()
+
+    def _replay(self, cmds: list, timings: dict[str, float] | None) -> None:
+        for name, cmd in cmds:
+            t0 = self._clock() if timings is not None else 0.0
+            cmd.launch()
             if timings is not None:
                 if self.device.startswith("cuda"):
                     wp.synchronize_device(self.device)
-                timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+                timings[name] = timings.get(name, 0.0) + self._clock() - t0
 
-    def run_segment(self, tape: wp.Tape | None = None, timings: dict[str, float] | None = None) -> None:
-        """Run S substeps from slot 0 to slot S with the loaded tool poses (recorded on ``tape`` when given).
+    def run_segment(self, timings: dict[str, float] | None = None) -> None:
+        """Run S substeps from slot 0 to slot S with the loaded tool poses.
 
-        timings: when given, wall seconds are added to its keys ``clear`` (zeroing the grid), ``p2g``,
-        ``grid`` and ``g2p`` (the three kernels, summed over the substeps).
+        Every substep keeps its own slots, so :meth:`backward_segment` can replay the adjoints afterwards.
+        timings: when given, seconds are added to its keys ``clear`` (zeroing the grid), ``p2g``, ``grid``
+        and ``g2p`` (the three kernels, summed over the substeps): CPU seconds of the calling thread on the
+        CPU device (robust to other processes' load), wall seconds on CUDA.
         """
-        t0 = time.perf_counter()
+        t0 = self._clock()
         self.workspace.grid.mv.zero_()
         self.workspace.grid.m.zero_()
         self._out_of_grid.zero_()
         if timings is not None:
-            timings["clear"] = timings.get("clear", 0.0) + time.perf_counter() - t0
-        if tape is None:
-            for s in range(self.S):
-                self._launch_substep(s, timings)
-        else:
-            with tape:
-                for s in range(self.S):
-                    self._launch_substep(s, timings)
+            timings["clear"] = timings.get("clear", 0.0) + self._clock() - t0
+        fwd, _ = self._commands()
+        for s in range(self.S):
+            self._replay(fwd[s], timings)
 
     def check_segment(self, step: int) -> None:
         """Raise SimulationError if the last segment (env step ``step``) diverged or lost a particle."""
@@ -259,12 +293,13 @@ class MPMSim:
             slots = getattr(self.workspace.particles, n)
             slots[0].copy_(slots[self.S])
 
-    def backward_segment(self, tape: wp.Tape, end_adjoint: SimState) -> tuple[SimState, torch.Tensor, torch.Tensor]:
-        """Replay the adjoints of a segment recorded by ``run_segment(tape)``.
+    def backward_segment(self, end_adjoint: SimState) -> tuple[SimState, torch.Tensor, torch.Tensor]:
+        """Replay the adjoints of the segment last run by :meth:`run_segment`, substeps in reverse.
 
         end_adjoint: d loss / d (x, v, C, F) at the segment's end (shapes as :meth:`set_state`). Returns
         d loss / d the start state (a SimState of copies) and / d the tool poses, (S+1,B,K,3) and
-        (S+1,B,K,4) (views of :attr:`adjoint`, valid until the next call).
+        (S+1,B,K,4) (views of :attr:`adjoint`, valid until the next call). The same adjoint kernels in the
+        same order as a ``wp.Tape`` over the segment would launch.
         """
         B, N, K, S = self.B, self.N, self.K, self.S
         for _, g in self.adjoint.buffers():
@@ -272,7 +307,9 @@ class MPMSim:
         for n in _STATE:
             value = getattr(end_adjoint, n)
             getattr(self.adjoint.particles, n)[S].copy_(value.reshape(B * N, *value.shape[2:]))
-        tape.backward()
+        _, adj = self._commands()
+        for s in reversed(range(S)):
+            self._replay(list(reversed(adj[s])), None)
         if self.device.startswith("cuda"):
             wp.synchronize_device(self.device)
         tools = self.adjoint.tools

@@ -4,7 +4,7 @@ Notation follows mpm88 / PlasticineLab: x, v particle position and velocity; C t
 velocity matrix; F the deformation gradient; quadratic B-spline weights over the 3×3×3 stencil; grid
 arrays are flat over (scene b, i, j, k) with index ((b·nx + i)·ny + j)·nz + k. Each per-substep
 array is 2-D, (substep slot, item), so no kernel overwrites what an earlier recorded kernel read and
-Warp's tape can replay the adjoints of a whole segment. Scalar parameters travel in ``@wp.struct``s
+the adjoints of a whole segment can be replayed. Scalar parameters travel in ``@wp.struct``s
 (:class:`GridParams`, :class:`MaterialParams`, :class:`BoundaryParams`, :class:`ToolParams`), so no two
 of them can be swapped by position.
 

@@ -5,15 +5,18 @@ descending and ``sigma[2] < 0`` when det A < 0 (Warp's convention):
 
 - ``warp``: Warp's builtin ``wp.svd3`` (McAdams et al. 2011: approximate-Givens Jacobi on AᵀA, 4 sweeps
   in float32 / 8 in float64, then a Givens QR), differentiated by Warp's builtin adjoint.
-- ``jacobi``: cyclic Jacobi on AᵀA with exact Givens rotations (no trigonometry; one √ and one
-  division per rotation) for a fixed number of sweeps, sorted, then Gram-Schmidt on the columns of A·V
-  for U. Rotations whose off-diagonal is already negligible (≤ 1e-10 / 1e-20 of the diagonal) are
+- ``jacobi``: cyclic Jacobi on AᵀA with exact Givens rotations (no trigonometry; two √ and three
+  divisions per rotation, 1/√ written as a division as Warp itself does on CPU) for a fixed number of
+  sweeps, sorted, then Gram-Schmidt on the columns of A·V for U. Rotations whose off-diagonal is already
+  negligible (≤ 1e-10 / 1e-20 of the diagonal) are
   skipped. Its adjoint is a custom one: the analytic SVD derivative (the same formula, and the same guard
   of near-equal singular values, as Warp's ``adj_svd3``), evaluated on a recomputed decomposition.
 
-The sweep counts (4 in float32, 6 in float64) are the smallest that reproduce ``numpy.linalg.svd`` to
-the dtype's rounding on perturbed identities I + 0.3·N(0,1) (4 float64 sweeps already do; 6 leave margin
-for larger deformations).
+Sweep counts, by measurement: 3 in float32 — on the 71,430 trial deformation gradients of the sim bench's
+rolling episode, 3, 4 and 5 sweeps reconstruct F equally well (9.3e-7, float32 rounding) and 2 do not
+(7.6e-4); FᵀF stays near I because the yield surface caps the elastic strain near 1 %, and 3 sweeps take
+~7 % less time than 4. 6 in float64, where 4 already reproduce ``numpy.linalg.svd`` to 1e-15 on
+I + 0.3·N(0,1), with margin for the finite-difference gradient tests.
 """
 
 import functools
@@ -21,7 +24,7 @@ import functools
 import warp as wp
 
 SVD_METHODS = ("warp", "jacobi")
-JACOBI_SWEEPS = {"float32": 4, "float64": 6}
+JACOBI_SWEEPS = {"float32": 3, "float64": 6}
 
 
 @functools.cache

@@ -315,10 +315,10 @@ def test_bench_sim_reports_both_svd_methods_and_the_phase_split(tmp_path):
 
     out = write_result(compare_svd(particles=200, grid=(12, 12, 12), substeps=20, segment=10, rounds=1),
                        tmp_path / "sim.json")
-    assert {"warp", "jacobi", "speedup_forward", "speedup_grad"} <= set(out)
+    assert {"warp", "jacobi", "speedup_forward", "speedup_grad", "cpu_speedup_forward"} <= set(out)
     assert (tmp_path / "sim.json").exists()
     for r in (out["warp"], out["jacobi"]):
-        per_substep_ms = 1e3 / r["substeps_per_s"]
+        per_substep_ms = 1e3 / r["cpu_substeps_per_s"]
         phases = r["p2g_ms"] + r["grid_ms"] + r["g2p_ms"] + r["clear_ms"]
         assert all(r[k] > 0 for k in ("p2g_ms", "grid_ms", "g2p_ms", "grad_over_forward", "peak_rss_mb"))
         assert r["substeps"] == 20 and r["n_particles"] == 200
