@@ -2,9 +2,10 @@
 
 Both map a noisy flat action chunk ``(B, H·A)`` (row-major ``(H, A)``), diffusion timesteps ``(B,)`` and
 encoder features ``(B, F)`` to the predicted noise ``(B, H·A)``. The conditioning vector is
-``[sinusoidal(t), f]``.
+``[MLP(sinusoidal(t)), f]``.
 
-- :class:`MLPDenoiser`: ``MLP([aₜ, sinusoidal(t), f])``; the chunk is one flat vector (fine for short chunks).
+- :class:`MLPDenoiser`: an MLP over the flat chunk aₜ whose hidden layers are FiLM-modulated by the
+  conditioning vector (for short chunks).
 - :class:`TemporalUNet`: convolutions along the chunk's H steps (channels = A), as in Chi et al. 2023: per
   level two residual blocks (conv → GroupNorm → Mish, twice) whose first conv's output is modulated by
   FiLM (scale, bias from the conditioning vector), a stride-2 downsampling, the mirrored up path with skip
@@ -18,7 +19,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from doughlab.policies.encoders import mlp
+from doughlab.policies.encoders import activation_module
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -38,16 +39,27 @@ class SinusoidalEmbedding(nn.Module):
 
 
 class MLPDenoiser(nn.Module):
-    """ε = MLP([aₜ, sinusoidal(t), f]) over the flat chunk."""
+    """ε = Linear(h_L), h_{l+1} = act(W_l·h_l·(1 + γ_l(c)) + β_l(c)), h₀ = aₜ: an MLP over the flat chunk
+    with every hidden layer FiLM-modulated by c = [MLP(sinusoidal(t)), f]."""
 
     def __init__(self, flat_dim: int, feature_dim: int, hidden: tuple[int, ...], time_dim: int = 64,
                  activation: str = "relu"):
         super().__init__()
-        self.time = SinusoidalEmbedding(time_dim)
-        self.net = mlp([flat_dim + time_dim + feature_dim, *hidden, flat_dim], activation)
+        self.time = nn.Sequential(SinusoidalEmbedding(time_dim), nn.Linear(time_dim, 2 * time_dim), nn.Mish(),
+                                  nn.Linear(2 * time_dim, time_dim))
+        sizes = [flat_dim, *hidden]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        self.films = nn.ModuleList(nn.Linear(time_dim + feature_dim, 2 * b) for b in hidden)
+        self.act = activation_module(activation)
+        self.out = nn.Linear(hidden[-1], flat_dim)
 
     def forward(self, x: Tensor, t: Tensor, feats: Tensor) -> Tensor:
-        return self.net(torch.cat([x, self.time(t), feats], dim=-1))
+        cond = torch.cat([self.time(t), feats], dim=-1)
+        h = x
+        for layer, film in zip(self.layers, self.films, strict=True):
+            scale, bias = film(cond).chunk(2, dim=-1)
+            h = self.act(layer(h) * (1 + scale) + bias)
+        return self.out(h)
 
 
 class ConvNormMish(nn.Sequential):

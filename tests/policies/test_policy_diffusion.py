@@ -1,0 +1,150 @@
+"""Diffusion policy: DDPM training, DDIM sampling on the modes, EMA weights, checkpoints, action chunks."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from doughlab.policies import (
+    ArrayDataset,
+    BCPolicy,
+    CheckpointError,
+    DiffusionConfig,
+    DiffusionPolicy,
+    TrainConfig,
+    build_policy,
+    default_config,
+    load_policy,
+    train,
+)
+
+
+def bimodal_dataset(n=256, seed=0):
+    """x ∈ [−1, 1]; the action is +0.7 or −0.7 at random (two modes, their mean 0 is never valid)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * 2 - 1
+    sign = torch.randint(2, (n, 1), generator=g).float() * 2 - 1
+    return ArrayDataset(x, 0.7 * sign)
+
+
+def fit(policy, ds, steps, lr=2e-3, batch=64, seed=0):
+    """A bare training loop (AdamW + EMA updates); returns the per-step losses."""
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    losses = []
+    policy.train()
+    for _ in range(steps):
+        idx = torch.randint(len(ds), (batch,), generator=g)
+        obs, act = ds.take(idx)
+        loss, _ = policy.loss(obs, act, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.on_train_step()
+        losses.append(loss.item())
+    return losses
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    torch.manual_seed(0)
+    ds = bimodal_dataset()
+    cfg = dataclasses.replace(default_config("diffusion", "quick"), hidden=(128, 128), ema_decay=0.99)
+    policy = build_policy("diffusion", ds, config=cfg)
+    losses = fit(policy, ds, 900)
+    return policy, ds, losses
+
+
+def test_loss_decreases_on_a_tiny_fit(fitted):
+    _, _, losses = fitted
+    first, last = sum(losses[:50]) / 50, sum(losses[-50:]) / 50
+    assert last < 0.6 * first, (first, last)
+
+
+def test_ddim_samples_land_on_the_two_modes(fitted):
+    policy, _, _ = fitted
+    x = torch.linspace(-1, 1, 400)[:, None]
+    a = policy.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    hit = ((a - 0.7).abs() < 0.1) | ((a + 0.7).abs() < 0.1)
+    assert float(hit.float().mean()) >= 0.85, a
+    # both modes are sampled (no collapse onto one, no averaging to 0)
+    assert 0.2 <= float((a > 0).float().mean()) <= 0.8
+    assert float((a.abs() < 0.3).float().mean()) <= 0.08
+
+
+def test_ema_weights_differ_from_raw_and_are_what_predict_uses(fitted):
+    policy, ds, _ = fitted
+    assert int(policy.ema_updates) == 900
+    raw = dict(policy.denoiser.named_parameters())
+    ema = dict(policy.ema["denoiser"].named_parameters())
+    assert raw.keys() == ema.keys()
+    assert all(not torch.equal(raw[k], ema[k]) for k in raw)
+    obs = ds.obs[:32]
+    raw_w, ema_w = raw["net.0.weight"].detach().clone(), ema["net.0.weight"].detach().clone()
+    with torch.no_grad():
+        x, _ = policy.prepare_obs(obs)
+        by_raw = policy._act(policy.encoder(x), torch.Generator().manual_seed(5))
+        with policy.ema_weights():
+            assert torch.equal(policy.denoiser.net[0].weight, ema_w)
+            by_ema = policy._act(policy.encoder(x), torch.Generator().manual_seed(5))
+    assert torch.equal(policy.denoiser.net[0].weight, raw_w)  # swapped back
+    pred = policy.predict(obs, generator=torch.Generator().manual_seed(5))
+    assert torch.allclose(pred, policy.normalizer.unnormalize_action(by_ema))
+    assert not torch.allclose(by_ema, by_raw)
+
+
+def test_save_load_round_trip_keeps_ema_and_predictions(fitted, tmp_path):
+    policy, ds, _ = fitted
+    policy.save(tmp_path / "ckpt")
+    loaded = load_policy(tmp_path / "ckpt")
+    assert isinstance(loaded, DiffusionPolicy) and int(loaded.ema_updates) == 900
+    a = policy.predict(ds.obs[:16], generator=torch.Generator().manual_seed(2))
+    b = loaded.predict(ds.obs[:16], generator=torch.Generator().manual_seed(2))
+    assert torch.equal(a, b)
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+
+
+def test_checkpoint_of_another_kind_is_refused(tmp_path):
+    ds = bimodal_dataset(32)
+    build_policy("diffusion", ds, preset="tiny").save(tmp_path / "diff")
+    build_policy("bc", ds, preset="tiny").save(tmp_path / "bc")
+    with pytest.raises(CheckpointError, match="holds a 'bc' policy, not 'diffusion'"):
+        DiffusionPolicy.load(tmp_path / "bc")
+    with pytest.raises(CheckpointError, match="holds a 'diffusion' policy, not 'bc'"):
+        BCPolicy.load(tmp_path / "diff")
+
+
+def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
+    H, A, n = 8, 2, 96
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(n, 3, generator=g)
+    steps = torch.linspace(0, 1, H)
+    chunks = torch.stack([x[:, :1] * steps, -x[:, 1:2] * steps], dim=-1).reshape(n, H * A)  # row-major (H, A)
+    ds = ArrayDataset(x, chunks)
+    torch.manual_seed(0)
+    policy = build_policy("diffusion", ds, preset="tiny", horizon=H)
+    assert policy.horizon == H and policy.denoiser_kind == "unet"  # auto: the U-Net from 8 steps on
+    log = train(policy, ds, None, tmp_path / "run", TrainConfig(steps=6, batch_size=32, warmup_steps=1,
+                                                                 ckpt_every=6, tensorboard=False, progress=False))
+    assert int(policy.ema_updates) == 6  # the trainer calls on_train_step after every optimizer step
+    assert len(log["history"]) >= 1
+    out = policy.predict(x[:5], generator=torch.Generator().manual_seed(0))
+    assert out.shape == (5, H * A)
+    lo, hi = policy.normalizer.action_low, policy.normalizer.action_high
+    assert bool(((out.reshape(5, H * A) >= lo - 1e-5) & (out <= hi + 1e-5)).all())  # clipped a₀ stays in bounds
+    loaded = load_policy(tmp_path / "run" / "best")
+    assert loaded.horizon == H and loaded.denoiser_kind == "unet"
+    assert torch.equal(loaded.predict(x[:5], generator=torch.Generator().manual_seed(0)), out)
+    short = build_policy("diffusion", ds, preset="tiny", horizon=2)
+    assert short.denoiser_kind == "mlp"
+    with pytest.raises(ValueError, match="not a multiple of the chunk"):
+        build_policy("diffusion", ds, preset="tiny", horizon=3)
+
+
+@pytest.mark.parametrize("bad", [dict(denoiser="transformer"), dict(inference_steps=0), dict(inference_steps=200),
+                                 dict(ema_decay=1.0), dict(unet_channels=(12,)), dict(unet_kernel=4),
+                                 dict(beta_schedule="cosine"), dict(prediction="v")])
+def test_bad_configs_fail_clearly(bad):
+    with pytest.raises(ValueError):
+        DiffusionConfig(**bad)
