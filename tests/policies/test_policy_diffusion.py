@@ -80,14 +80,14 @@ def test_ema_weights_differ_from_raw_and_are_what_predict_uses(fitted):
     assert raw.keys() == ema.keys()
     assert all(not torch.equal(raw[k], ema[k]) for k in raw)
     obs = ds.obs[:32]
-    raw_w, ema_w = raw["net.0.weight"].detach().clone(), ema["net.0.weight"].detach().clone()
+    raw_w, ema_w = raw["out.weight"].detach().clone(), ema["out.weight"].detach().clone()
     with torch.no_grad():
         x, _ = policy.prepare_obs(obs)
         by_raw = policy._act(policy.encoder(x), torch.Generator().manual_seed(5))
         with policy.ema_weights():
-            assert torch.equal(policy.denoiser.net[0].weight, ema_w)
+            assert torch.equal(policy.denoiser.out.weight, ema_w)
             by_ema = policy._act(policy.encoder(x), torch.Generator().manual_seed(5))
-    assert torch.equal(policy.denoiser.net[0].weight, raw_w)  # swapped back
+    assert torch.equal(policy.denoiser.out.weight, raw_w)  # swapped back
     pred = policy.predict(obs, generator=torch.Generator().manual_seed(5))
     assert torch.allclose(pred, policy.normalizer.unnormalize_action(by_ema))
     assert not torch.allclose(by_ema, by_raw)
