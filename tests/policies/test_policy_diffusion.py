@@ -148,3 +148,20 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
 def test_bad_configs_fail_clearly(bad):
     with pytest.raises(ValueError):
         DiffusionConfig(**bad)
+
+
+@pytest.mark.parametrize("horizon", [1, 5, 8])
+def test_denoisers_keep_the_chunk_shape_and_use_time_and_features(horizon):
+    from doughlab.policies.temporal_unet import MLPDenoiser, TemporalUNet
+
+    torch.manual_seed(0)
+    A, F = 3, 6
+    for net in (MLPDenoiser(horizon * A, F, (32, 32), time_dim=16),
+                TemporalUNet(horizon, A, F, channels=(16, 32, 32), groups=8, time_dim=16)):
+        x, f = torch.randn(4, horizon * A), torch.randn(4, F)
+        t = torch.tensor([0, 10, 50, 99])
+        out = net(x, t, f)
+        assert out.shape == (4, horizon * A)
+        assert not torch.allclose(out, net(x, t.flip(0), f))  # depends on t
+        assert not torch.allclose(out, net(x, t, f.flip(0)))  # and on the features
+        assert torch.allclose(out[1:2], net(x[1:2], t[1:2], f[1:2]), atol=1e-5)  # rows are independent
