@@ -165,3 +165,31 @@ def test_denoisers_keep_the_chunk_shape_and_use_time_and_features(horizon):
         assert not torch.allclose(out, net(x, t.flip(0), f))  # depends on t
         assert not torch.allclose(out, net(x, t, f.flip(0)))  # and on the features
         assert torch.allclose(out[1:2], net(x[1:2], t[1:2], f[1:2]), atol=1e-5)  # rows are independent
+
+
+def test_train_cli_on_a_store_resumes_the_ema(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+    from doughlab.data import DemoStore
+    from doughlab.data.synthetic import synthetic_episode, synthetic_jobs
+
+    store = tmp_path / "store"
+    with DemoStore(store, mode="w") as s:
+        for job in synthetic_jobs(3, seed=1, steps=(5, 8), n_points=48, n_goal=24):
+            r = synthetic_episode(job)
+            s.append_episode(job.key, r.arrays, r.meta)
+    out = tmp_path / "run"
+    args = ["train", "diffusion", "--data", str(store), "--out", str(out), "--batch-size", "8", "--ckpt-every", "2",
+            "--encoder", "pointnet", "--preset", "tiny", "--val-fraction", "0.34"]
+    res = CliRunner().invoke(app, [*args, "--steps", "4"])
+    assert res.exit_code == 0, res.output
+    assert int(load_policy(out / "last").ema_updates) == 4
+    res = CliRunner().invoke(app, [*args, "--steps", "6"])  # resumes from last/
+    assert res.exit_code == 0, res.output
+    last = load_policy(out / "last")
+    assert isinstance(last, DiffusionPolicy) and int(last.ema_updates) == 6
+    log = json.loads((out / "train_log.json").read_text())
+    assert log["kind"] == "diffusion" and log["resumed_at"] == [4] and log["history"][-1]["step"] == 6
