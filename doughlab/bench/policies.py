@@ -3,7 +3,8 @@
 Latency: one observation per call (512 observed + 256 goal points + tool pose), point-cloud encoding
 included, torch on one CPU thread, median over ``calls`` after warm-up. With action chunks (``chunk`` H
 actions predicted per call, the first ``execute`` K of them executed before re-planning) the latency per
-executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it).
+executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it);
+``cpu_ms_*`` are the same in process CPU time (one thread: the wall time less the waits for a core).
 Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100).
 Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
@@ -42,17 +43,20 @@ def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int =
     return ArrayDataset({"points": pts, "goal": goal, "tool": tool}, actions)
 
 
-def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> list[float]:
+def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and process-CPU milliseconds per ``predict`` call (CPU time leaves out the time spent
+    waiting for a core, so it is the better number on a shared machine)."""
     gen = torch.Generator().manual_seed(0)
     obs_np = [{k: v[i:i + 1].numpy() for k, v in data.obs.items()} for i in range(len(data))]
     for i in range(warmup):
         policy.predict(obs_np[i % len(obs_np)], generator=gen)
-    times = []
+    times, cpu = [], []
     for i in range(calls):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         policy.predict(obs_np[i % len(obs_np)], generator=gen)
         times.append((time.perf_counter() - t0) * 1e3)
-    return times
+        cpu.append((time.process_time() - c0) * 1e3)
+    return times, cpu
 
 
 def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
@@ -97,10 +101,12 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
     for kind in kinds:
         overrides = {"horizon": chunk} if kind == "diffusion" else {}
         policy = build_policy(kind, data, preset=preset, encoder=encoder, **overrides)
-        ms = _latency(policy, data, calls, warmup)
+        ms, cpu = _latency(policy, data, calls, warmup)
         row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
                                "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],
                                "latency_ms_per_action": statistics.median(ms) / execute,
+                               "cpu_ms_median": statistics.median(cpu),
+                               "cpu_ms_per_action": statistics.median(cpu) / execute,
                                "target_ms": TARGET_MS.get(kind)}
         if kind == "diffusion":
             row["denoiser"] = policy.denoiser_kind
