@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from doughlab.policies import KINDS, ArrayDataset, build_policy
+from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 
 TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core)."""
@@ -86,11 +86,12 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                        execute: int = 1) -> dict[str, Any]:
     """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s).
 
-    ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk; ``diffusion`` is built
-    with ``horizon=H``); ``execute`` K ≤ H: actions executed per inference.
+    ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk: the ``single-frame``
+    setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference.
     """
     if chunk < 1 or not 1 <= execute <= chunk:
         raise ValueError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
+    setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal, chunk=chunk)
@@ -99,8 +100,7 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                            "torch": torch.__version__,
                            "machine": platform.processor() or platform.machine(), "methods": {}}
     for kind in kinds:
-        overrides = {"horizon": chunk} if kind == "diffusion" else {}
-        policy = build_policy(kind, data, preset=preset, encoder=encoder, **overrides)
+        policy = build_policy(kind, data, preset=preset, encoder=encoder, setting=setting)
         ms, cpu = _latency(policy, data, calls, warmup)
         row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
                                "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],

@@ -28,11 +28,20 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         batch: int = typer.Option(1, help="batched scenes B"),
         device: str = typer.Option("cpu", help="cpu | cuda"),
         dtype: str = typer.Option("float32", help="float32 | float64"),
+        svd: str = typer.Option("jacobi", help="3×3 SVD of the return mapping: jacobi | warp"),
+        both: bool = typer.Option(False, "--compare-svd", help="run both SVD methods, interleaved"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
-    """Forward substeps/s, particle-substeps/s, gradient/forward time ratio and peak memory."""
-    from doughlab.bench.sim import run_sim_bench, write_result
+    """Forward substeps/s, per-phase ms per substep, gradient/forward time ratio and peak memory."""
+    from doughlab.bench.sim import compare_svd, run_sim_bench, write_result
 
-    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
+    if both:
+        result = write_result(compare_svd(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
+        for name in ("warp", "jacobi"):
+            print_table(f"doughlab bench sim (svd={name})", result[name])
+        print_table("jacobi vs warp", {k: v for k, v in result.items() if k.startswith("speedup")})
+        return
+    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd),
+                          json_path)
     print_table("doughlab bench sim", result)
 
 
@@ -41,11 +50,24 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
+           batch: int = typer.Option(None, help="batched expert: B configurations per batched simulation"),
+           sequential: bool = typer.Option(True, help="with --batch: also run one at a time and compare"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
-    """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init."""
+    """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
+
+    With --batch B: the batched expert, seconds per demo and scores, batched vs one at a time."""
     import json
 
-    from doughlab.bench.expert import run_expert_bench
+    from doughlab.bench.expert import run_batch_bench, run_expert_bench
+
+    if batch is not None:
+        if batch < 1:
+            typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
+            raise typer.Exit(2)
+        result = run_batch_bench(preset, configs, batch, iterations, score_every, lr, sequential, json_path)
+        print_table("doughlab bench expert --batch", {k: v for k, v in result.items()
+                                                       if not isinstance(v, list | dict)})
+        return
 
     result = run_expert_bench(preset, configs, iterations, score_every, lr)
     if json_path:
@@ -78,3 +100,27 @@ def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
                                              execute=execute), json_path)
     for kind, row in result["methods"].items():
         print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)
+
+
+@app.command("env")
+def env(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+        batch: int = typer.Option(16, help="scenes B in the one batched simulator"),
+        steps: int = typer.Option(0, help="vectorised steps (0: one episode, the preset's horizon)"),
+        baseline: bool = typer.Option(True, help="also measure B = 1 in the same run (speedup_vs_batch1)"),
+        device: str = typer.Option("cpu", help="simulator device: cpu | cuda"),
+        threads: int = typer.Option(1, help="torch CPU threads"),
+        seed: int = typer.Option(0, help="seed of the configurations and random actions"),
+        json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Vector-env steps/s (all scenes) and per-step ms: simulation, observation, loss, EMD, reset, other."""
+    from doughlab.bench.env import run_env_bench, write_result
+
+    try:
+        result = write_result(run_env_bench(preset, batch, steps or None, device, seed, threads, baseline), json_path)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    flat = {k: v for k, v in result.items() if not isinstance(v, dict | list)}
+    flat.update({f"per_step_ms.{k}": v for k, v in result["per_step_ms"].items()})
+    if "batch1" in result:
+        flat["batch1.env_steps_per_s"] = result["batch1"]["env_steps_per_s"]
+    print_table("doughlab bench env", flat)

@@ -1,7 +1,7 @@
 """Diffusion policy (Chi et al. 2023): conditional denoising diffusion over action chunks.
 
 The action is a chunk of H actions of A dimensions, a flat vector ``(B, H·A)`` (row-major ``(H, A)``) in
-normalized [−1, 1] units; H is the policy's ``chunk`` (``DiffusionConfig.horizon`` overrides it). A
+normalized [−1, 1] units; H is the policy's ``chunk`` (``setting.chunk``). A
 denoiser ε_θ(aₜ, t, f) conditioned on the shared encoder's features f (:mod:`temporal_unet`: an MLP or a
 1-D temporal U-Net with FiLM) is trained with the DDPM objective (ε-prediction):
 
@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from doughlab.policies.base import Obs, Policy, register
 from doughlab.policies.encoders import ACTIVATIONS, EncoderConfig
+from doughlab.policies.setting import Setting
 from doughlab.policies.temporal_unet import MLPDenoiser, TemporalUNet
 
 DENOISERS = ("auto", "mlp", "unet")
@@ -43,10 +44,12 @@ class DiffusionConfig:
     ``denoiser``: ``mlp``, ``unet`` or ``auto`` (the U-Net for chunks of ``unet_min_horizon`` or more steps,
     else the MLP; chosen with ``doughlab toy``, see README "Diffusion policy"). ``hidden``: the MLP's widths;
     ``unet_*``: channels per level, kernel size and GroupNorm groups. ``train_timesteps`` T of the DDPM
-    schedule, ``inference_steps`` DDIM steps. ``horizon``: chunk length H (0: the policy's ``chunk``).
+    schedule, ``inference_steps`` DDIM steps. ``setting``: observation window and action chunk (H =
+    ``setting.chunk``; the denoiser works on the whole flat chunk).
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    setting: Setting = field(default_factory=Setting)
     denoiser: str = "auto"
     unet_min_horizon: int = 8
     hidden: tuple[int, ...] = (256, 256, 256)
@@ -61,7 +64,6 @@ class DiffusionConfig:
     clip_sample: bool = True
     prediction: str = "epsilon"
     ema_decay: float = 0.995
-    horizon: int = 0
 
     def __post_init__(self) -> None:
         if self.denoiser not in DENOISERS:
@@ -86,9 +88,9 @@ class DiffusionConfig:
                              f"got {self.inference_steps}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.horizon < 0 or self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
-            raise ValueError(f"need horizon ≥ 0, unet_min_horizon ≥ 1 and an even time_dim ≥ 4; got "
-                             f"{self.horizon}, {self.unet_min_horizon}, {self.time_dim}")
+        if self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
+            raise ValueError(f"need unet_min_horizon ≥ 1 and an even time_dim ≥ 4; got "
+                             f"{self.unet_min_horizon}, {self.time_dim}")
 
 
 def _schedulers(cfg: DiffusionConfig):
@@ -113,10 +115,7 @@ class DiffusionPolicy(Policy):
 
     def __init__(self, spec, action_dim, normalizer, config: DiffusionConfig):
         super().__init__(spec, action_dim, normalizer, config)
-        H = config.horizon or int(getattr(self, "chunk", 1))
-        if action_dim % H:
-            raise ValueError(f"diffusion: action dimension {action_dim} is not a multiple of the chunk H={H}")
-        self.horizon = H
+        H = self.horizon = self.chunk  # the base class checked that action_dim is a multiple of it
         use_unet = config.denoiser == "unet" or (config.denoiser == "auto" and H >= config.unet_min_horizon)
         self.denoiser_kind = "unet" if use_unet else "mlp"
         if use_unet:

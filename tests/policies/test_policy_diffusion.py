@@ -14,6 +14,7 @@ from doughlab.policies import (
     TrainConfig,
     build_policy,
     default_config,
+    get_setting,
     load_policy,
     train,
 )
@@ -123,7 +124,7 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
     chunks = torch.stack([x[:, :1] * steps, -x[:, 1:2] * steps], dim=-1).reshape(n, H * A)  # row-major (H, A)
     ds = ArrayDataset(x, chunks)
     torch.manual_seed(0)
-    policy = build_policy("diffusion", ds, preset="tiny", horizon=H)
+    policy = build_policy("diffusion", ds, preset="tiny", setting=get_setting("single-frame", chunk=H, execute=4))
     assert policy.horizon == H and policy.denoiser_kind == "unet"  # auto: the U-Net from 8 steps on
     log = train(policy, ds, None, tmp_path / "run", TrainConfig(steps=6, batch_size=32, warmup_steps=1,
                                                                  ckpt_every=6, tensorboard=False, progress=False))
@@ -136,10 +137,10 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
     loaded = load_policy(tmp_path / "run" / "best")
     assert loaded.horizon == H and loaded.denoiser_kind == "unet"
     assert torch.equal(loaded.predict(x[:5], generator=torch.Generator().manual_seed(0)), out)
-    short = build_policy("diffusion", ds, preset="tiny", horizon=2)
-    assert short.denoiser_kind == "mlp"
-    with pytest.raises(ValueError, match="not a multiple of the chunk"):
-        build_policy("diffusion", ds, preset="tiny", horizon=3)
+    short = build_policy("diffusion", ds, preset="tiny", setting=get_setting("single-frame", chunk=2))
+    assert short.denoiser_kind == "mlp" and short.horizon == 2
+    with pytest.raises(ValueError, match="not chunks of 3"):
+        build_policy("diffusion", ds, preset="tiny", setting=get_setting("single-frame", chunk=3))
 
 
 @pytest.mark.parametrize("bad", [dict(denoiser="transformer"), dict(inference_steps=0), dict(inference_steps=200),
