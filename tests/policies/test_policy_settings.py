@@ -147,7 +147,7 @@ def _window_dataset(setting: Setting, n=24, N=12, M=8, seed=0):
     return ArrayDataset(obs, torch.rand(n, 3 * setting.chunk, generator=g) * 2 - 1)
 
 
-@pytest.mark.parametrize("kind", ["bc", "ibc-dfo", "ibc-langevin", "bc-gaussian"])
+@pytest.mark.parametrize("kind", ["bc", "ibc-dfo", "ibc-langevin", "bc-gaussian", "diffusion"])
 def test_checkpoint_round_trip_keeps_the_setting(kind, tmp_path):
     ds = _window_dataset(HIST)
     policy = build_policy(kind, ds, "tiny", "pointnet", setting=HIST)
