@@ -8,7 +8,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-app = typer.Typer(help="Benchmarks (results as JSON).", no_args_is_help=True)
+from doughlab.cli.errors import ErrorHandlingGroup
+from doughlab.cli.options import PRESET_HELP, Preset
+
+app = typer.Typer(help="Benchmarks (results as JSON).", no_args_is_help=True, cls=ErrorHandlingGroup)
 
 
 def print_table(title: str, result: dict) -> None:
@@ -37,7 +40,8 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
 
 
 @app.command("expert")
-def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, help="training configurations"),
+def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
+           configs: int = typer.Option(4, help="training configurations"),
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
@@ -47,7 +51,7 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
 
     from doughlab.bench.expert import run_expert_bench
 
-    result = run_expert_bench(preset, configs, iterations, score_every, lr)
+    result = run_expert_bench(preset.value, configs, iterations, score_every, lr)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=2))
@@ -59,7 +63,7 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
 
 
 @app.command("policies")
-def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
              encoder: str = typer.Option("pointnet2", help="pointnet2 | pointnet"),
              kinds: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated policy kinds"),
              calls: int = typer.Option(50, help="timed predict calls per kind"),
@@ -69,7 +73,8 @@ def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
     """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
     from doughlab.bench.policies import run_policies_bench, write_result
 
-    result = write_result(run_policies_bench(preset, encoder, tuple(k.strip() for k in kinds.split(",")), calls=calls,
-                                             train_steps=train_steps, threads=threads), json_path)
+    chosen = tuple(k.strip() for k in kinds.split(","))
+    result = write_result(run_policies_bench(preset.value, encoder, chosen, calls=calls, train_steps=train_steps,
+                                             threads=threads), json_path)
     for kind, row in result["methods"].items():
-        print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)
+        print_table(f"doughlab bench policies: {kind} ({preset.value}, {encoder})", row)

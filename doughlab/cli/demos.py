@@ -7,7 +7,11 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(help="Demonstration datasets: generate, inspect, view.", no_args_is_help=True)
+from doughlab.cli.errors import ErrorHandlingGroup
+from doughlab.cli.options import PRESET_HELP, Preset
+
+app = typer.Typer(help="Demonstration datasets: generate, inspect, view.", no_args_is_help=True,
+                  cls=ErrorHandlingGroup)
 
 
 @app.callback()
@@ -29,16 +33,12 @@ def info(
     from rich.console import Console
     from rich.table import Table
 
-    from doughlab.data import DatasetError, DemoStore
+    from doughlab.data import DemoStore
 
-    try:
-        with DemoStore(path, mode="r") as store:
-            summary = store.summary()
-            if verify:
-                summary["verified_episodes"] = store.verify()
-    except DatasetError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+    with DemoStore(path, mode="r") as store:
+        summary = store.summary()
+        if verify:
+            summary["verified_episodes"] = store.verify()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
@@ -64,7 +64,7 @@ def info(
 
 @app.command("generate")
 def generate(
-    preset: str = typer.Option("quick", help="tiny | quick | paper"),
+    preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
     split: str = typer.Option("train", help="configurations to sample: train | heldout"),
     episodes: int = typer.Option(150, help="number of demonstrations"),
     out: Path = typer.Option(..., help="demo store directory (resumed if it exists)"),
@@ -80,8 +80,8 @@ def generate(
     from doughlab.data.demos import generate_demos
     from doughlab.expert import expert_settings
 
-    settings = expert_settings(preset, iterations=iterations, lr=lr, init=init)
-    summary = generate_demos(out, preset, split, episodes, workers, executor, address, seed, settings)
+    settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init)
+    summary = generate_demos(out, preset.value, split, episodes, workers, executor, address, seed, settings)
     typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "written", "skipped",
                                                     "expert_score_mean", "wall_s") if k in summary}, indent=2))
     if summary.get("failed"):
@@ -97,16 +97,12 @@ def view(
     fps: int = typer.Option(10),
 ) -> None:
     """Re-simulate a stored episode's actions and write a video of it."""
-    from doughlab.data import DatasetError, DemoStore
+    from doughlab.data import DemoStore
     from doughlab.expert import replay
     from doughlab.tasks import write_video
 
-    try:
-        with DemoStore(path, mode="r") as store:
-            ep = store.episode(episode)
-    except (DatasetError, IndexError, KeyError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from None
+    with DemoStore(path, mode="r") as store:
+        ep = store.episode(episode)
     _, info, frames = replay(ep.meta["config"], ep.arrays["action"], ep.meta["preset"], render=True)
     written = write_video(frames, out, fps=fps)
     typer.echo(f"wrote {written} ({len(frames)} frames, final normalized EMD {info['normalized_emd']:.3f})")

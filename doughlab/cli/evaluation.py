@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from doughlab.cli.options import PRESET_HELP, Preset
+
 
 def _fail(msg: str, code: int = 2) -> None:
     typer.echo(f"error: {msg}", err=True)
@@ -17,7 +19,7 @@ def evaluate_cmd(
     policy: str = typer.Option(..., help="policy checkpoint directory (or a training run's directory), or "
                                          "expert | scripted | noop | oracle"),
     out: Path = typer.Option(..., help="evaluation directory (resumed if it exists)"),
-    preset: str = typer.Option("quick", help="tiny | quick | paper (the preset the policy was trained at)"),
+    preset: Preset = typer.Option(Preset.quick, help=f"{PRESET_HELP} (the preset the policy was trained at)"),
     split: str = typer.Option("heldout", help="heldout | train"),
     episodes: int = typer.Option(None, help="evaluate a spread of this many configurations (default: all)"),
     configs: str = typer.Option(None, help="comma-separated configuration names instead (e.g. heldout-00,heldout-03)"),
@@ -35,14 +37,14 @@ def evaluate_cmd(
 
     names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
     try:
-        summary = evaluate(policy, out, preset=preset, split=split, episodes=episodes, configs=names, seed=seed,
+        summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
                            videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
-    typer.echo(f"{summary['label']} on {summary['n']} {split} configurations ({preset}): normalized EMD "
+    typer.echo(f"{summary['label']} on {summary['n']} {split} configurations ({preset.value}): normalized EMD "
                f"{summary['score_mean']:.3f} ± {summary['score_std']:.3f} (min {summary['score_min']:.3f}, max "
                f"{summary['score_max']:.3f}), {summary['inference_ms_per_step']:.2f} ms/step; "
                f"{summary['n_failed']} failed → {out}")
@@ -59,7 +61,8 @@ def _parse_sets(items: list[str] | None) -> dict[str, str]:
 
 
 def reproduce_cmd(
-    preset: str = typer.Option("quick", help="tiny (minutes, CI) | quick (CPU default, ≤ 1 h on 2 cores) | paper"),
+    preset: Preset = typer.Option(Preset.quick, help="tiny (minutes, CI) | quick (CPU default, ≤ 1 h on 2 cores) | "
+                                                     "paper"),
     seeds: int = typer.Option(1, help="training seeds per learned method"),
     out: Path = typer.Option(None, help="run directory (default runs/reproduce-PRESET); rerun to resume"),
     workers: int = typer.Option(None, help="parallel worker processes (default: the preset's)"),
@@ -77,10 +80,11 @@ def reproduce_cmd(
     overrides = _parse_sets(set_)
     if workers is not None:
         overrides["workers"] = str(workers)
-    out = out or Path(f"runs/reproduce-{preset}")
+    out = out or Path(f"runs/reproduce-{preset.value}")
     try:
-        results = reproduce(out, preset=preset, seeds=seeds, overrides=overrides, executor=executor, address=address,
-                            progress=not quiet, stages=[s.strip() for s in stages.split(",") if s.strip()])
+        results = reproduce(out, preset=preset.value, seeds=seeds, overrides=overrides, executor=executor,
+                            address=address, progress=not quiet,
+                            stages=[s.strip() for s in stages.split(",") if s.strip()])
     except (ReproduceError, ValueError) as e:
         _fail(str(e))
     if results and (out / "results.md").is_file():

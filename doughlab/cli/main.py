@@ -1,11 +1,21 @@
-"""Entry point of the ``doughlab`` command: one sub-command group per stage."""
+"""Entry point of the ``doughlab`` command: one sub-command group per stage; the project's errors are one line
+(:mod:`doughlab.cli.errors`)."""
 
 import typer
 
 from doughlab.cli import bench, demos, evaluation, policies, rl, tasks
+from doughlab.cli.errors import ErrorHandlingGroup
 
 app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
-                  no_args_is_help=True, pretty_exceptions_show_locals=False)
+                  no_args_is_help=True, pretty_exceptions_show_locals=False, cls=ErrorHandlingGroup)
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error (also: DOUGHLAB_DEBUG=1)"
+                                     )) -> None:
+    """doughlab: differentiable dough simulation and learning from demonstration."""
+
+
 app.add_typer(bench.app, name="bench")
 app.add_typer(demos.app, name="demos")
 tasks.register(app)  # configs ..., render

@@ -9,7 +9,11 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-configs_app = typer.Typer(help="Task configurations and presets of the rolling task.", no_args_is_help=True)
+from doughlab.cli.errors import ErrorHandlingGroup
+from doughlab.cli.options import PRESET_HELP, Preset
+
+configs_app = typer.Typer(help="Task configurations and presets of the rolling task.", no_args_is_help=True,
+                          cls=ErrorHandlingGroup)
 
 
 def register(app: typer.Typer) -> None:
@@ -123,7 +127,7 @@ def render(config: str = typer.Option(..., "--config", help="canonical name (tra
                                        help="actions file (.npy, .json, .csv/.txt; T rows of 3), or "
                                             "'scripted' / 'noop'"),
            out: Path = typer.Option(Path("video.mp4"), "--out", help=".mp4 or .gif"),
-           preset: str = typer.Option("quick", help="tiny | quick | paper"),
+           preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
            fps: int = typer.Option(10), size: int = typer.Option(256, help="frame size in pixels"),
            device: str = typer.Option("cpu", help="simulator device")) -> None:
     """Run an episode in the env and write it as a video (dough, target outline, roller)."""
@@ -132,8 +136,8 @@ def render(config: str = typer.Option(..., "--config", help="canonical name (tra
 
     try:
         cfg = load_config(config)
-        acts = load_actions(actions, cfg, preset)
-        path, info = record_episode(cfg, acts, out, preset=preset, fps=fps, size=size, device=device)
+        acts = load_actions(actions, cfg, preset.value)
+        path, info = record_episode(cfg, acts, out, preset=preset.value, fps=fps, size=size, device=device)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         _fail(str(e))
     typer.echo(f"wrote {path}: {len(acts)} steps, final loss {info['loss']:.4f}, "

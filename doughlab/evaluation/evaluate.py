@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from doughlab.errors import DoughlabError
 from doughlab.evaluation.agents import AgentSpec, agent_spec, build_agent
 from doughlab.evaluation.scoring import score_final
 from doughlab.evaluation.subsets import resolve_configs
@@ -40,7 +41,7 @@ from doughlab.tasks import get_preset, load_config
 EVAL_FORMAT = 1
 
 
-class EvaluationError(RuntimeError):
+class EvaluationError(DoughlabError, RuntimeError):
     """An evaluation directory holds results of another evaluation, or an episode failed."""
 
 
@@ -79,6 +80,10 @@ class EvalSpec:
         if self.split not in ("train", "heldout"):
             raise ValueError(f"split must be 'train' or 'heldout', got {self.split!r}")
         get_preset(self.preset)
+        if self.agent.kind == "checkpoint":  # a corrupt checkpoint fails here, not inside a worker
+            from doughlab.policies.base import read_checkpoint_meta
+
+            read_checkpoint_meta(self.agent.path)
         if not self.configs:
             self.configs = [c.name for c in resolve_configs(self.split)]
 

@@ -20,6 +20,7 @@ the tool's remaining entries (the quaternion) are left as they are.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import typing
 from dataclasses import dataclass
@@ -314,6 +315,10 @@ def read_checkpoint_meta(directory: str | Path) -> dict[str, Any]:
     return meta
 
 
+LAZY_KINDS: dict[str, str] = {"sac": "doughlab.rl.policy"}
+"""Policy kinds registered by a module outside this package: imported by :func:`load_policy` when needed."""
+
+
 def load_policy(directory: str | Path, kind: str | None = None,
                 map_location: str | torch.device = "cpu") -> Policy:
     """Rebuild a policy from a checkpoint directory; ``kind`` (if given) must match the checkpoint's."""
@@ -323,6 +328,8 @@ def load_policy(directory: str | Path, kind: str | None = None,
     meta = read_checkpoint_meta(d)
     if kind is not None and meta["kind"] != kind:
         raise CheckpointError(f"{d} holds a {meta['kind']!r} policy, not {kind!r}")
+    if meta["kind"] not in POLICY_REGISTRY and meta["kind"] in LAZY_KINDS:
+        importlib.import_module(LAZY_KINDS[meta["kind"]])  # registers the kind (by name: no import cycle)
     if meta["kind"] not in POLICY_REGISTRY:
         raise CheckpointError(f"{d}: unknown policy kind {meta['kind']!r} (known: {sorted(POLICY_REGISTRY)})")
     cls = POLICY_REGISTRY[meta["kind"]]

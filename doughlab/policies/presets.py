@@ -12,14 +12,16 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from doughlab.errors import UnknownNameError
 from doughlab.policies.base import POLICY_REGISTRY, Normalizer, ObsSpec, Policy
 from doughlab.policies.encoders import EncoderConfig
 from doughlab.policies.explicit import BCConfig
 from doughlab.policies.implicit import DFOPolicyConfig, EnergyConfig, LangevinPolicyConfig
 from doughlab.policies.samplers import DFOConfig, LangevinConfig
+from doughlab.tasks.presets import PRESET_NAMES
 
 KINDS = ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin")
-PRESETS = ("tiny", "quick", "paper")
+PRESETS = PRESET_NAMES  # the task's preset registry: one source of preset names
 
 
 def encoder_config(preset: str = "quick", kind: str = "pointnet2") -> EncoderConfig:
@@ -72,9 +74,9 @@ def make_policy(kind: str, spec: ObsSpec, action_dim: int, normalizer: Normalize
 
 def _check_kind(kind: str) -> None:
     if kind not in KINDS:
-        raise ValueError(f"unknown policy kind {kind!r}; choose one of {list(KINDS)}")
+        raise UnknownNameError(f"unknown policy kind {kind!r}; choose one of {list(KINDS)}")
 
 
 def _check_preset(preset: str) -> None:
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
+        raise UnknownNameError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")

@@ -39,5 +39,5 @@ def test_info_on_bad_store(tmp_path: Path) -> None:
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "zarr.json").write_text("{")
     r = CliRunner().invoke(app, ["info", str(tmp_path / "junk")])
-    assert r.exit_code == 1
+    assert r.exit_code == 2
     assert "root metadata is unreadable" in r.output

@@ -39,4 +39,4 @@ def test_generate_info_view_and_resume(tmp_path):
 
 def test_view_of_a_missing_store_fails_clearly(tmp_path):
     res = CliRunner().invoke(app, ["demos", "view", str(tmp_path / "nope"), "--out", str(tmp_path / "v.gif")])
-    assert res.exit_code == 1 and "error" in res.output
+    assert res.exit_code == 2 and "error" in res.output

@@ -73,4 +73,4 @@ def test_train_cli(store, tmp_path):
     assert log["history"][-1]["step"] == 4 and log["train_config"]["noise_std"] == 0.01
     assert (out / "best" / "config.json").is_file() and (out / "last" / "train_state.pt").is_file()
     res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "nope"), "--out", str(out)])
-    assert res.exit_code != 0 and "does not exist" in str(res.exception)
+    assert res.exit_code != 0 and "does not exist" in res.output
