@@ -47,14 +47,12 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init."""
-    import json
-
     from doughlab.bench.expert import run_expert_bench
+    from doughlab.io import write_json
 
     result = run_expert_bench(preset.value, configs, iterations, score_every, lr)
     if json_path:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result, indent=2))
+        write_json(json_path, result, indent=2)
     print_table("doughlab bench expert", {k: v for k, v in result.items() if k != "rows"})
     for row in result["rows"]:
         Console().print(f"{row['config']}: warm {row['scripted']['init_score']:.3f}→{row['scripted']['score']:.3f}, "
