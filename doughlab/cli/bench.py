@@ -8,7 +8,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-app = typer.Typer(help="Benchmarks (results as JSON).", no_args_is_help=True)
+from doughlab.cli.errors import ErrorHandlingGroup
+from doughlab.cli.options import PRESET_HELP, Preset
+
+app = typer.Typer(help="Benchmarks (results as JSON).", no_args_is_help=True, cls=ErrorHandlingGroup)
 
 
 def print_table(title: str, result: dict) -> None:
@@ -46,7 +49,8 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
 
 
 @app.command("expert")
-def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, help="training configurations"),
+def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
+           configs: int = typer.Option(4, help="training configurations"),
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
@@ -56,23 +60,21 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
     """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
 
     With --batch B: the batched expert, seconds per demo and scores, batched vs one at a time."""
-    import json
-
     from doughlab.bench.expert import run_batch_bench, run_expert_bench
+    from doughlab.io import write_json
 
     if batch is not None:
         if batch < 1:
             typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
             raise typer.Exit(2)
-        result = run_batch_bench(preset, configs, batch, iterations, score_every, lr, sequential, json_path)
+        result = run_batch_bench(preset.value, configs, batch, iterations, score_every, lr, sequential, json_path)
         print_table("doughlab bench expert --batch", {k: v for k, v in result.items()
                                                        if not isinstance(v, list | dict)})
         return
 
-    result = run_expert_bench(preset, configs, iterations, score_every, lr)
+    result = run_expert_bench(preset.value, configs, iterations, score_every, lr)
     if json_path:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result, indent=2))
+        write_json(json_path, result, indent=2)
     print_table("doughlab bench expert", {k: v for k, v in result.items() if k != "rows"})
     for row in result["rows"]:
         Console().print(f"{row['config']}: warm {row['scripted']['init_score']:.3f}→{row['scripted']['score']:.3f}, "
@@ -81,7 +83,7 @@ def expert(preset: str = typer.Option("tiny"), configs: int = typer.Option(4, he
 
 
 @app.command("policies")
-def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
              encoder: str = typer.Option("pointnet2", help="pointnet2 | pointnet"),
              kinds: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin,diffusion",
                                        help="comma-separated policy kinds"),
@@ -95,15 +97,15 @@ def policies(preset: str = typer.Option("quick", help="tiny | quick | paper"),
     """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
     from doughlab.bench.policies import run_policies_bench, write_result
 
-    result = write_result(run_policies_bench(preset, encoder, tuple(k.strip() for k in kinds.split(",")), calls=calls,
-                                             train_steps=train_steps, threads=threads, chunk=chunk,
-                                             execute=execute), json_path)
+    chosen = tuple(k.strip() for k in kinds.split(","))
+    result = write_result(run_policies_bench(preset.value, encoder, chosen, calls=calls, train_steps=train_steps,
+                                             threads=threads, chunk=chunk, execute=execute), json_path)
     for kind, row in result["methods"].items():
-        print_table(f"doughlab bench policies: {kind} ({preset}, {encoder})", row)
+        print_table(f"doughlab bench policies: {kind} ({preset.value}, {encoder})", row)
 
 
 @app.command("env")
-def env(preset: str = typer.Option("quick", help="tiny | quick | paper"),
+def env(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
         batch: int = typer.Option(16, help="scenes B in the one batched simulator"),
         steps: int = typer.Option(0, help="vectorised steps (0: one episode, the preset's horizon)"),
         baseline: bool = typer.Option(True, help="also measure B = 1 in the same run (speedup_vs_batch1)"),
@@ -115,7 +117,8 @@ def env(preset: str = typer.Option("quick", help="tiny | quick | paper"),
     from doughlab.bench.env import run_env_bench, write_result
 
     try:
-        result = write_result(run_env_bench(preset, batch, steps or None, device, seed, threads, baseline), json_path)
+        bench = run_env_bench(preset.value, batch, steps or None, device, seed, threads, baseline)
+        result = write_result(bench, json_path)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
