@@ -4,6 +4,8 @@
   configurations as circles, held-out as triangles (the paper's Figure "performance over all
   configurations"); the training range is outlined. Scores of one (radius, distance) cell are averaged
   over seeds (and roller starts). Colour: viridis from min(0, lowest score) to 1.
+- :func:`learning_curves`: per method, the training loss and the closed-loop validation score against the
+  gradient step (one line per seed).
 - :func:`contact_sheet`: one row per method, one column per configuration: the final particles seen from
   above (x, z; colour = height), the target disc outline (red) and the initial sphere's outline (grey,
   dashed), titled with the score.
@@ -155,6 +157,35 @@ def contact_sheet(rows: Sequence[tuple[str, Sequence[dict]]], path: str | Path, 
                 ax.set_ylabel(label, fontsize=9)
     fig.suptitle(f"final dough (top view, colour = height) vs target disc (red), preset {preset}", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return _save(fig, path)
+
+
+def learning_curves(curves: dict[str, dict[str, dict[str, list]]], path: str | Path,
+                    titles: dict[str, str] | None = None) -> Path:
+    """Training loss (top row, log scale) and validation score (bottom row) against step per method.
+
+    ``curves``: ``{method: {seed: {"loss": [[step, loss], ...], "val": [[step, score], ...]}}}``."""
+    plt = _plt()
+    names = list(curves)
+    fig, axes = plt.subplots(2, max(1, len(names)), figsize=(3.2 * max(1, len(names)), 5.2), squeeze=False)
+    for j, m in enumerate(names):
+        top, bottom = axes[0][j], axes[1][j]
+        for seed, c in sorted(curves[m].items()):
+            if c.get("loss"):
+                steps, loss = zip(*c["loss"], strict=True)
+                top.plot(steps, loss, lw=1, label=f"seed {seed}")
+            if c.get("val"):
+                steps, val = zip(*c["val"], strict=True)
+                bottom.plot(steps, val, marker="o", ms=3, lw=1)
+        if any(v for c in curves[m].values() for _, v in c.get("loss", []) if v and v > 0):
+            top.set_yscale("symlog", linthresh=1e-3)
+        top.set_title((titles or {}).get(m, m), fontsize=8)
+        top.tick_params(labelsize=6)
+        bottom.tick_params(labelsize=6)
+        bottom.set_xlabel("step", fontsize=7)
+    axes[0][0].set_ylabel("training loss", fontsize=7)
+    axes[1][0].set_ylabel("validation score (closed loop)", fontsize=7)
+    fig.tight_layout()
     return _save(fig, path)
 
 

@@ -68,14 +68,21 @@ def variant(base: Method, tag: str, label: str, **options: Any) -> Method:
 
 
 BC = Method("bc", "Explicit BC (MSE)", train="imitation", paper=(0.48, 0.15), rank=10)
+GAUSSIAN_BC = Method("bc-gaussian", "Explicit BC (Gaussian NLL)", train="imitation", rank=12)
+IBC_DFO = Method("ibc-dfo", "IBC (grad-free, DFO)", train="imitation", paper=(0.50, 0.05), rank=30)
+IBC_LANGEVIN = Method("ibc-langevin", "IBC (Langevin)", train="imitation", paper=(0.65, 0.10), rank=40)
+DIFFUSION = Method("diffusion", "Diffusion policy", train="imitation", rank=45)
+IMITATION = (BC, GAUSSIAN_BC, IBC_DFO, IBC_LANGEVIN, DIFFUSION)
+PAPER_SETTING = "single-frame"
+"""Every imitation learner runs twice: in the study's setting (:attr:`ReproduceSettings.setting`, rows named for
+the method) and in the paper's (one frame, one action: rows ``<method>@single-frame``), the ablation that shows
+what the observation history and the action chunks bring."""
 ROWS: tuple[Method, ...] = (
     Method("expert", "Expert (trajectory optimisation)", train=None, agent="expert", paper=(0.69, 0.05), rank=90),
-    BC,
-    Method("bc-gaussian", "Explicit BC (Gaussian NLL)", train="imitation", rank=12),
-    Method("ibc-dfo", "IBC (grad-free, DFO)", train="imitation", paper=(0.50, 0.05), rank=30),
-    Method("ibc-langevin", "IBC (Langevin)", train="imitation", paper=(0.65, 0.10), rank=40),
+    *IMITATION,
+    *(variant(m, PAPER_SETTING, "single frame", setting=PAPER_SETTING) for m in IMITATION),
     Method("sac", "SAC", train="sac", paper=(0.25, 0.12), rank=20),
-    Method("scripted", "Scripted warm start", train=None, agent="scripted", baseline=True, rank=100),
+    Method("scripted", "Scripted warm start", train=None, agent="scripted", rank=100),
 )
 """Every method ``reproduce`` knows, in run order (demonstrations, training and evaluation go in this order)."""
 REGISTRY: dict[str, Method] = {m.name: m for m in ROWS}
@@ -83,7 +90,7 @@ REGISTRY: dict[str, Method] = {m.name: m for m in ROWS}
 METHODS = tuple(m.name for m in ROWS if not m.baseline)
 """The methods of the results table (``results.json`` keys)."""
 BASELINES = tuple(m.name for m in ROWS if m.baseline)
-"""Extra rows of the table (not in the paper): the scripted warm start."""
+"""Extra rows outside ``results.json`` (none today: the scripted warm start is evaluated like the others)."""
 LEARNED = tuple(m.name for m in ROWS if m.train == "imitation")
 SEEDLESS = tuple(m.name for m in ROWS if m.seedless)
 LABELS = {m.name: m.label for m in ROWS}

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, score_range
+from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
 from doughlab.io import copy_file, write_json, write_text
 
@@ -226,12 +226,19 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     machine, timings, ...)."""
     s = meta["settings"]
     arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
+    curves = meta.get("learning_curves") or {}
+    if curves:
+        write_json(out / "training_logs.json", curves)
+        learning_curves(curves, out / "learning_curves.png",
+                        titles={m: results["methods"][m]["label"] for m in curves if m in results["methods"]})
+        arts["learning_curves"] = "learning_curves.png"
     baselines = set(results["baselines"])
     table = {m: r for m, r in results["methods"].items() if m not in baselines}
-    write_json(out / "results.json", table)
+    write_json(out / "results.json", {**table, "_meta": meta.get("study", {})})
     write_text(out / "results.csv", results_csv(results))
     write_text(out / "results.md", results_markdown(results, meta))
-    write_json(out / "run.json", {**meta, "baselines": {m: r for m, r in results["methods"].items() if m in baselines},
+    run = {k: v for k, v in meta.items() if k != "learning_curves"}
+    write_json(out / "run.json", {**run, "baselines": {m: r for m, r in results["methods"].items() if m in baselines},
                                   "artifacts": arts})
     write_text(out / "report.html", report_html(results, data, meta, arts))
 
@@ -272,6 +279,11 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
              "<p>Training configurations as circles, held-out as triangles (dashed box: training range).</p>",
              f"<img src='{arts['heatmap']}' alt='heatmap'>",
              f"<img src='{arts['heatmap_all']}' alt='heatmaps of every method'>"]
+    if arts.get("learning_curves"):
+        parts += ["<h2>Learning curves</h2>", "<p>Training loss and closed-loop validation score (normalized EMD on "
+                  "validation configurations) against the gradient step; the kept checkpoint is the best "
+                  "validation score (<a href='training_logs.json'>training_logs.json</a>).</p>",
+                  f"<img src='{arts['learning_curves']}' alt='learning curves'>"]
     if arts.get("contact_sheet"):
         parts += ["<h2>Final dough shapes vs targets (held-out)</h2>",
                   f"<img src='{arts['contact_sheet']}' alt='contact sheet'>"]

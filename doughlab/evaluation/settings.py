@@ -9,6 +9,7 @@ from typing import Any
 
 from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
+from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
 EXECUTION_FIELDS = ("workers",)
@@ -25,8 +26,13 @@ class ReproduceSettings:
 
     demo_episodes: expert demonstrations (uniform over the 125 training configurations);
     expert_iterations / expert_lr: trajectory-optimisation overrides (None: the preset's
-    :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: BC/IBC training
-    (gradient steps; the held-out *episodes* of the demonstrations pick the best checkpoint by action MSE);
+    :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: imitation training
+    (gradient steps; ``val_fraction`` of the demonstrated *configurations* is held out of training);
+    train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
+    plateau_patience > 0: stop after that many validations without improvement; val_rollouts: validation
+    configurations rolled out closed loop to choose the checkpoint by normalized EMD (0: by action MSE);
+    setting: the learners' observation/action setting (:data:`doughlab.policies.setting.SETTINGS`; every
+    learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
     sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`); heldout_configs: held-out
     configurations evaluated (10 = all); train_configs: training configurations evaluated (a spread over
     radius × distance preferring demonstrated ones, :mod:`doughlab.evaluation.subsets`; 125 = all);
@@ -43,6 +49,10 @@ class ReproduceSettings:
     train_steps: int
     batch_size: int = 100
     val_fraction: float = 0.1
+    train_epochs: float = 0.0
+    plateau_patience: int = 0
+    val_rollouts: int = 4
+    setting: str = DEFAULT_SETTING
     expert_iterations: int | None = None
     expert_lr: float | None = None
     sac_steps: int | None = None
@@ -59,6 +69,10 @@ class ReproduceSettings:
         get_preset(self.preset)
         checks = [("demo_episodes", self.demo_episodes >= 2, "must be ≥ 2"),
                   ("train_steps", self.train_steps >= 1, "must be ≥ 1"),
+                  ("train_epochs", self.train_epochs >= 0, "must be ≥ 0"),
+                  ("plateau_patience", self.plateau_patience >= 0, "must be ≥ 0"),
+                  ("val_rollouts", self.val_rollouts >= 0, "must be ≥ 0"),
+                  ("setting", self.setting in SETTINGS, f"must be one of {sorted(SETTINGS)}"),
                   ("batch_size", self.batch_size >= 1, "must be ≥ 1"),
                   ("val_fraction", 0.0 <= self.val_fraction < 1.0, "must be in [0, 1)"),
                   ("heldout_configs", 1 <= self.heldout_configs, "must be ≥ 1"),
@@ -114,7 +128,7 @@ def convert(key: str, value: Any, current: Any) -> Any:
             return text.lower() in ("1", "true", "yes")
         if isinstance(current, int) or key.endswith(("_steps", "_iterations", "_configs", "_episodes")):
             return int(text)
-        if isinstance(current, float) or key in ("expert_lr", "val_fraction"):
+        if isinstance(current, float) or key in ("expert_lr", "val_fraction", "train_epochs"):
             return float(text)
     except ValueError:
         raise SettingsError(f"reproduce setting {key}: cannot read {value!r} as a number") from None

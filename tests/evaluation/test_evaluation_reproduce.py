@@ -108,12 +108,17 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert res["expert"]["heldout_mean"] > 0.3  # trajectory optimisation moves the dough onto the target
     assert res["ibc-langevin"]["paper_mean"] == 0.65 and res["bc-gaussian"]["paper_mean"] is None
     rows = list(csv.DictReader((out / "results.csv").open()))
-    assert {r["method"] for r in rows} == set(METHODS) | {"scripted"}
+    assert {r["method"] for r in rows} == set(METHODS)
     md = (out / "results.md").read_text()
     for m in METHODS:
         assert re.search(rf"^\| {re.escape(LABELS[m])} \| -?\d\.\d\d ± \d\.\d\d \|", md, re.M), m
+    assert res["scripted"]["heldout_mean"] > 0.1
+    meta = res["_meta"]
+    assert meta["seeds"] == 1 and meta["demo_episodes"] == 4 and meta["demo_configs"] == 4  # coverage first
+    assert meta["setting"]["name"] == "history" and meta["paper_setting"] == "single-frame"
+    assert meta["wall_time_s"] > 0 and set(meta["stage_times_s"]) >= {"demos", "train", "evaluate"}
+    assert {"bc@single-frame", "ibc-langevin@single-frame", "diffusion"} <= set(METHODS)
     run = json.loads((out / "run.json").read_text())
-    assert run["baselines"]["scripted"]["heldout_mean"] > 0.1
     assert run["machine"]["cpu_count"] >= 1 and run["settings"]["demo_episodes"] == 4
 
 

@@ -92,7 +92,46 @@ def _demo_meta(ctx: RunContext) -> dict[str, Any]:
 
     with DemoStore(ctx.demos, mode="r") as st:
         s = st.summary()
-    return {k: s.get(k) for k in ("episodes", "steps", "expert_score_mean", "expert_score_std", "bytes")}
+        names = {st.meta(i).get("config_name") for i in range(st.n_episodes)}
+    return {**{k: s.get(k) for k in ("episodes", "steps", "expert_score_mean", "expert_score_std", "bytes")},
+            "configs": len(names - {None})}
+
+
+def _learning_curves(ctx: RunContext) -> dict[str, dict[str, dict[str, list]]]:
+    """Each imitation run's ``train_log.json`` reduced to its curves: ``{method: {seed: {"loss": [[step,
+    loss]], "val": [[step, closed-loop score]], "best": {...}, "samples_per_s": ...}}}``."""
+    curves: dict[str, dict[str, dict[str, Any]]] = {}
+    for m in ctx.methods():
+        if m.train != "imitation":
+            continue
+        for sd in ctx.seeds:
+            log = read_json(ctx.train_dir(m.name, sd) / "train_log.json", default=None)
+            if not log:
+                continue
+            curves.setdefault(m.name, {})[str(sd)] = {
+                "loss": [[h["step"], h.get("loss")] for h in log.get("history", []) if "step" in h],
+                "val": [[v["step"], v.get("score", -v["metric"] if v.get("metric") is not None else None)]
+                        for v in log.get("val", [])],
+                "best": log.get("best"), "samples_per_s": log.get("samples_per_s"),
+                "steps": log.get("steps"), "setting": (log.get("setting") or {}).get("name")}
+    return curves
+
+
+def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
+    """``results.json``'s ``_meta``: what the numbers are of (seeds, data, budget, setting) and what they cost."""
+    from doughlab.policies.setting import SETTINGS
+
+    s = ctx.settings
+    stages: dict[str, float] = {}
+    for run in ctx.timings["runs"]:
+        for name, sec in run["stages"].items():
+            stages[name] = round(stages.get(name, 0.0) + sec, 1)
+    return {"preset": s.preset, "seeds": len(ctx.seeds), "demo_episodes": demos.get("episodes"),
+            "demo_configs": demos.get("configs"), "train_steps": None if s.train_epochs else s.train_steps,
+            "train_epochs": s.train_epochs or None, "batch_size": s.batch_size,
+            "setting": SETTINGS[s.setting].to_dict(), "paper_setting": "single-frame",
+            "wall_time_s": round(sum(stages.values()), 1), "stage_times_s": stages,
+            "invocations": len(ctx.timings["runs"])}
 
 
 def run(ctx: RunContext) -> dict[str, Any]:
@@ -107,10 +146,12 @@ def run(ctx: RunContext) -> dict[str, Any]:
         ctx.progress.log("    the report is up to date with every evaluation: skipped")
         return results
     s = ctx.settings
+    demos = _demo_meta(ctx)
     run_meta = {"inputs_digest": digest, "preset": s.preset, "seeds": ctx.seeds, "settings": asdict(s),
                 "expert_settings": asdict(s.expert_settings()), "eval_configs": ctx.eval_configs(),
                 "machine": machine_info(), "timings": ctx.timings, "train": _train_meta(ctx),
-                "demos": _demo_meta(ctx), "methods": methods,
+                "demos": demos, "study": _study_meta(ctx, demos), "methods": methods,
+                "learning_curves": _learning_curves(ctx),
                 "sac_steps": s.sac_budget() if "sac" in s.methods else None}
     report.write_all(ctx.out, results, data, run_meta)
     for m, r in results["methods"].items():

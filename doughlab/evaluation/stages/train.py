@@ -34,12 +34,16 @@ class TrainJob:
     batch_size: int
     val_fraction: float
     encoder: str = "pointnet2"
+    epochs: float = 0.0
+    plateau_patience: int = 0
+    val_rollouts: int = 4
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
 def imitation_job(job: TrainJob, log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Train one policy with :func:`doughlab.policies.data.train_from_store` (validation on whole held-out
-    demonstration episodes; resumes a partial run in ``job.out``); returns the checkpoint and log summary."""
+    """Train one policy with :func:`doughlab.policies.data.train_from_store` (validation on held-out
+    demonstrated configurations, the checkpoint chosen closed loop; resumes a partial run in ``job.out``);
+    returns the checkpoint and log summary."""
     import torch
 
     from doughlab.policies import TrainConfig
@@ -47,20 +51,37 @@ def imitation_job(job: TrainJob, log: Callable[[str], None] | None = None) -> di
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    every = max(1, job.steps // 5)
-    cfg = TrainConfig(steps=job.steps, batch_size=job.batch_size, seed=job.seed, ckpt_every=every, eval_every=every,
-                      progress=False, tensorboard=False)
+    every = max(1, _budget_steps(job) // VALIDATIONS)
+    cfg = TrainConfig(steps=job.steps, epochs=job.epochs, batch_size=job.batch_size, seed=job.seed, ckpt_every=every,
+                      eval_every=every, plateau_patience=job.plateau_patience, progress=False, tensorboard=True)
     extra = {k: v for k, v in job.options.items() if k != "policy"}
     _, log_ = train_from_store(job.policy, job.data, job.out, cfg, val_fraction=job.val_fraction, preset=job.preset,
-                               encoder=job.encoder, **extra)
+                               encoder=job.encoder, val_rollouts=job.val_rollouts, **extra)
     out = Path(job.out)
     ckpt = "best" if (out / "best" / "config.json").is_file() else "last"
     hist = log_.get("history") or [{}]
     data = log_.get("data") or {}
     return {"checkpoint": ckpt, "seconds": time.perf_counter() - t0, "best": log_.get("best"),
             "final_loss": hist[-1].get("loss"), "n_train": log_.get("n_train"), "n_val": log_.get("n_val"),
-            "val_episodes": data.get("val_episodes"), "steps": job.steps,
+            "val_episodes": data.get("val_episodes"), "steps": log_.get("steps", job.steps),
+            "setting": extra.get("setting"),
             "samples_per_s": log_.get("samples_per_s")}
+
+
+VALIDATIONS = 10
+"""Closed-loop validations (and checkpoints) over an imitation run."""
+
+
+def _budget_steps(job: TrainJob) -> int:
+    """Gradient steps of an imitation run: ``job.steps``, or ``job.epochs`` passes over the training share of the
+    demonstrations (an estimate: the split is by configuration)."""
+    if job.epochs <= 0:
+        return job.steps
+    from doughlab.data import DemoStore
+
+    with DemoStore(job.data, mode="r") as store:
+        samples = store.summary()["steps"] * (1.0 - job.val_fraction)
+    return max(1, int(job.epochs * samples / job.batch_size))
 
 
 def sac_job(job: TrainJob, log: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -88,8 +109,8 @@ class Trainer:
 
 def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
     best = res.get("best") or {}
-    return (f"{res['seconds']:.0f} s, {job.steps} steps, val action MSE {num(best.get('metric'))} "
-            f"at step {best.get('step')}")
+    return (f"{res['seconds']:.0f} s, {res.get('steps', job.steps)} steps, setting {res.get('setting')}, "
+            f"best validation {best.get('name', 'metric')} {num(best.get('metric'))} at step {best.get('step')}")
 
 
 TRAINERS: dict[str, Trainer] = {
@@ -105,7 +126,9 @@ def make_job(ctx: RunContext, method: Method, seed: int) -> TrainJob:
     return TrainJob(trainer=method.train, method=method.name, policy=method.policy, seed=seed, data=str(ctx.demos),
                     out=str(ctx.train_dir(method.name, seed)), preset=s.preset, steps=trainer.steps(ctx),
                     batch_size=s.batch_size, val_fraction=s.val_fraction, encoder=s.encoder,
-                    options=dict(method.options))
+                    epochs=s.train_epochs, plateau_patience=s.plateau_patience, val_rollouts=s.val_rollouts,
+                    options=dict(method.options) if method.train == "sac" else
+                    {"setting": s.setting, **method.options})
 
 
 def run_job(job: TrainJob) -> dict[str, Any]:
