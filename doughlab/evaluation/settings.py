@@ -12,7 +12,7 @@ from doughlab.evaluation.methods import REGISTRY
 from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
-EXECUTION_FIELDS = ("workers",)
+EXECUTION_FIELDS = ("workers", "demo_batch")
 """Fields a rerun into the same directory may change (they do not change any result)."""
 
 
@@ -33,7 +33,8 @@ class ReproduceSettings:
     configurations rolled out closed loop to choose the checkpoint by normalized EMD (0: by action MSE);
     setting: the learners' observation/action setting (:data:`doughlab.policies.setting.SETTINGS`; every
     learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
-    sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`); heldout_configs: held-out
+    demo_batch: demonstrations optimised together in one batched simulation (a GPU's setting; on a CPU it
+    changes nothing measurable); sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`); heldout_configs: held-out
     configurations evaluated (10 = all); train_configs: training configurations evaluated (a spread over
     radius × distance preferring demonstrated ones, :mod:`doughlab.evaluation.subsets`; 125 = all);
     expert_train: ``all`` evaluates the expert on every chosen training configuration (optimising the
@@ -55,6 +56,7 @@ class ReproduceSettings:
     setting: str = DEFAULT_SETTING
     expert_iterations: int | None = None
     expert_lr: float | None = None
+    demo_batch: int = 1
     sac_steps: int | None = None
     heldout_configs: int = 10
     train_configs: int = 25
@@ -72,6 +74,7 @@ class ReproduceSettings:
                   ("train_epochs", self.train_epochs >= 0, "must be ≥ 0"),
                   ("plateau_patience", self.plateau_patience >= 0, "must be ≥ 0"),
                   ("val_rollouts", self.val_rollouts >= 0, "must be ≥ 0"),
+                  ("demo_batch", self.demo_batch >= 1, "must be ≥ 1"),
                   ("setting", self.setting in SETTINGS, f"must be one of {sorted(SETTINGS)}"),
                   ("batch_size", self.batch_size >= 1, "must be ≥ 1"),
                   ("val_fraction", 0.0 <= self.val_fraction < 1.0, "must be in [0, 1)"),

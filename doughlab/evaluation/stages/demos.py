@@ -23,7 +23,7 @@ def run(ctx: RunContext) -> dict[str, Any]:
                 return st.summary()
     summary = generate_demos(store_path, preset=s.preset, split="train", episodes=s.demo_episodes,
                              workers=s.workers, executor=ctx.executor, address=ctx.address, seed=0,
-                             settings=s.expert_settings(), progress=ctx.progress.enabled)
+                             settings=s.expert_settings(), progress=ctx.progress.enabled, batch=s.demo_batch)
     if summary.get("failed"):
         raise ReproduceError(f"demonstrations failed: {summary['failed']}")
     with DemoStore(store_path, mode="r") as st:

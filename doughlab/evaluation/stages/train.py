@@ -109,8 +109,10 @@ class Trainer:
 
 def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
     best = res.get("best") or {}
+    what = (f"closed-loop score {num(best['score'])}" if "score" in best
+            else f"action MSE {num(best.get('metric'))}")
     return (f"{res['seconds']:.0f} s, {res.get('steps', job.steps)} steps, setting {res.get('setting')}, "
-            f"best validation {best.get('name', 'metric')} {num(best.get('metric'))} at step {best.get('step')}")
+            f"best validation {what} at step {best.get('step')}")
 
 
 TRAINERS: dict[str, Trainer] = {
