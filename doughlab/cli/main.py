@@ -2,7 +2,7 @@
 
 import typer
 
-from doughlab.cli import bench, demos, evaluation, policies, rl, tasks
+from doughlab.cli import bench, budget, demos, evaluation, policies, rl, tasks
 
 app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
                   no_args_is_help=True, pretty_exceptions_show_locals=False)
@@ -13,6 +13,7 @@ policies.register(app)  # train ..., toy ...
 rl.register(app)  # train sac (joins the train group)
 app.command("evaluate")(evaluation.evaluate_cmd)
 app.command("reproduce")(evaluation.reproduce_cmd)
+app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":
     app()

@@ -158,6 +158,25 @@ def contact_sheet(rows: Sequence[tuple[str, Sequence[dict]]], path: str | Path, 
     return _save(fig, path)
 
 
+def budget_curves(curves: dict[str, Sequence[tuple[int, float, float, float]]], path: str | Path,
+                  title: str = "held-out score vs demonstrations") -> Path:
+    """Score against the number of demonstrations: ``curves`` = ``{label: [(n, mean, ci_lo, ci_hi)]}``, one
+    line per learner with its 95 % confidence band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=110)
+    for label, pts in curves.items():
+        n, mean, lo, hi = (np.array(v, dtype=float) for v in zip(*sorted(pts), strict=True))
+        (line,) = ax.plot(n, mean, marker="o", label=label)
+        ax.fill_between(n, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("demonstrations (episodes)")
+    ax.set_ylabel("held-out normalized EMD (1 = target reached)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     plt = _plt()
     path = Path(path)

@@ -30,14 +30,15 @@ def split_configurations(names: list[str], val_fraction: float, seed: int = 0) -
     return sorted(set(distinct) - set(val)), val
 
 
-def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0, setting: Setting | None = None
-                     ) -> tuple[ArrayDataset, ArrayDataset | None, dict[str, Any]]:
+def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0, setting: Setting | None = None,
+                     episodes: int | None = None) -> tuple[ArrayDataset, ArrayDataset | None, dict[str, Any]]:
     """Train/validation datasets (windows of ``setting``) of the store at ``path``, split by configuration.
 
     A seeded ``val_fraction`` of the distinct configurations is held out with all of its episodes, so no
     validation configuration is also a training one. ``info`` lists the episodes and configuration names of
     both sides, ``val_configs`` (one configuration dict per validation configuration, for rollouts) and
-    ``config_dicts`` (name → configuration dict of every stored configuration).
+    ``config_dicts`` (name → configuration dict of every stored configuration). ``episodes``: use only the
+    store's first that many episodes (None: all).
     Raises :class:`TrainDataError` for a missing or empty store, or one the data layer refuses.
     """
     from doughlab.data import DatasetError, DemoDataset, DemoStore
@@ -49,6 +50,10 @@ def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0,
     try:
         with DemoStore(p, mode="r") as store:
             n = store.n_episodes
+            if episodes is not None:
+                if not 1 <= episodes <= n:
+                    raise TrainDataError(f"{p}: cannot train on the first {episodes} episodes of a store of {n}")
+                n = episodes
             metas = [store.meta(i) for i in range(n)]
         if n == 0:
             raise TrainDataError(f"{p}: the demonstration store has no episodes")
@@ -93,12 +98,13 @@ def closed_loop_metric(configs: list[dict], preset: str, seed: int = 0):
 
 def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainConfig, val_fraction: float = 0.1,
                      preset: str = "quick", encoder: str = "pointnet2", setting: Setting | str | None = None,
-                     val_rollouts: int = 4, **overrides: Any) -> tuple[Policy, dict]:
+                     val_rollouts: int = 4, episodes: int | None = None, **overrides: Any) -> tuple[Policy, dict]:
     """``doughlab train``: split ``data`` by configuration, build the policy (or resume ``out/last``), train.
 
     ``setting``: the observation/action setting (name or :class:`Setting`; default ``single-frame``).
     ``val_rollouts`` > 0: the checkpoint is chosen by the closed-loop normalized EMD of rollouts on (up to) that
-    many validation configurations at the store's preset; 0: by validation action MSE. Everything about the data
+    many validation configurations at the store's preset; 0: by validation action MSE. ``episodes``: train on
+    the store's first that many episodes only (None: all). Everything about the data
     is checked before the first step. Returns the policy and the training log.
     """
     if isinstance(setting, str) or setting is None:
@@ -116,10 +122,10 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         if policy.setting != setting:
             raise CheckpointError(f"{out} was trained with setting {policy.setting.name!r} ({policy.setting}); "
                                   f"cannot resume it with {setting.name!r} (use another --out or delete it)")
-        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting)
+        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         check_dataset(train_set, policy.spec, policy.action_dim, "training")
     else:
-        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting)
+        train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         torch.manual_seed(cfg.seed)  # the initial weights
         policy = build_policy(kind, train_set, preset, encoder, setting=setting, **overrides)
     metric, rollout_configs = None, _task_configs(info["val_configs"])[:max(0, val_rollouts)]

@@ -1,0 +1,54 @@
+"""``doughlab budget``: held-out score against the number of demonstrations for every learner."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from doughlab.cli.options import Preset
+
+
+def budget_cmd(
+    preset: Preset = typer.Option(Preset.quick, help="the reproduce settings used (data, encoder, training budget)"),
+    demos: str = typer.Option("25,50,125,150", help="comma-separated, strictly increasing demonstration counts"),
+    methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin", help="comma-separated learners"),
+    seeds: int = typer.Option(1, help="training seeds per (learner, count)"),
+    out: Path = typer.Option(..., help="run directory (a reproduce run's directory reuses its demos/); rerun "
+                                       "to resume"),
+    store: Path = typer.Option(None, help="demonstration store (default OUT/demos, generated like reproduce's "
+                                          "when missing)"),
+    workers: int = typer.Option(None, help="parallel worker processes (default: the preset's)"),
+    executor: str = typer.Option("local", help="local | ray"),
+    address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
+    set_: list[str] = typer.Option(None, "--set", help="override a reproduce setting, e.g. --set train_steps=2000"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress display"),
+) -> None:
+    """Train each learner on the store's first n demonstrations for every n of --demos, evaluate on the
+    held-out configurations, write OUT/budget.json (mean, std, 95 % CI, per-configuration scores) and
+    OUT/budget.png (score vs n with CI bands). Finished (learner, n, seed) runs are skipped on a rerun."""
+    from doughlab.errors import DoughlabError
+    from doughlab.evaluation.budget import budget
+
+    overrides = {}
+    for item in set_ or []:
+        if "=" not in item:
+            typer.echo(f"error: --set expects key=value, got {item!r}", err=True)
+            raise typer.Exit(2)
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = v.strip()
+    if workers is not None:
+        overrides["workers"] = str(workers)
+    try:
+        result = budget(out, preset=preset.value, demos=demos, methods=[m.strip() for m in methods.split(",")
+                                                                        if m.strip()],
+                        seeds=seeds, store=store, overrides=overrides, executor=executor, address=address,
+                        progress=not quiet)
+    except (DoughlabError, ValueError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    table = {m: {n: round(p["mean"], 3) if p["mean"] is not None else None for n, p in r["by_n"].items()}
+             for m, r in result["methods"].items()}
+    typer.echo(json.dumps({"held-out mean by n": table, "json": str(out / "budget.json"),
+                           "figure": str(out / "budget.png")}, indent=1))
