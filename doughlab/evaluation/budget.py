@@ -190,9 +190,12 @@ def budget(out: str | Path, preset: str = "quick", demos: str | Sequence[int] = 
     out = Path(out)
     root = out / "budget"
     root.mkdir(parents=True, exist_ok=True)
+    store = Path(store) if store else None
+    demo_store = store or out / "demos"
+    n_stages = 2 + (_store_size(demo_store) < counts[-1])  # (demos), train, evaluate
     ctx = BudgetContext(out=root, settings=settings, seeds=list(range(seeds)), executor=executor, address=address,
-                        progress=Progress(root, n_stages=3, enabled=progress), timings={"runs": []},
-                        store=Path(store) if store else out / "demos", counts=counts, learners=learners)
+                        progress=Progress(root, n_stages=n_stages, enabled=progress), timings={"runs": []},
+                        store=demo_store, counts=counts, learners=learners)
     ctx.progress.log(f"doughlab budget: preset {preset}, demos {list(counts)}, {list(learners)}, {seeds} seed(s)")
     try:
         size = _prepare_store(ctx, given=store is not None)

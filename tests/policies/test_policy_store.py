@@ -74,3 +74,12 @@ def test_train_cli(store, tmp_path):
     assert (out / "best" / "config.json").is_file() and (out / "last" / "train_state.pt").is_file()
     res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "nope"), "--out", str(out)])
     assert res.exit_code != 0 and "does not exist" in str(res.exception)
+
+
+def test_first_n_episodes_only(store):
+    tr, va, info = load_demo_splits(store, val_fraction=0.34, seed=0, episodes=3)
+    assert info["episodes"] == 3 and sorted(info["train_episodes"] + info["val_episodes"]) == [0, 1, 2]
+    with DemoStore(store) as s:
+        assert len(tr) + len(va) == s.episode_range(2)[1] - s.episode_range(0)[0]
+    with pytest.raises(TrainDataError, match="first 7 episodes of a store of 6"):
+        load_demo_splits(store, episodes=7)
