@@ -168,6 +168,7 @@ def budget_curves(curves: dict[str, Sequence[tuple[int, float, float, float]]], 
         n, mean, lo, hi = (np.array(v, dtype=float) for v in zip(*sorted(pts), strict=True))
         (line,) = ax.plot(n, mean, marker="o", label=label)
         ax.fill_between(n, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xticks(sorted({int(p[0]) for pts in curves.values() for p in pts}))
     ax.set_xlabel("demonstrations (episodes)")
     ax.set_ylabel("held-out normalized EMD (1 = target reached)")
     ax.set_title(title, fontsize=9)
