@@ -3,7 +3,8 @@
 Latency: one observation per call (512 observed + 256 goal points + tool pose), point-cloud encoding
 included, torch on one CPU thread, median over ``calls`` after warm-up. With action chunks (``chunk`` H
 actions predicted per call, the first ``execute`` K of them executed before re-planning) the latency per
-executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it).
+executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it);
+``cpu_ms_*`` are the same in process CPU time (one thread: the wall time less the waits for a core).
 Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100).
 Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
@@ -19,7 +20,7 @@ from typing import Any
 
 import torch
 
-from doughlab.policies import KINDS, ArrayDataset, build_policy
+from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 
 TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core)."""
@@ -42,17 +43,20 @@ def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int =
     return ArrayDataset({"points": pts, "goal": goal, "tool": tool}, actions)
 
 
-def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> list[float]:
+def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and process-CPU milliseconds per ``predict`` call (CPU time leaves out the time spent
+    waiting for a core, so it is the better number on a shared machine)."""
     gen = torch.Generator().manual_seed(0)
     obs_np = [{k: v[i:i + 1].numpy() for k, v in data.obs.items()} for i in range(len(data))]
     for i in range(warmup):
         policy.predict(obs_np[i % len(obs_np)], generator=gen)
-    times = []
+    times, cpu = [], []
     for i in range(calls):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         policy.predict(obs_np[i % len(obs_np)], generator=gen)
         times.append((time.perf_counter() - t0) * 1e3)
-    return times
+        cpu.append((time.process_time() - c0) * 1e3)
+    return times, cpu
 
 
 def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
@@ -82,11 +86,12 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                        execute: int = 1) -> dict[str, Any]:
     """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s).
 
-    ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk; ``diffusion`` is built
-    with ``horizon=H``); ``execute`` K ≤ H: actions executed per inference.
+    ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk: the ``single-frame``
+    setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference.
     """
     if chunk < 1 or not 1 <= execute <= chunk:
         raise ValueError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
+    setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal, chunk=chunk)
@@ -95,12 +100,13 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                            "torch": torch.__version__,
                            "machine": platform.processor() or platform.machine(), "methods": {}}
     for kind in kinds:
-        overrides = {"horizon": chunk} if kind == "diffusion" else {}
-        policy = build_policy(kind, data, preset=preset, encoder=encoder, **overrides)
-        ms = _latency(policy, data, calls, warmup)
+        policy = build_policy(kind, data, preset=preset, encoder=encoder, setting=setting)
+        ms, cpu = _latency(policy, data, calls, warmup)
         row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
                                "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],
                                "latency_ms_per_action": statistics.median(ms) / execute,
+                               "cpu_ms_median": statistics.median(cpu),
+                               "cpu_ms_per_action": statistics.median(cpu) / execute,
                                "target_ms": TARGET_MS.get(kind)}
         if kind == "diffusion":
             row["denoiser"] = policy.denoiser_kind
