@@ -3,7 +3,7 @@
 
 import typer
 
-from doughlab.cli import bench, demos, evaluation, policies, rl, tasks
+from doughlab.cli import bench, budget, demos, evaluation, policies, rl, tasks
 from doughlab.cli.errors import ErrorHandlingGroup
 
 app = typer.Typer(help="doughlab: differentiable dough simulation and learning from demonstration.",
@@ -23,6 +23,7 @@ policies.register(app)  # train ..., toy ...
 rl.register(app)  # train sac (joins the train group)
 app.command("evaluate")(evaluation.evaluate_cmd)
 app.command("reproduce")(evaluation.reproduce_cmd)
+app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":
     app()

@@ -185,6 +185,24 @@ def learning_curves(curves: dict[str, dict[str, dict[str, list]]], path: str | P
         bottom.set_xlabel("step", fontsize=7)
     axes[0][0].set_ylabel("training loss", fontsize=7)
     axes[1][0].set_ylabel("validation score (closed loop)", fontsize=7)
+
+
+def budget_curves(curves: dict[str, Sequence[tuple[int, float, float, float]]], path: str | Path,
+                  title: str = "held-out score vs demonstrations") -> Path:
+    """Score against the number of demonstrations: ``curves`` = ``{label: [(n, mean, ci_lo, ci_hi)]}``, one
+    line per learner with its 95 % confidence band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=110)
+    for label, pts in curves.items():
+        n, mean, lo, hi = (np.array(v, dtype=float) for v in zip(*sorted(pts), strict=True))
+        (line,) = ax.plot(n, mean, marker="o", label=label)
+        ax.fill_between(n, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xticks(sorted({int(p[0]) for pts in curves.values() for p in pts}))
+    ax.set_xlabel("demonstrations (episodes)")
+    ax.set_ylabel("held-out normalized EMD (1 = target reached)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
 

@@ -34,7 +34,8 @@ class ReproduceSettings:
     setting: the learners' observation/action setting (:data:`doughlab.policies.setting.SETTINGS`; every
     learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
     demo_batch: demonstrations optimised together in one batched simulation (a GPU's setting; on a CPU it
-    changes nothing measurable); sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`); heldout_configs: held-out
+    changes nothing measurable); sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`);
+    heldout_configs: held-out
     configurations evaluated (10 = all); train_configs: training configurations evaluated (a spread over
     radius × distance preferring demonstrated ones, :mod:`doughlab.evaluation.subsets`; 125 = all);
     expert_train: ``all`` evaluates the expert on every chosen training configuration (optimising the
