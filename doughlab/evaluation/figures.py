@@ -167,9 +167,16 @@ def learning_curves(curves: dict[str, dict[str, dict[str, list]]], path: str | P
     ``curves``: ``{method: {seed: {"loss": [[step, loss], ...], "val": [[step, score], ...]}}}``."""
     plt = _plt()
     names = list(curves)
-    fig, axes = plt.subplots(2, max(1, len(names)), figsize=(3.2 * max(1, len(names)), 5.2), squeeze=False)
+    cols = min(5, max(1, len(names)))
+    blocks = math.ceil(len(names) / cols) if names else 1
+    fig, axes = plt.subplots(2 * blocks, cols, figsize=(3.2 * cols, 2.6 * 2 * blocks), squeeze=False)
+    for ax in axes.flat:
+        ax.set_visible(False)
     for j, m in enumerate(names):
-        top, bottom = axes[0][j], axes[1][j]
+        b, c = divmod(j, cols)
+        top, bottom = axes[2 * b][c], axes[2 * b + 1][c]
+        top.set_visible(True)
+        bottom.set_visible(True)
         for seed, c in sorted(curves[m].items()):
             if c.get("loss"):
                 steps, loss = zip(*c["loss"], strict=True)
@@ -177,14 +184,18 @@ def learning_curves(curves: dict[str, dict[str, dict[str, list]]], path: str | P
             if c.get("val"):
                 steps, val = zip(*c["val"], strict=True)
                 bottom.plot(steps, val, marker="o", ms=3, lw=1)
-        if any(v for c in curves[m].values() for _, v in c.get("loss", []) if v and v > 0):
-            top.set_yscale("symlog", linthresh=1e-3)
+        losses = [v for c in curves[m].values() for _, v in c.get("loss", []) if v is not None]
+        if losses and min(losses) > 0:
+            top.set_yscale("log")
         top.set_title((titles or {}).get(m, m), fontsize=8)
         top.tick_params(labelsize=6)
         bottom.tick_params(labelsize=6)
         bottom.set_xlabel("step", fontsize=7)
-    axes[0][0].set_ylabel("training loss", fontsize=7)
-    axes[1][0].set_ylabel("validation score (closed loop)", fontsize=7)
+        if c == 0:
+            top.set_ylabel("training loss", fontsize=7)
+            bottom.set_ylabel("validation score\n(closed loop)", fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def budget_curves(curves: dict[str, Sequence[tuple[int, float, float, float]]], path: str | Path,
