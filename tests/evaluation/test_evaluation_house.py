@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 import doughlab
 from doughlab.evaluation import EvalSpec, EvaluationError, evaluate, pending_configs
 from doughlab.evaluation.agents import agent_spec
-from doughlab.evaluation.methods import BC, REGISTRY, Method, variant
+from doughlab.evaluation.methods import BC, METHODS, REGISTRY, Method, variant
 from doughlab.evaluation.report import build_results, table_rows
 from doughlab.evaluation.stages import STAGES
 
@@ -52,7 +53,8 @@ def _records(scores: list[float]) -> list[dict]:
 def test_report_is_a_function_of_data_and_method_descriptions():
     methods = {"expert": REGISTRY["expert"].describe(), "diffusion": Method("diffusion", "Diffusion", "imitation",
                                                                             rank=45).describe(),
-               "bc": BC.describe(), "scripted": REGISTRY["scripted"].describe()}
+               "bc": BC.describe(),
+               "scripted": dataclasses.replace(REGISTRY["scripted"], baseline=True).describe()}  # an extra row
     data = {m: {"heldout": {0: _records([0.1 * k, 0.1 * k + 0.2])}, "train": {0: _records([0.5])},
                 "dirs": {"heldout": {0: "x"}, "train": {0: "y"}}} for k, m in enumerate(methods)}
     res = build_results(data, methods)
@@ -66,6 +68,13 @@ def test_report_is_a_function_of_data_and_method_descriptions():
     assert [r[0] for r in rows] == ["Explicit BC (MSE)", "Diffusion", "Expert (trajectory optimisation)",
                                     "Scripted warm start"]
     assert rows[1][3] == "not reported" and rows[0][3] == "0.48 ± 0.15"
+
+
+def test_the_scripted_warm_start_and_both_settings_are_rows_of_results_json():
+    assert "scripted" in METHODS and not REGISTRY["scripted"].baseline
+    for m in ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin", "diffusion"):
+        v = REGISTRY[f"{m}@single-frame"]
+        assert v.policy == m and v.options["setting"] == "single-frame" and v.train == "imitation"
 
 
 def test_a_variant_row_is_one_entry():
