@@ -93,13 +93,14 @@ def closed_loop_metric(configs: list[dict], preset: str, seed: int = 0):
 
 def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainConfig, val_fraction: float = 0.1,
                      preset: str = "quick", encoder: str = "pointnet2", setting: Setting | str | None = None,
-                     val_rollouts: int = 4, **overrides: Any) -> tuple[Policy, dict]:
+                     val_rollouts: int = 0, **overrides: Any) -> tuple[Policy, dict]:
     """``doughlab train``: split ``data`` by configuration, build the policy (or resume ``out/last``), train.
 
     ``setting``: the observation/action setting (name or :class:`Setting`; default ``single-frame``).
     ``val_rollouts`` > 0: the checkpoint is chosen by the closed-loop normalized EMD of rollouts on (up to) that
-    many validation configurations at the store's preset; 0: by validation action MSE. Everything about the data
-    is checked before the first step. Returns the policy and the training log.
+    many validation configurations at the store's preset; 0 (the default here, so callers that do not ask keep
+    their behaviour; ``doughlab train`` asks for 4): by validation action MSE. Everything about the data is
+    checked before the first step. Returns the policy and the training log.
     """
     if isinstance(setting, str) or setting is None:
         from doughlab.policies.setting import get_setting
