@@ -6,7 +6,10 @@ A :class:`Setting` is part of every learner's config (saved in its checkpoint; a
 
 - ``single-frame`` — the paper: one frame, no previous action, one action per step, the tool as raw position
   + quaternion, world coordinates (exactly the inputs of a policy trained before settings existed);
-- ``history`` — chosen by measurement (README "Observation and action settings", ``docs/settings/``).
+- ``history`` — two frames, the previous action, ``pose`` tool features, ``goal`` frame, one action per step (the
+  study's default, :data:`DEFAULT_SETTING`);
+- ``chunked`` — ``history`` predicting 8 actions and executing 4 (diffusion_policy's 16/8, halved for 24-step
+  episodes). Why: README "Observation and action settings", ``docs/settings/study.json``.
 
 Fields: ``obs_frames`` k ≥ 1 (frames ending at the current step), ``prev_actions`` p ≥ 0 (actions executed before
 the current step), ``chunk`` H ≥ 1 (actions predicted from the current step), ``execute`` K, 1 ≤ K ≤ H (actions
@@ -83,8 +86,11 @@ class Setting:
 
 SETTINGS: dict[str, Setting] = {
     "single-frame": Setting(),
-    # chosen by the measurement in docs/settings/ (README "Observation and action settings")
-    "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
+    # README "Observation and action settings" / docs/settings/study.json: with 8-action chunks (``chunked``)
+    # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
+    "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
+                       frame="goal"),
+    "chunked": Setting(name="chunked", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
                        frame="goal"),
 }
 DEFAULT_SETTING = "history"
