@@ -94,7 +94,9 @@ SETTINGS: dict[str, Setting] = {
                        frame="goal"),
 }
 DEFAULT_SETTING = "history"
-"""The study's default (the paper-faithful one is ``single-frame``)."""
+"""The study's default candidate (the paper-faithful one is ``single-frame``). The cheap measurement in
+``docs/settings/study.json`` did not show it ahead of ``single-frame`` (under-trained, see the README); the full
+study, which runs both, decides."""
 
 
 def get_setting(name: str | Setting = "single-frame", **overrides: Any) -> Setting:
