@@ -12,16 +12,15 @@ is the total divided by B. With ``baseline`` the same steps at B = 1 run in the 
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
 from doughlab.tasks.vector_env import PHASES, RollDoughVectorEnv
 
 
@@ -69,9 +68,3 @@ def run_env_bench(preset: str = "quick", batch: int = 16, steps: int | None = No
     out["load_average_after"] = list(os.getloadavg())
     return out
 
-
-def write_result(result: dict[str, Any], path: str | Path | None) -> dict[str, Any]:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(result, indent=2))
-    return result

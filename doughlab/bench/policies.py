@@ -11,15 +11,14 @@ Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on 
 
 from __future__ import annotations
 
-import json
 import platform
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
 
+from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 
 TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
@@ -117,9 +116,3 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
         out["methods"][kind] = row
     return out
 
-
-def write_result(result: dict[str, Any], path: str | Path | None) -> dict[str, Any]:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(result, indent=2))
-    return result

@@ -14,16 +14,15 @@ checks). :func:`compare_svd` runs the benchmark for each SVD method, interleaved
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import threading
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import torch
 
+from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
 from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
 
 
@@ -189,10 +188,3 @@ def compare_svd(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32)
     out["cpu_speedup_grad"] = best["warp"].cpu_grad_episode_s / best["jacobi"].cpu_grad_episode_s
     return out
 
-
-def write_result(result: SimBenchResult | dict, path: str | Path | None) -> dict:
-    d = result if isinstance(result, dict) else asdict(result)
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(d, indent=2))
-    return d
