@@ -249,8 +249,6 @@ class PolicyAgent(Agent):
         from doughlab.policies.runner import PolicyRunner
 
         kind = _checkpoint_kind(Path(spec.path))
-        if kind == "sac":
-            import doughlab.rl  # noqa: F401  (registers the SAC policy kind)
         self.policy = load_policy(spec.path, map_location="cpu")
         self.policy.eval()
         self._torch = torch
