@@ -110,8 +110,7 @@ def _learning_curves(ctx: RunContext) -> dict[str, dict[str, dict[str, list]]]:
                 continue
             curves.setdefault(m.name, {})[str(sd)] = {
                 "loss": [[h["step"], h.get("loss")] for h in log.get("history", []) if "step" in h],
-                "val": [[v["step"], v.get("score", -v["metric"] if v.get("metric") is not None else None)]
-                        for v in log.get("val", [])],
+                "val": [[v["step"], v["score"]] for v in log.get("val", []) if v.get("score") is not None],
                 "best": log.get("best"), "samples_per_s": log.get("samples_per_s"),
                 "steps": log.get("steps"), "setting": (log.get("setting") or {}).get("name")}
     return curves
