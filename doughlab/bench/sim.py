@@ -6,10 +6,12 @@ task's regime). Forward speed counts substeps of ``MPMSim.step``; the gradient i
 ``segment`` substeps, and ``grad_over_forward`` = (forward + backward time) / forward time.
 The ``cpu_*`` fields are the same figures in CPU seconds of the benchmark's thread (Warp runs CPU
 kernels in the calling thread), which other processes' load inflates far less than wall time;
-``load_avg_1min`` is the machine's load while it ran. ``p2g_ms``, ``grid_ms``, ``g2p_ms`` and
-``clear_ms`` split a forward substep by phase (each kernel launch timed on its own, CPU time, in a
-separate pass); ``other_ms`` is the rest of a substep's CPU time (Python, launch overhead, the per-step
-checks). :func:`compare_svd` runs the benchmark for each SVD method, interleaved.
+``load_avg_1min`` is the machine's load while it ran. ``p2g_ms`` (of which ``stress_ms``: the return
+mapping and stress), ``grid_ms``, ``g2p_ms`` and ``clear_ms`` split a forward substep by phase (each kernel
+launch timed on its own, CPU time, in a separate pass); ``other_ms`` is the rest of a substep's CPU time
+(Python, launch overhead, the per-step checks); ``adj_p2g_ms``, ``adj_grid_ms``, ``adj_g2p_ms`` (sum
+``adjoint_ms``) the same for the adjoint kernels. :func:`compare_variants` runs the benchmark for both SVD
+methods or both adjoints (hand-written, Warp's), interleaved.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class SimBenchResult:
     device: str
     dtype: str
     svd: str
+    adjoint: str
     substeps: int
     segment: int
     substeps_per_s: float
@@ -47,10 +50,15 @@ class SimBenchResult:
     cpu_grad_over_forward: float
     load_avg_1min: float
     p2g_ms: float
+    stress_ms: float
     grid_ms: float
     g2p_ms: float
     clear_ms: float
     other_ms: float
+    adjoint_ms: float
+    adj_p2g_ms: float
+    adj_grid_ms: float
+    adj_g2p_ms: float
     peak_rss_mb: float
     grad_rss_increase_mb: float
     workspace_mb: float
@@ -82,12 +90,12 @@ class _PeakRSS:
 
 
 def _scene(n: int, grid: tuple[int, int, int], batch: int, device: str | None, dtype: str, segment: int,
-           svd: str = "jacobi"):
+           svd: str = "jacobi", adjoint: str = "hand"):
     nx, ny, nz = grid
     dx = 1.0 / max(grid)
     wave = 74.5  # PL material
     cfg = SimConfig(grid=grid, dx=dx, dt=min(2e-4, 0.45 * dx / wave), substeps=segment, device=device, dtype=dtype,
-                    svd=svd)
+                    svd=svd, adjoint=adjoint)
     sim = MPMSim(cfg, [ToolSpec("capsule", (0.03, 0.15, 0.0), softness=666.0)], n, batch=batch)
     g = torch.Generator().manual_seed(0)
     floor = cfg.bound * dx
@@ -108,11 +116,11 @@ def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = 
 
 def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
                   segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                  repeats: int = 2, svd: str = "jacobi") -> SimBenchResult:
+                  repeats: int = 2, svd: str = "jacobi", adjoint: str = "hand") -> SimBenchResult:
     """Measure the engine; see the module docstring. Pins torch to one thread (one core)."""
     torch.set_num_threads(1)
     steps = max(1, substeps // segment)
-    sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd)
+    sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd, adjoint)
     _, pos, quat = _poses(sim, centre, steps)
     sim.set_state(state0)
     sim.step(pos[:segment + 1], quat[:segment + 1])  # compile / load kernels
@@ -127,10 +135,14 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         best_fwd_cpu = min(best_fwd_cpu, time.thread_time() - c0)
     sim.set_state(state0)
     phases: dict[str, float] = {}
-    for t in range(steps):  # the same forward pass, each launch timed on its own
+    adj_phases: dict[str, float] = {}
+    for t in range(steps):  # the same forward pass, each launch (and each adjoint launch) timed on its own
         sim.load_tool_poses(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
         sim.run_segment(timings=phases)
         sim.check_segment(t)
+        end = sim.segment_end()
+        sim.backward_segment(SimState(*(torch.ones_like(getattr(end, n)) for n in ("x", "v", "C", "F"))),
+                             timings=adj_phases)
         sim.roll_over()
     rss_before = _rss_mb()
     best_grad = best_grad_cpu = float("inf")
@@ -145,9 +157,12 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
             assert torch.isfinite(actions.grad).all()
     total = steps * segment
     ms = {k: 1e3 * v / total for k, v in phases.items()}
+    adj_ms = {k: 1e3 * v / total for k, v in adj_phases.items()}
     return SimBenchResult(
-        n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, substeps=total,
-        segment=segment, p2g_ms=ms["p2g"], grid_ms=ms["grid"], g2p_ms=ms["g2p"], clear_ms=ms["clear"],
+        n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, adjoint=adjoint,
+        substeps=total, segment=segment, p2g_ms=ms["stress"] + ms["p2g"], stress_ms=ms["stress"], grid_ms=ms["grid"],
+        g2p_ms=ms["g2p"], clear_ms=ms["clear"], adjoint_ms=sum(adj_ms.values()),
+        adj_p2g_ms=adj_ms["stress"] + adj_ms["p2g"], adj_grid_ms=adj_ms["grid"], adj_g2p_ms=adj_ms["g2p"],
         other_ms=1e3 * best_fwd_cpu / total - sum(ms.values()), substeps_per_s=total / best_fwd,
         particle_substeps_per_s=total * particles * batch / best_fwd,
         forward_episode_s=best_fwd, grad_episode_s=best_grad, grad_over_forward=best_grad / best_fwd,
@@ -158,33 +173,44 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         f"{os.cpu_count()} cores")
 
 
-def compare_svd(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
-                segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                rounds: int = 2) -> dict:
-    """Both SVD methods, interleaved (warp, jacobi, warp, jacobi, …), each keeping its best round.
+COMPARISONS = {"svd": ("warp", "jacobi"), "adjoint": ("auto", "hand")}
+"""What ``bench sim --compare`` can set side by side: option → (baseline, candidate)."""
 
-    Returns ``{"jacobi": {...}, "warp": {...}, "speedup_forward": …, "speedup_grad": …}`` (warp time / jacobi
-    time); ``peak_rss_mb`` is the process's peak so far, so it never decreases from one entry to the next.
+
+def compare_variants(option: str, particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32),
+                     substeps: int = 500, segment: int = 20, batch: int = 1, device: str | None = "cpu",
+                     dtype: str = "float32", rounds: int = 2) -> dict:
+    """Both values of ``option`` (:data:`COMPARISONS`), interleaved (baseline, candidate, baseline, …), each
+    keeping its best round.
+
+    Returns ``{baseline: {...}, candidate: {...}, "speedup_forward": …, "speedup_grad": …}`` (baseline time /
+    candidate time); ``peak_rss_mb`` is the process's peak so far, so it never decreases from one entry to the next.
     """
+    baseline, candidate = COMPARISONS[option]
     best: dict[str, SimBenchResult] = {}
     best_grad: dict[str, float] = {}
     best_grad_cpu: dict[str, float] = {}
     for _ in range(rounds):
-        for svd in ("warp", "jacobi"):
-            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, svd=svd)
-            if svd not in best or r.forward_episode_s < best[svd].forward_episode_s:
-                best[svd] = r
-            best_grad[svd] = min(best_grad.get(svd, float("inf")), r.grad_episode_s)
-            best_grad_cpu[svd] = min(best_grad_cpu.get(svd, float("inf")), r.cpu_grad_episode_s)
-    for svd, r in best.items():
-        r.grad_episode_s = best_grad[svd]
+        for value in (baseline, candidate):
+            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, **{option: value})
+            if value not in best or r.forward_episode_s < best[value].forward_episode_s:
+                best[value] = r
+            best_grad[value] = min(best_grad.get(value, float("inf")), r.grad_episode_s)
+            best_grad_cpu[value] = min(best_grad_cpu.get(value, float("inf")), r.cpu_grad_episode_s)
+    for value, r in best.items():
+        r.grad_episode_s = best_grad[value]
         r.grad_over_forward = r.grad_episode_s / r.forward_episode_s
-        r.cpu_grad_episode_s = best_grad_cpu[svd]
+        r.cpu_grad_episode_s = best_grad_cpu[value]
         r.cpu_grad_over_forward = r.cpu_grad_episode_s / r.cpu_forward_episode_s
-    out = {svd: asdict(r) for svd, r in best.items()}
-    out["speedup_forward"] = best["warp"].forward_episode_s / best["jacobi"].forward_episode_s
-    out["speedup_grad"] = best["warp"].grad_episode_s / best["jacobi"].grad_episode_s
-    out["cpu_speedup_forward"] = best["warp"].cpu_forward_episode_s / best["jacobi"].cpu_forward_episode_s
-    out["cpu_speedup_grad"] = best["warp"].cpu_grad_episode_s / best["jacobi"].cpu_grad_episode_s
+    out = {value: asdict(r) for value, r in best.items()}
+    b, c = best[baseline], best[candidate]
+    out["speedup_forward"] = b.forward_episode_s / c.forward_episode_s
+    out["speedup_grad"] = b.grad_episode_s / c.grad_episode_s
+    out["cpu_speedup_forward"] = b.cpu_forward_episode_s / c.cpu_forward_episode_s
+    out["cpu_speedup_grad"] = b.cpu_grad_episode_s / c.cpu_grad_episode_s
     return out
 
+
+def compare_svd(*args, **kwargs) -> dict:
+    """:func:`compare_variants` of the SVD methods (``warp`` baseline, ``jacobi``)."""
+    return compare_variants("svd", *args, **kwargs)

@@ -32,19 +32,24 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         device: str = typer.Option("cpu", help="cpu | cuda"),
         dtype: str = typer.Option("float32", help="float32 | float64"),
         svd: str = typer.Option("jacobi", help="3×3 SVD of the return mapping: jacobi | warp"),
+        adjoint: str = typer.Option("hand", help="P2G/G2P adjoints of the gradient: hand | auto (Warp's)"),
         both: bool = typer.Option(False, "--compare-svd", help="run both SVD methods, interleaved"),
+        both_adjoints: bool = typer.Option(False, "--compare-adjoint", help="run both adjoints, interleaved"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
-    """Forward substeps/s, per-phase ms per substep, gradient/forward time ratio and peak memory."""
-    from doughlab.bench.sim import compare_svd, run_sim_bench, write_result
+    """Forward substeps/s, per-phase ms per substep (forward and adjoint), gradient/forward time ratio, peak memory."""
+    from doughlab.bench.sim import COMPARISONS, compare_variants, run_sim_bench, write_result
 
-    if both:
-        result = write_result(compare_svd(particles, tuple(grid), substeps, segment, batch, device, dtype), json_path)
-        for name in ("warp", "jacobi"):
-            print_table(f"doughlab bench sim (svd={name})", result[name])
-        print_table("jacobi vs warp", {k: v for k, v in result.items() if "speedup" in k})
+    option = "svd" if both else "adjoint" if both_adjoints else None
+    if option:
+        result = write_result(compare_variants(option, particles, tuple(grid), substeps, segment, batch, device, dtype),
+                              json_path)
+        baseline, candidate = COMPARISONS[option]
+        for name in (baseline, candidate):
+            print_table(f"doughlab bench sim ({option}={name})", result[name])
+        print_table(f"{candidate} vs {baseline}", {k: v for k, v in result.items() if "speedup" in k})
         return
-    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd),
-                          json_path)
+    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd,
+                                        adjoint=adjoint), json_path)
     print_table("doughlab bench sim", result)
 
 

@@ -143,12 +143,12 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
     # CI: a few minutes on 2 cores (tests shrink it further with overrides).
     "tiny": ReproduceSettings(preset="tiny", demo_episodes=8, train_steps=200, batch_size=50, heldout_configs=10,
                               train_configs=10, videos=2, contact_configs=4),
-    # the CPU default (issue: the learners learn): every training configuration demonstrated (150 = 125 + 25
-    # repeats), training by epochs with closed-loop checkpoint choice and a plateau stop; hours on 2 cores,
-    # resumable across invocations.
-    "quick": ReproduceSettings(preset="quick", demo_episodes=150, train_steps=400, train_epochs=20.0,
-                               plateau_patience=4, batch_size=64, sac_steps=3000, heldout_configs=10,
-                               train_configs=25, expert_train="demonstrated", videos=3, contact_configs=5),
+    # the CPU default (issue: the learners learn): every training configuration demonstrated once (125),
+    # training by epochs with closed-loop checkpoint choice and a plateau stop. Sized by measurement to
+    # about two hours per seed on 2 cores (README "Cost"); resumable across invocations.
+    "quick": ReproduceSettings(preset="quick", demo_episodes=125, train_steps=400, train_epochs=6.0,
+                               plateau_patience=4, batch_size=64, sac_steps=2000, heldout_configs=10,
+                               train_configs=10, expert_train="demonstrated", videos=3, contact_configs=5),
     # the paper's sizes (150 demonstrations, all configurations): a GPU and many cores.
     "paper": ReproduceSettings(preset="paper", demo_episodes=150, train_steps=20000, batch_size=100,
                                heldout_configs=10, train_configs=125, videos=5, contact_configs=5, workers=8),

@@ -43,7 +43,7 @@ class ExpertSettings:
 # The paper's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
 EXPERT_SETTINGS: dict[str, ExpertSettings] = {
     "paper": ExpertSettings(iterations=1000, lr=0.005),
-    "quick": ExpertSettings(iterations=60, lr=0.05, score_every=5, select="score"),
+    "quick": ExpertSettings(iterations=6, lr=0.05, score_every=3, select="score"),
     "tiny": ExpertSettings(iterations=12, lr=0.1, score_every=3, select="score"),
 }
 

@@ -98,7 +98,8 @@ class SimConfig:
     ``float64``. device: ``cpu``, ``cuda``/``cuda:N`` or None (CUDA when available, else CPU).
     cfl: the largest accepted dt·c/dx, c the material's wave speed. svd: the 3×3 SVD of the return
     mapping, ``jacobi`` (the fast default) or ``warp`` (Warp's builtin ``wp.svd3``); see
-    :mod:`doughlab.sim.svd`.
+    :mod:`doughlab.sim.svd`. adjoint: the gradient's P2G/G2P adjoints, ``hand`` (written out, the fast
+    default) or ``auto`` (Warp's generated ones); see :mod:`doughlab.sim.adjoints`.
     """
 
     grid: tuple[int, int, int] = (32, 32, 32)
@@ -114,6 +115,7 @@ class SimConfig:
     device: str | None = None
     cfl: float = 0.5
     svd: Literal["jacobi", "warp"] = "jacobi"
+    adjoint: Literal["hand", "auto"] = "hand"
 
     @property
     def inv_dx(self) -> float:
@@ -159,3 +161,5 @@ class SimConfig:
             raise SimConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.svd not in ("jacobi", "warp"):
             raise SimConfigError(f"svd must be 'jacobi' or 'warp', got {self.svd!r}")
+        if self.adjoint not in ("hand", "auto"):
+            raise SimConfigError(f"adjoint must be 'hand' or 'auto', got {self.adjoint!r}")

@@ -20,9 +20,10 @@ import numpy as np
 import torch
 import warp as wp
 
+from doughlab.sim.adjoints import build_adjoint_kernels
 from doughlab.sim.config import SimConfig, SimConfigError, ToolSpec
 from doughlab.sim.kernels import build_kernels
-from doughlab.sim.workspace import GridSlots, ParticleSlots, ToolSlots, Workspace
+from doughlab.sim.workspace import GridSlots, ParticleSlots, StressSlots, ToolSlots, Workspace
 
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines; warnings still print
 
@@ -90,6 +91,8 @@ class MPMSim:
             if self.device.startswith("cuda") else torch.device("cpu")
         self.torch_dtype = torch.float32 if config.dtype == "float32" else torch.float64
         self.kernels = build_kernels(config.dtype, self.K, config.svd)
+        self.hand_adjoints = build_adjoint_kernels(config.dtype, self.K, config.svd) \
+            if config.adjoint == "hand" else None
         self.p_vol = particle_volume if particle_volume is not None else (0.5 * config.dx) ** 3
         self.p_mass = self.p_vol * config.material.density
         # grid nodes lighter than this are treated as empty: 1e-6 (float32) / 1e-12 (float64) of a particle
@@ -108,12 +111,14 @@ class MPMSim:
         self.workspace = Workspace(
             ParticleSlots(x=zeros(S + 1, BN, 3), v=zeros(S + 1, BN, 3), C=zeros(S + 1, BN, 3, 3),
                           F=zeros(S + 1, BN, 3, 3)),
+            StressSlots(affine=zeros(S, BN, 3, 3), U=zeros(S, BN, 3, 3), sigma=zeros(S, BN, 3), V=zeros(S, BN, 3, 3)),
             GridSlots(mv=zeros(S, cells, 3), m=zeros(S, cells), v=zeros(S, cells, 3)),
             ToolSlots(pos=zeros(S + 1, BK, 3), quat=zeros(S + 1, BK, 4)))
         self.workspace.tools.quat[..., 3] = 1.0
         #: adjoints of the same buffers, filled by :meth:`backward_segment`
         self.adjoint = self.workspace.map(lambda _, t: torch.zeros_like(t))
         types = {"particles.x": k.vec3, "particles.v": k.vec3, "particles.C": k.mat33, "particles.F": k.mat33,
+                 "stress.affine": k.mat33, "stress.U": k.mat33, "stress.sigma": k.vec3, "stress.V": k.mat33,
                  "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
                  "tools.quat": k.quat}
         grads = dict(self.adjoint.buffers())
@@ -197,15 +202,24 @@ class MPMSim:
         q = quat.detach().reshape(S + 1, B * K, 4)
         tools.quat.copy_(q / q.norm(dim=-1, keepdim=True))
 
-    def _launches(self, s: int) -> list[tuple[str, object, int, list]]:
-        k, a = self.kernels, self._arrays
-        p, g, t = a.particles, a.grid, a.tools
+    def _launches(self, s: int) -> list[tuple[str, object, int, list, tuple | None]]:
+        """Substep ``s``'s kernels in order: (timing name, kernel, threads, inputs, hand adjoint or None).
+
+        A hand adjoint is (kernel, inputs) launched in place of Warp's generated adjoint of that kernel.
+        """
+        k, a, h = self.kernels, self._arrays, self.hand_adjoints
+        p, st, g, t = a.particles, a.stress, a.grid, a.tools
+        BN, gp, mp = self.B * self.N, self._grid_params, self._material_params
         return [
-            ("p2g", k.p2g, self.B * self.N,
-             [s, self._grid_params, self._material_params, p.x, p.v, p.C, p.F, g.mv, g.m, self._out_of_grid]),
+            ("stress", k.p2g_stress, BN, [s, gp, mp, p.C, p.F, st.affine, st.U, st.sigma, st.V],
+             h and (h.stress, [s, gp, mp, p.C, p.F, st.U, st.sigma, st.V, p.F.grad, st.affine.grad, p.C.grad])),
+            ("p2g", k.p2g, BN, [s, gp, mp, p.x, p.v, st.affine, g.mv, g.m, self._out_of_grid],
+             h and (h.p2g, [s, gp, mp, p.x, p.v, st.affine, g.mv.grad, g.m.grad, p.x.grad, p.v.grad,
+                            st.affine.grad])),
             ("grid", k.grid_update, self.B * self.config.n_cells,
-             [s, self._grid_params, self._boundary_params, self._tool_params, g.mv, g.m, g.v, t.pos, t.quat]),
-            ("g2p", k.g2p, self.B * self.N, [s, self._grid_params, p.x, p.v, p.C, g.v]),
+             [s, gp, self._boundary_params, self._tool_params, g.mv, g.m, g.v, t.pos, t.quat], None),
+            ("g2p", k.g2p, BN, [s, gp, p.x, p.v, p.C, g.v],
+             h and (h.g2p, [s, gp, p.x, g.v, p.x.grad, p.v.grad, p.C.grad, g.v.grad])),
         ]
 
     @staticmethod
@@ -218,7 +232,7 @@ class MPMSim:
         return type(value)()
 
     def _commands(self) -> tuple[list, list]:
-        """Per substep, the recorded forward and adjoint launches (name, wp.Launch) of its three kernels.
+        """Per substep, the recorded forward and adjoint launches (name, wp.Launch) of its kernels.
 
         The buffers never move (they are only written in place), so each launch is packed once and replayed:
         ``wp.launch`` packs its arguments anew on every call, ~10× the cost of replaying a ``wp.Launch``.
@@ -228,11 +242,12 @@ class MPMSim:
             for s in range(self.S):
                 launches = self._launches(s)
                 fwd.append([(name, wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True))
-                            for name, kernel, dim, inputs in launches])
-                adj.append([(name, wp.launch(kernel, dim=dim, inputs=inputs,
-                                             adj_inputs=[self._adjoint_of(v) for v in inputs], adjoint=True,
-                                             device=self.device, record_cmd=True))
-                            for name, kernel, dim, inputs in launches])
+                            for name, kernel, dim, inputs, _ in launches])
+                adj.append([(name, wp.launch(hand[0], dim=dim, inputs=hand[1], device=self.device, record_cmd=True)
+                             if hand else
+                             wp.launch(kernel, dim=dim, inputs=inputs, adj_inputs=[self._adjoint_of(v) for v in inputs],
+                                       adjoint=True, device=self.device, record_cmd=True))
+                            for name, kernel, dim, inputs, hand in launches])
             self._cmds = (fwd, adj)
         return self._cmds
 
@@ -254,8 +269,8 @@ class MPMSim:
         """Run S substeps from slot 0 to slot S with the loaded tool poses.
 
         Every substep keeps its own slots, so :meth:`backward_segment` can replay the adjoints afterwards.
-        timings: when given, seconds are added to its keys ``clear`` (zeroing the grid), ``p2g``, ``grid``
-        and ``g2p`` (the three kernels, summed over the substeps): CPU seconds of the calling thread on the
+        timings: when given, seconds are added to its keys ``clear`` (zeroing the grid), ``stress``, ``p2g``,
+        ``grid`` and ``g2p`` (the four kernels, summed over the substeps): CPU seconds of the calling thread on the
         CPU device (robust to other processes' load), wall seconds on CUDA.
         """
         t0 = self._clock()
@@ -293,13 +308,16 @@ class MPMSim:
             slots = getattr(self.workspace.particles, n)
             slots[0].copy_(slots[self.S])
 
-    def backward_segment(self, end_adjoint: SimState) -> tuple[SimState, torch.Tensor, torch.Tensor]:
+    def backward_segment(self, end_adjoint: SimState,
+                         timings: dict[str, float] | None = None) -> tuple[SimState, torch.Tensor, torch.Tensor]:
         """Replay the adjoints of the segment last run by :meth:`run_segment`, substeps in reverse.
 
         end_adjoint: d loss / d (x, v, C, F) at the segment's end (shapes as :meth:`set_state`). Returns
         d loss / d the start state (a SimState of copies) and / d the tool poses, (S+1,B,K,3) and
         (S+1,B,K,4) (views of :attr:`adjoint`, valid until the next call). The same adjoint kernels in the
-        same order as a ``wp.Tape`` over the segment would launch.
+        same order as a ``wp.Tape`` over the segment would launch (the hand-written ones of
+        :mod:`doughlab.sim.adjoints` in place of Warp's for ``SimConfig(adjoint="hand")``). timings: seconds per
+        kernel's adjoint, as in :meth:`run_segment`.
         """
         B, N, K, S = self.B, self.N, self.K, self.S
         for _, g in self.adjoint.buffers():
@@ -309,7 +327,7 @@ class MPMSim:
             getattr(self.adjoint.particles, n)[S].copy_(value.reshape(B * N, *value.shape[2:]))
         _, adj = self._commands()
         for s in reversed(range(S)):
-            self._replay(list(reversed(adj[s])), None)
+            self._replay(list(reversed(adj[s])), timings)
         if self.device.startswith("cuda"):
             wp.synchronize_device(self.device)
         tools = self.adjoint.tools

@@ -1,4 +1,4 @@
-"""The MLS-MPM substep as three Warp kernels: particle-to-grid, grid update, grid-to-particle.
+"""The MLS-MPM substep as four Warp kernels: particle stress, particle-to-grid, grid update, grid-to-particle.
 
 Notation follows mpm88 / PlasticineLab: x, v particle position and velocity; C the APIC affine
 velocity matrix; F the deformation gradient; quadratic B-spline weights over the 3×3×3 stencil; grid
@@ -118,8 +118,9 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
 
     @wp.func
     def return_mapping(F_tr: mat33, mu: dtype, yield_stress: dtype):
-        # von Mises return mapping in log strain (PlasticineLab): projected F, its U, σ, V
-        U, sig, V = svd3(F_tr)
+        # von Mises return mapping in log strain (PlasticineLab): projected F, its U, σ, V; and F_tr's σ
+        U, sig_tr, V = svd3(F_tr)
+        sig = sig_tr
         sig = vec3(wp.max(sig[0], dtype(0.05)), wp.max(sig[1], dtype(0.05)), wp.max(sig[2], dtype(0.05)))
         eps = vec3(wp.log(sig[0]), wp.log(sig[1]), wp.log(sig[2]))
         eps_hat = eps - vec3((eps[0] + eps[1] + eps[2]) / dtype(3.0))
@@ -128,7 +129,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         if delta_gamma > dtype(0.0):
             eps = eps - (delta_gamma / eps_hat_norm) * eps_hat
             sig = vec3(wp.exp(eps[0]), wp.exp(eps[1]), wp.exp(eps[2]))
-        return U * wp.diag(sig) * wp.transpose(V), U, sig, V
+        return U * wp.diag(sig) * wp.transpose(V), U, sig, V, sig_tr
 
     @wp.func
     def tool_contact(vel: vec3, xpos: vec3, p0: vec3, q0: quat, p1: vec3, q1: quat, shape: int, size: vec3,
@@ -174,48 +175,64 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         return vout
 
     @wp.kernel(module="unique")
-    def p2g(s: int, grid: GridParams, mat: MaterialParams,
-            x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), C: wp.array2d(dtype=mat33),
-            F: wp.array2d(dtype=mat33), grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
-            out_of_grid: wp.array(dtype=wp.int32)):
+    def p2g_stress(s: int, grid: GridParams, mat: MaterialParams, C: wp.array2d(dtype=mat33),
+                   F: wp.array2d(dtype=mat33), affine: wp.array2d(dtype=mat33), svd_U: wp.array2d(dtype=mat33),
+                   svd_sigma: wp.array2d(dtype=vec3), svd_V: wp.array2d(dtype=mat33)):
+        # the particle half of P2G: return mapping F[s+1] and the MLS-MPM affine momentum term; the trial
+        # F's SVD is kept for the hand-written adjoint
         p = wp.tid()
-        b = p // grid.n_per_scene
-        nx, ny, nz = grid.nx, grid.ny, grid.nz
-        dx, dt = grid.dx, grid.dt
-        inv_dx = dtype(1.0) / dx
-        xg = (x[s, p] - grid.origin) * inv_dx
-        bi = int(wp.floor(xg[0] - dtype(0.5)))
-        bj = int(wp.floor(xg[1] - dtype(0.5)))
-        bk = int(wp.floor(xg[2] - dtype(0.5)))
-        if bi < 0 or bj < 0 or bk < 0 or bi > nx - 3 or bj > ny - 3 or bk > nz - 3:
-            wp.atomic_max(out_of_grid, 0, p + 1)
-            bi = wp.clamp(bi, 0, nx - 3)
-            bj = wp.clamp(bj, 0, ny - 3)
-            bk = wp.clamp(bk, 0, nz - 3)
-        fx = xg - vec3(dtype(bi), dtype(bj), dtype(bk))
-        wx = node_weights(fx[0])
-        wy = node_weights(fx[1])
-        wz = node_weights(fx[2])
-
+        dt = grid.dt
+        inv_dx = dtype(1.0) / grid.dx
         I = wp.identity(n=3, dtype=dtype)
-        F_new, U, sig, V = return_mapping((I + dt * C[s, p]) * F[s, p], mat.mu, mat.yield_stress)
+        F_new, U, sig, V, sig_tr = return_mapping((I + dt * C[s, p]) * F[s, p], mat.mu, mat.yield_stress)
         F[s + 1, p] = F_new
-
+        svd_U[s, p] = U
+        svd_sigma[s, p] = sig_tr
+        svd_V[s, p] = V
         # fixed-corotated Kirchhoff stress 2μ(F−R)Fᵀ + λJ(J−1)I, then the MLS-MPM affine term
         J = sig[0] * sig[1] * sig[2]
         R = U * wp.transpose(V)
         tau = dtype(2.0) * mat.mu * (F_new - R) * wp.transpose(F_new) + mat.lam * J * (J - dtype(1.0)) * I
         stress = (-dt * mat.p_vol * dtype(4.0) * inv_dx * inv_dx) * tau
-        affine = stress + mat.p_mass * C[s, p]
+        affine[s, p] = stress + mat.p_mass * C[s, p]
+
+    @wp.func
+    def stencil_base(xg: vec3, grid: GridParams):
+        # first node (i, j, k) of a particle's 3×3×3 stencil, clamped into the grid, and whether it was inside
+        bi = int(wp.floor(xg[0] - dtype(0.5)))
+        bj = int(wp.floor(xg[1] - dtype(0.5)))
+        bk = int(wp.floor(xg[2] - dtype(0.5)))
+        inside = not (bi < 0 or bj < 0 or bk < 0 or bi > grid.nx - 3 or bj > grid.ny - 3 or bk > grid.nz - 3)
+        return (wp.vec3i(wp.clamp(bi, 0, grid.nx - 3), wp.clamp(bj, 0, grid.ny - 3), wp.clamp(bk, 0, grid.nz - 3)),
+                inside)
+
+    @wp.kernel(module="unique")
+    def p2g(s: int, grid: GridParams, mat: MaterialParams, x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3),
+            affine: wp.array2d(dtype=mat33), grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
+            out_of_grid: wp.array(dtype=wp.int32)):
+        # the scatter half of P2G: momentum m·v + affine·(x_i − x_p) and mass onto the stencil's nodes
+        p = wp.tid()
+        b = p // grid.n_per_scene
+        nx, ny, nz = grid.nx, grid.ny, grid.nz
+        dx = grid.dx
+        xg = (x[s, p] - grid.origin) * (dtype(1.0) / dx)
+        base, inside = stencil_base(xg, grid)
+        if not inside:
+            wp.atomic_max(out_of_grid, 0, p + 1)
+        fx = xg - vec3(dtype(base[0]), dtype(base[1]), dtype(base[2]))
+        wx = node_weights(fx[0])
+        wy = node_weights(fx[1])
+        wz = node_weights(fx[2])
+        A = affine[s, p]
         mv = mat.p_mass * v[s, p]
-        base = b * nx * ny * nz
+        first = b * nx * ny * nz
         for a in range(3):
             for c in range(3):
                 for e in range(3):
                     weight = wx[a] * wy[c] * wz[e]
-                    idx = base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)
+                    idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
                     dpos = stencil_offset(fx, a, c, e) * dx
-                    wp.atomic_add(grid_mv, s, idx, weight * (mv + affine * dpos))
+                    wp.atomic_add(grid_mv, s, idx, weight * (mv + A * dpos))
                     wp.atomic_add(grid_m, s, idx, weight * mat.p_mass)
 
     @wp.kernel(module="unique")
@@ -251,9 +268,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         nx, ny, nz = grid.nx, grid.ny, grid.nz
         inv_dx = dtype(1.0) / grid.dx
         xg = (x[s, p] - grid.origin) * inv_dx
-        bi = wp.clamp(int(wp.floor(xg[0] - dtype(0.5))), 0, nx - 3)
-        bj = wp.clamp(int(wp.floor(xg[1] - dtype(0.5))), 0, ny - 3)
-        bk = wp.clamp(int(wp.floor(xg[2] - dtype(0.5))), 0, nz - 3)
+        stencil, inside = stencil_base(xg, grid)
+        bi, bj, bk = stencil[0], stencil[1], stencil[2]
         fx = xg - vec3(dtype(bi), dtype(bj), dtype(bk))
         wx = node_weights(fx[0])
         wy = node_weights(fx[1])
@@ -277,7 +293,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         pass
 
     ns = Kernels()
-    ns.p2g, ns.grid_update, ns.g2p = p2g, grid_update, g2p
+    ns.p2g_stress, ns.p2g, ns.grid_update, ns.g2p = p2g_stress, p2g, grid_update, g2p
+    ns.node_weights, ns.stencil_base, ns.stencil_offset = node_weights, stencil_base, stencil_offset
     ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
                                                                           ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype

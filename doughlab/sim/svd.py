@@ -49,7 +49,6 @@ def build_svd3(dtype_name: str, method: str):
 
     sweeps = JACOBI_SWEEPS[dtype_name]
     skip = 1e-10 if dtype_name == "float32" else 1e-20  # negligible off-diagonal, relative to the diagonal
-    guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
 
     @wp.func
     def givens(app: dtype, aqq: dtype, apq: dtype):
@@ -150,9 +149,27 @@ def build_svd3(dtype_name: str, method: str):
         s2 = wp.dot(u2, A * v2)
         return wp.matrix_from_cols(u0, u1, u2), vec3(s0, s1, s2), wp.matrix_from_cols(v0, v1, v2)
 
+    svd3_adjoint = build_svd3_adjoint(dtype_name)
+
     @wp.func_grad(svd3_jacobi)
     def adj_svd3_jacobi(A: mat33, adj_U: mat33, adj_sigma: vec3, adj_V: mat33):
         U, sigma, V = svd3_jacobi(A)
+        wp.adjoint[A] += svd3_adjoint(U, sigma, V, adj_U, adj_sigma, adj_V)
+
+    return svd3_jacobi
+
+
+@functools.cache
+def build_svd3_adjoint(dtype_name: str):
+    """``svd3_adjoint(U, sigma, V, adj_U, adj_sigma, adj_V) -> adj_A``: the analytic derivative of A = U·diag(σ)·Vᵀ
+    (Warp's ``adj_svd3`` formula and guard of near-equal singular values) at a given decomposition."""
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    vec3 = wp.types.vector(3, dtype)
+    mat33 = wp.types.matrix((3, 3), dtype)
+    guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
+
+    @wp.func
+    def svd3_adjoint(U: mat33, sigma: vec3, V: mat33, adj_U: mat33, adj_sigma: vec3, adj_V: mat33):
         sx2 = sigma[0] * sigma[0]
         sy2 = sigma[1] * sigma[1]
         sz2 = sigma[2] * sigma[2]
@@ -168,6 +185,6 @@ def build_svd3(dtype_name: str, method: str):
         u_term = U * (skew_u * s_mat) * VT
         skew_v = wp.cw_mul(Fm, VT * adj_V - wp.transpose(adj_V) * V)
         v_term = U * (s_mat * (skew_v * VT))
-        wp.adjoint[A] += u_term + v_term + sigma_term
+        return u_term + v_term + sigma_term
 
-    return svd3_jacobi
+    return svd3_adjoint

@@ -33,6 +33,17 @@ class GridSlots:
 
 
 @dataclass
+class StressSlots:
+    """Per substep and particle: the P2G affine momentum term A = −dt·V·4/dx²·τ + m·C (S, B·N, 3, 3) and the
+    trial deformation gradient's SVD U (S, B·N, 3, 3), sigma (S, B·N, 3), V (S, B·N, 3, 3)."""
+
+    affine: Any
+    U: Any
+    sigma: Any
+    V: Any
+
+
+@dataclass
 class ToolSlots:
     """Tool poses at the substep boundaries: pos (S+1, B·K, 3), quat (S+1, B·K, 4) xyzw."""
 
@@ -45,6 +56,7 @@ class Workspace:
     """All buffers of one segment."""
 
     particles: ParticleSlots
+    stress: StressSlots
     grid: GridSlots
     tools: ToolSlots
 

@@ -111,3 +111,17 @@ def test_no_module_imports_the_orchestrator_or_report_imports_run_state():
 def test_no_module_in_the_package_is_over_400_lines():
     long = {str(p.relative_to(PKG)): n for p in PKG.rglob("*.py") if (n := len(p.read_text().splitlines())) > 410}
     assert not long
+
+
+def test_training_jobs_go_seed_by_seed_with_sac_first_on_the_pool(tmp_path):
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.train import TRAINERS, pending_jobs
+
+    settings = reproduce_settings("tiny", {"methods": "bc,ibc-dfo,sac"})
+    ctx = RunContext(out=tmp_path, settings=settings, seeds=[0, 1], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings={})
+    order = [(j.seed, j.method) for j in pending_jobs(ctx)]
+    assert order == [(0, "sac"), (0, "bc"), (0, "ibc-dfo"), (1, "sac"), (1, "bc"), (1, "ibc-dfo")]
+    assert all(TRAINERS[t].parallel for t in ("imitation", "sac"))  # SAC shares the pool: no idle core

@@ -23,9 +23,9 @@ def episode_loss(sim, actions, x0):
     return (xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()
 
 
-@pytest.mark.parametrize("svd", ["jacobi", "warp"])
-def test_gradient_matches_finite_differences(svd):
-    sim = MPMSim(replace(CFG, svd=svd), [PIN], N)
+@pytest.mark.parametrize("svd,adjoint", [("jacobi", "hand"), ("warp", "hand"), ("jacobi", "auto")])
+def test_gradient_matches_finite_differences(svd, adjoint):
+    sim = MPMSim(replace(CFG, svd=svd, adjoint=adjoint), [PIN], N)
     actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)
     x0 = X0.clone().requires_grad_(True)
     episode_loss(sim, actions, x0).backward()
@@ -44,6 +44,26 @@ def test_gradient_matches_finite_differences(svd):
         assert abs(x0.grad[0, p, j].item() - fd) <= 1e-5 * max(1.0, abs(fd)), (p, j)
     # the pin actually touches the dough: the vertical action matters
     assert actions.grad[:, 0, 2].abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("dtype,rtol", [("float64", 1e-10), ("float32", 1e-4)])
+def test_hand_written_adjoints_equal_warps_generated_ones(dtype, rtol):
+    """The hand-written P2G/G2P adjoints give Warp's autodiff gradients, w.r.t. actions and every particle."""
+    tdt = torch.float64 if dtype == "float64" else torch.float32
+    grads = {}
+    for adjoint in ("hand", "auto"):
+        sim = MPMSim(replace(CFG, dtype=dtype, adjoint=adjoint), [PIN], N)
+        actions = torch.tensor([[0.5, 0.2, -1.0], [-0.7, 0.4, -0.6]] * 2, dtype=tdt)[:, None].requires_grad_(True)
+        x0 = X0.to(tdt).clone().requires_grad_(True)
+        pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=tdt), torch.zeros(1, dtype=tdt),
+                                          actions, (0.05, 0.1, 0.06), sim.S, radius=0.05)
+        xs = simulate(sim, SimState.at_rest(x0), pos[:, :, None], quat[:, :, None])
+        ((xs[1:, 0, :, 1] * WEIGHTS.to(tdt)).sum() + (xs[-1, 0, :, 0] ** 2).sum()).backward()
+        grads[adjoint] = (actions.grad.clone(), x0.grad.clone())
+    for hand, auto in zip(grads["hand"], grads["auto"], strict=True):
+        scale = auto.abs().max()
+        assert scale > 0
+        assert (hand - auto).abs().max() <= rtol * scale
 
 
 def test_checkpointed_equals_single_segment():

@@ -323,4 +323,14 @@ def test_bench_sim_reports_both_svd_methods_and_the_phase_split(tmp_path):
         assert all(r[k] > 0 for k in ("p2g_ms", "grid_ms", "g2p_ms", "grad_over_forward", "peak_rss_mb"))
         assert r["substeps"] == 20 and r["n_particles"] == 200
         assert phases + r["other_ms"] == pytest.approx(per_substep_ms)
+        assert 0 < r["stress_ms"] < r["p2g_ms"]
+        assert r["adjoint_ms"] == pytest.approx(r["adj_p2g_ms"] + r["adj_grid_ms"] + r["adj_g2p_ms"])
     assert out["jacobi"]["svd"] == "jacobi" and out["warp"]["svd"] == "warp"
+
+
+def test_bench_sim_compares_the_hand_written_and_warps_adjoints(tmp_path):
+    from doughlab.bench.sim import compare_variants
+
+    out = compare_variants("adjoint", particles=200, grid=(12, 12, 12), substeps=20, segment=10, rounds=1)
+    assert out["hand"]["adjoint"] == "hand" and out["auto"]["adjoint"] == "auto"
+    assert out["hand"]["adjoint_ms"] > 0 and out["cpu_speedup_grad"] > 0
