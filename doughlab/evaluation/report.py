@@ -4,8 +4,9 @@
 ``sac``) to ``heldout_mean``, ``heldout_std``, ``heldout_ci95``, ``heldout_n``, ``train_mean``,
 ``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` per split, ``inference_ms_per_step``,
 ``paper_mean``/``paper_std`` (null where the paper reports nothing) and ``per_seed`` means.
-The scripted warm start (an extra row of the table) and the run's settings, machine and timings go to
-``run.json``. Means and stds are over all (configuration, seed) scores (:mod:`doughlab.evaluation.stats`).
+``_comparisons`` lists paired differences between rows (:mod:`doughlab.evaluation.comparisons`).
+The run's settings, machine and timings go to ``run.json``. Means and stds are over all (configuration,
+seed) scores (:mod:`doughlab.evaluation.stats`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from doughlab.evaluation.comparisons import comparisons, comparisons_markdown
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
 from doughlab.io import copy_file, write_json, write_text
@@ -65,7 +67,8 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
         row["paper_mean"], row["paper_std"] = tuple(paper) if paper else (None, None)
         out[m] = row
     order = sorted(out, key=lambda m: methods[m].get("rank", 50))  # stable: ties keep the row order
-    return {"methods": out, "table_order": order, "baselines": [m for m in out if methods[m].get("baseline")]}
+    return {"methods": out, "table_order": order, "baselines": [m for m in out if methods[m].get("baseline")],
+            "comparisons": comparisons({m: data[m] for m in out})}
 
 
 def _pm(mean: Any, std: Any, digits: int = 2) -> str:
@@ -151,6 +154,11 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         f"{mach.get('cores_available', mach.get('cpu_count'))} cores, {s['workers']} workers; wall time "
         f"{total / 60:.1f} min over {len(meta['timings']['runs'])} invocation(s).",
     ]
+    paired = comparisons_markdown(results.get("comparisons", []),
+                                  {m: r["label"] for m, r in results["methods"].items()})
+    if paired:
+        notes += ["", "Paired differences (the same configurations and seeds; 95 % CI by the same bootstrap):", "",
+                  paired.rstrip("\n")]
     return "\n".join(lines + notes) + "\n"
 
 
@@ -234,7 +242,8 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
         arts["learning_curves"] = "learning_curves.png"
     baselines = set(results["baselines"])
     table = {m: r for m, r in results["methods"].items() if m not in baselines}
-    write_json(out / "results.json", {**table, "_meta": meta.get("study", {})})
+    write_json(out / "results.json", {**table, "_meta": meta.get("study", {}),
+                                      "_comparisons": results.get("comparisons", [])})
     write_text(out / "results.csv", results_csv(results))
     write_text(out / "results.md", results_markdown(results, meta))
     run = {k: v for k, v in meta.items() if k != "learning_curves"}
@@ -253,7 +262,21 @@ th{background:#f3f3f3}img{max-width:100%}.videos{display:flex;flex-wrap:wrap;gap
 
 
 def _notes(results: dict[str, Any], meta: dict[str, Any]) -> str:
-    return results_markdown(results, meta).split("\n\n", 1)[-1].replace("**", "")
+    notes = results_markdown(results, meta).split("\n\n", 1)[-1]
+    return notes.split("\n\nPaired differences", 1)[0].replace("**", "")
+
+
+def _comparisons_html(results: dict[str, Any]) -> list[str]:
+    rows = results.get("comparisons") or []
+    if not rows:
+        return []
+    label = {m: r["label"] for m, r in results["methods"].items()}
+    body = [(f"{label.get(r['a'], r['a'])} − {label.get(r['b'], r['b'])}", r["split"],
+             f"{r['mean']:+.2f} [{r['ci95'][0]:+.2f}, {r['ci95'][1]:+.2f}]", r["n"],
+             ("yes: A > B" if r["ci95"][0] > 0 else "yes: A < B") if r["resolved"] else "no") for r in rows]
+    return ["<h3>Paired differences</h3>", "<p>Score of A minus score of B on the same configurations and seeds; "
+            "95 % CI by the table's bootstrap.</p>",
+            _table_html(("A − B", "split", "mean [95 % CI]", "pairs", "CI excludes 0"), body)]
 
 
 def _table_html(header: tuple[str, ...], rows: list[tuple]) -> str:
@@ -273,6 +296,7 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
              "(1 = target reached, 0 = dough left alone).</p>",
              "<h2>Results</h2>", _table_html(TABLE_HEADER, table_rows(results)),
              f"<p><small>{html.escape(_notes(results, meta))}</small></p>",
+             *_comparisons_html(results),
              "<p>Files: <a href='results.md'>results.md</a> · <a href='results.json'>results.json</a> · "
              "<a href='results.csv'>results.csv</a> · <a href='run.json'>run.json</a></p>",
              "<h2>Performance over dough size × target distance</h2>",

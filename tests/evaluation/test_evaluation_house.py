@@ -125,3 +125,30 @@ def test_training_jobs_go_seed_by_seed_with_sac_first_on_the_pool(tmp_path):
     order = [(j.seed, j.method) for j in pending_jobs(ctx)]
     assert order == [(0, "sac"), (0, "bc"), (0, "ibc-dfo"), (1, "sac"), (1, "bc"), (1, "ibc-dfo")]
     assert all(TRAINERS[t].parallel for t in ("imitation", "sac"))  # SAC shares the pool: no idle core
+
+
+def test_paired_differences_pair_episodes_and_resolve_only_what_the_ci_excludes():
+    from doughlab.evaluation.comparisons import comparisons, comparisons_markdown, study_pairs
+
+    configs = [f"heldout-{i:02d}" for i in range(10)]
+    base = [0.1 * i for i in range(10)]  # a large spread over configurations, shared by every method
+
+    def recs(shift, noise=0.0):
+        return [{"config": c, "score": s + shift + noise * (-1) ** i}
+                for i, (c, s) in enumerate(zip(configs, base, strict=True))]
+
+    data = {"ibc-langevin": {"heldout": {0: recs(0.05), 1: recs(0.05)}, "train": {}},
+            "ibc-dfo": {"heldout": {0: recs(0.0), 1: recs(0.0)}, "train": {}},
+            "bc": {"heldout": {0: recs(0.0, noise=0.1), 1: recs(0.0, noise=0.1)}, "train": {}},
+            "scripted": {"heldout": {0: recs(-0.5)}, "train": {}}}
+    assert ("ibc-langevin", "ibc-dfo") in study_pairs(list(data)) and ("bc", "scripted") in study_pairs(list(data))
+    rows = {(r["a"], r["b"]): r for r in comparisons(data)}
+    lang_dfo = rows[("ibc-langevin", "ibc-dfo")]
+    assert math.isclose(lang_dfo["mean"], 0.05) and lang_dfo["resolved"] and lang_dfo["n"] == 20
+    assert lang_dfo["ci95"][0] > 0  # paired: the shared spread over configurations cancels
+    dfo_bc = rows[("ibc-dfo", "bc")]
+    assert abs(dfo_bc["mean"]) < 1e-9 and not dfo_bc["resolved"]  # ±0.1 alternating: the CI straddles 0
+    bc_scripted = rows[("bc", "scripted")]  # a seedless row pairs with every seed
+    assert math.isclose(bc_scripted["mean"], 0.5) and bc_scripted["seeds"] == 2
+    table = comparisons_markdown(list(rows.values()), {"ibc-langevin": "IBC (Langevin)"})
+    assert "IBC (Langevin) − ibc-dfo | heldout | +0.05" in table and "yes: A > B" in table
