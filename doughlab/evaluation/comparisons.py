@@ -9,7 +9,8 @@ is paired with every seed of the other. ``resolved`` is True where the CI exclud
 
 The pairs (:func:`study_pairs`): the paper's ordering (IBC-Langevin > IBC-DFO > explicit BC) in each setting,
 diffusion against BC and IBC-Langevin, every learner's setting against the paper's single frame, and every
-learner against the scripted warm start it has to beat.
+learner against the scripted warm start it has to beat and the expert it imitates (on the training split, the
+demonstrated configurations where the expert is evaluated).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def study_pairs(methods: list[str], suffix: str = "@single-frame") -> list[tuple
         pairs += [("diffusion" + tail, "bc" + tail), ("diffusion" + tail, "ibc-langevin" + tail)]
     pairs += [(m, m + suffix) for m in LEARNERS]
     pairs += [(m + tail, "scripted") for tail in ("", suffix) for m in LEARNERS]
+    pairs += [(m + tail, "expert") for tail in ("", suffix) for m in LEARNERS]
     return [(a, b) for a, b in pairs if a in methods and b in methods]
 
 
