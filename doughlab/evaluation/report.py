@@ -178,6 +178,12 @@ def results_csv(results: dict[str, Any]) -> str:
     return buf.getvalue()
 
 
+def per_config_scores(data: dict[str, Any], methods: list[str]) -> dict[str, Any]:
+    """``{method: {split: {seed: {config: raw score}}}}``: every episode of the table, unfloored."""
+    return {m: {split: {str(sd): {r["config"]: r.get("score") for r in recs} for sd, recs in data[m][split].items()}
+                for split in ("heldout", "train")} for m in methods}
+
+
 def _all_records(data: dict[str, Any], m: str) -> list[dict]:
     return [r for split in ("heldout", "train") for recs in data[m][split].values() for r in recs]
 
@@ -245,6 +251,7 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     write_json(out / "results.json", {**table, "_meta": meta.get("study", {}),
                                       "_comparisons": results.get("comparisons", [])})
     write_text(out / "results.csv", results_csv(results))
+    write_json(out / "per_config_scores.json", per_config_scores(data, list(results["methods"])))
     write_text(out / "results.md", results_markdown(results, meta))
     run = {k: v for k, v in meta.items() if k != "learning_curves"}
     write_json(out / "run.json", {**run, "baselines": {m: r for m, r in results["methods"].items() if m in baselines},

@@ -120,6 +120,14 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert {"bc@single-frame", "ibc-langevin@single-frame", "diffusion"} <= set(METHODS)
     run = json.loads((out / "run.json").read_text())
     assert run["machine"]["cpu_count"] >= 1 and run["settings"]["demo_episodes"] == 4
+    pairs = {(c["a"], c["b"], c["split"]): c for c in res["_comparisons"]}
+    lang_bc = pairs[("ibc-langevin", "bc", "heldout")]
+    diff = res["ibc-langevin"]["heldout_mean"] - res["bc"]["heldout_mean"]  # same configurations and seed
+    assert lang_bc["n"] == 3 and abs(lang_bc["mean"] - diff) < 1e-9
+    assert ("bc", "bc@single-frame", "heldout") in pairs and ("bc", "scripted", "train") in pairs
+    assert "Paired differences" in md
+    scores = json.loads((out / "per_config_scores.json").read_text())
+    assert set(METHODS) <= set(scores) and len(scores["bc"]["heldout"]["0"]) == 3
 
 
 @pytest.mark.slow

@@ -2,9 +2,9 @@
 finished run; an unfinished one resumes from its last checkpoint).
 
 How a method is trained is its :attr:`~doughlab.evaluation.methods.Method.train` entry of :data:`TRAINERS`:
-``imitation`` (BC/IBC/diffusion on the demonstrations) and ``sac`` (in the env). Every run is a job on the
-executor: seed by seed (a study cut short has whole seeds), the longest (SAC) first within a seed, so one
-worker trains SAC while the others go through the imitation runs.
+``imitation`` (BC/IBC/diffusion on the demonstrations, jobs on the executor, seed by seed so that a study cut
+short has whole seeds) and ``sac`` (in this process, after the pool: on the pool, an interrupted run did not
+stop within two minutes in the tests, so SAC stays in-process).
 """
 
 from __future__ import annotations
@@ -95,7 +95,8 @@ def sac_job(job: TrainJob, log: Callable[[str], None] | None = None) -> dict[str
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     out = Path(job.out)
-    ckpt = train_sac(job.preset, steps=job.steps, seed=job.seed, out=out, progress=False, log=log, **job.options)
+    ckpt = train_sac(job.preset, steps=job.steps, seed=job.seed, out=out, progress=False,
+                     log=log or (lambda _msg: None), **job.options)
     summary = read_json(out / "summary.json", default={})
     return {"checkpoint": str(Path(ckpt).relative_to(out)), "seconds": time.perf_counter() - t0,
             "steps": job.steps, "final_eval": summary.get("final_eval")}
@@ -105,13 +106,12 @@ def sac_job(job: TrainJob, log: Callable[[str], None] | None = None) -> dict[str
 class Trainer:
     """How a kind of method is trained: ``run(job, log)`` returns the ``DONE.json`` contents; ``steps(ctx)``
     its budget; ``describe(job, result)`` the progress line; ``parallel``: jobs go to the executor (else they
-    run in this process after the pool); ``order``: start order within a seed (lower first: the longest)."""
+    run in this process after the pool)."""
 
     run: Callable[..., dict[str, Any]]
     steps: Callable[[RunContext], int]
     describe: Callable[[TrainJob, dict[str, Any]], str]
     parallel: bool = True
-    order: int = 1
 
 
 def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
@@ -125,7 +125,7 @@ def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
 TRAINERS: dict[str, Trainer] = {
     "imitation": Trainer(imitation_job, lambda ctx: ctx.settings.train_steps, _describe_imitation),
     "sac": Trainer(sac_job, lambda ctx: ctx.settings.sac_budget(),
-                   lambda job, res: f"{res['seconds']:.0f} s, {res['steps']} env steps", order=0),
+                   lambda job, res: f"{res['seconds']:.0f} s, {res['steps']} env steps", parallel=False),
 }
 
 
@@ -146,10 +146,10 @@ def run_job(job: TrainJob) -> dict[str, Any]:
 
 
 def pending_jobs(ctx: RunContext) -> list[TrainJob]:
-    """The unfinished training runs: the pool's first; seed by seed, by trainer order, then by method."""
+    """The unfinished training runs: the pool's first; seed by seed, then by method."""
     jobs = [make_job(ctx, m, sd) for m in ctx.methods() if m.train is not None for sd in ctx.seeds
             if ctx.checkpoint_of(m.name, sd) is None]
-    return sorted(jobs, key=lambda j: (not TRAINERS[j.trainer].parallel, j.seed, TRAINERS[j.trainer].order))
+    return sorted(jobs, key=lambda j: (not TRAINERS[j.trainer].parallel, j.seed))
 
 
 def run(ctx: RunContext) -> None:
