@@ -113,7 +113,7 @@ def test_no_module_in_the_package_is_over_400_lines():
     assert not long
 
 
-def test_training_jobs_go_seed_by_seed_with_sac_after_the_pool(tmp_path):
+def test_training_jobs_go_seed_by_seed_with_sac_first_on_the_pool(tmp_path):
     from doughlab.evaluation.context import RunContext
     from doughlab.evaluation.progress import Progress
     from doughlab.evaluation.settings import reproduce_settings
@@ -123,8 +123,8 @@ def test_training_jobs_go_seed_by_seed_with_sac_after_the_pool(tmp_path):
     ctx = RunContext(out=tmp_path, settings=settings, seeds=[0, 1], executor="local", address=None,
                      progress=Progress(tmp_path, 1, enabled=False), timings={})
     order = [(j.seed, j.method) for j in pending_jobs(ctx)]
-    assert order == [(0, "bc"), (0, "ibc-dfo"), (1, "bc"), (1, "ibc-dfo"), (0, "sac"), (1, "sac")]
-    assert TRAINERS["imitation"].parallel and not TRAINERS["sac"].parallel
+    assert order == [(0, "sac"), (0, "bc"), (0, "ibc-dfo"), (1, "sac"), (1, "bc"), (1, "ibc-dfo")]
+    assert TRAINERS["imitation"].parallel and TRAINERS["sac"].parallel  # SAC shares the pool: no idle core
 
 
 def test_paired_differences_pair_episodes_and_resolve_only_what_the_ci_excludes():

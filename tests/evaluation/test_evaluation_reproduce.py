@@ -47,8 +47,9 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
 def run_dir(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("reproduce") / "run"
     # 1. start, and interrupt (Ctrl-C) as soon as the first training run is finished
+    # Ctrl-C's default action even when the tests themselves run with SIGINT ignored (nohup, `cmd &` in a script)
     proc = subprocess.Popen(_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 400
     try:
         while time.time() < deadline and proc.poll() is None:

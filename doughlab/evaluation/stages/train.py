@@ -2,9 +2,9 @@
 finished run; an unfinished one resumes from its last checkpoint).
 
 How a method is trained is its :attr:`~doughlab.evaluation.methods.Method.train` entry of :data:`TRAINERS`:
-``imitation`` (BC/IBC/diffusion on the demonstrations, jobs on the executor, seed by seed so that a study cut
-short has whole seeds) and ``sac`` (in this process, after the pool: on the pool, an interrupted run did not
-stop within two minutes in the tests, so SAC stays in-process).
+``imitation`` (BC/IBC/diffusion on the demonstrations) and ``sac`` (in the env). Every run is a job on the
+executor, seed by seed (a study cut short has whole seeds), SAC first within a seed (the longest), so one worker
+trains SAC while the others go through the imitation runs.
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
 TRAINERS: dict[str, Trainer] = {
     "imitation": Trainer(imitation_job, lambda ctx: ctx.settings.train_steps, _describe_imitation),
     "sac": Trainer(sac_job, lambda ctx: ctx.settings.sac_budget(),
-                   lambda job, res: f"{res['seconds']:.0f} s, {res['steps']} env steps", parallel=False),
+                   lambda job, res: f"{res['seconds']:.0f} s, {res['steps']} env steps"),
 }
 
 
@@ -146,10 +146,10 @@ def run_job(job: TrainJob) -> dict[str, Any]:
 
 
 def pending_jobs(ctx: RunContext) -> list[TrainJob]:
-    """The unfinished training runs: the pool's first; seed by seed, then by method."""
+    """The unfinished training runs: the pool's first; seed by seed, SAC first, then by method."""
     jobs = [make_job(ctx, m, sd) for m in ctx.methods() if m.train is not None for sd in ctx.seeds
             if ctx.checkpoint_of(m.name, sd) is None]
-    return sorted(jobs, key=lambda j: (not TRAINERS[j.trainer].parallel, j.seed))
+    return sorted(jobs, key=lambda j: (not TRAINERS[j.trainer].parallel, j.seed, j.trainer != "sac"))
 
 
 def run(ctx: RunContext) -> None:
