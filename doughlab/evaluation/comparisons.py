@@ -81,6 +81,13 @@ def comparisons(data: dict[str, Any], pairs: list[tuple[str, str]] | None = None
     return out
 
 
+def verdict(row: dict[str, Any]) -> str:
+    """"yes: A > B" / "yes: A < B" where the CI excludes 0, else "no"."""
+    if not row["resolved"]:
+        return "no"
+    return "yes: A > B" if row["ci95"][0] > 0 else "yes: A < B"
+
+
 def comparisons_markdown(rows: list[dict[str, Any]], labels: dict[str, str]) -> str:
     """A table of the paired differences (A − B, mean [95 % CI], resolved or not)."""
     if not rows:
@@ -89,7 +96,6 @@ def comparisons_markdown(rows: list[dict[str, Any]], labels: dict[str, str]) -> 
     for r in rows:
         lo, hi = r["ci95"]
         ci = f"[{lo:+.2f}, {hi:+.2f}]" if math.isfinite(lo) else "[–]"
-        verdict = ("yes: A > B" if lo > 0 else "yes: A < B") if r["resolved"] else "no"
         lines.append(f"| {labels.get(r['a'], r['a'])} − {labels.get(r['b'], r['b'])} | {r['split']} | "
-                     f"{r['mean']:+.2f} {ci} | {r['n']} | {verdict} |")
+                     f"{r['mean']:+.2f} {ci} | {r['n']} | {verdict(r)} |")
     return "\n".join(lines) + "\n"

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.comparisons import comparisons, comparisons_markdown
+from doughlab.evaluation.comparisons import comparisons, comparisons_markdown, verdict
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
 from doughlab.io import copy_file, write_json, write_text
@@ -279,8 +279,7 @@ def _comparisons_html(results: dict[str, Any]) -> list[str]:
         return []
     label = {m: r["label"] for m, r in results["methods"].items()}
     body = [(f"{label.get(r['a'], r['a'])} − {label.get(r['b'], r['b'])}", r["split"],
-             f"{r['mean']:+.2f} [{r['ci95'][0]:+.2f}, {r['ci95'][1]:+.2f}]", r["n"],
-             ("yes: A > B" if r["ci95"][0] > 0 else "yes: A < B") if r["resolved"] else "no") for r in rows]
+             f"{r['mean']:+.2f} [{r['ci95'][0]:+.2f}, {r['ci95'][1]:+.2f}]", r["n"], verdict(r)) for r in rows]
     return ["<h3>Paired differences</h3>", "<p>Score of A minus score of B on the same configurations and seeds; "
             "95 % CI by the table's bootstrap.</p>",
             _table_html(("A − B", "split", "mean [95 % CI]", "pairs", "CI excludes 0"), body)]

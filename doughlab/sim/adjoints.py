@@ -22,7 +22,7 @@ import functools
 
 import warp as wp
 
-from doughlab.sim.kernels import build_kernels
+from doughlab.sim.kernels import SIGMA_MIN, build_kernels
 from doughlab.sim.svd import build_svd3_adjoint
 
 
@@ -53,7 +53,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         V = svd_V[s, p]
         sig_tr = svd_sigma[s, p]
         # the forward return mapping again, from the stored SVD (no decomposition here)
-        lo = dtype(0.05)
+        lo = dtype(SIGMA_MIN)
         sig_c = vec3(wp.max(sig_tr[0], lo), wp.max(sig_tr[1], lo), wp.max(sig_tr[2], lo))
         eps = vec3(wp.log(sig_c[0]), wp.log(sig_c[1]), wp.log(sig_c[2]))
         eps_hat = eps - vec3((eps[0] + eps[1] + eps[2]) / dtype(3.0))

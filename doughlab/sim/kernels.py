@@ -17,6 +17,9 @@ import warp as wp
 
 from doughlab.sim.svd import build_svd3
 
+SIGMA_MIN = 0.05
+"""Lower clamp of the singular values in the return mapping (PlasticineLab's), shared with its adjoint."""
+
 
 @functools.cache
 def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
@@ -121,7 +124,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         # von Mises return mapping in log strain (PlasticineLab): projected F, its U, σ, V; and F_tr's σ
         U, sig_tr, V = svd3(F_tr)
         sig = sig_tr
-        sig = vec3(wp.max(sig[0], dtype(0.05)), wp.max(sig[1], dtype(0.05)), wp.max(sig[2], dtype(0.05)))
+        lo = dtype(SIGMA_MIN)
+        sig = vec3(wp.max(sig[0], lo), wp.max(sig[1], lo), wp.max(sig[2], lo))
         eps = vec3(wp.log(sig[0]), wp.log(sig[1]), wp.log(sig[2]))
         eps_hat = eps - vec3((eps[0] + eps[1] + eps[2]) / dtype(3.0))
         eps_hat_norm = wp.length(eps_hat) + dtype(1e-20)
