@@ -40,10 +40,13 @@ def train_cmd(
     execute: int = typer.Option(None, "--execute", help="override: actions executed before re-planning K"),
     tool_features: str = typer.Option(None, "--tool-features", help="override: quat | pose"),
     frame: str = typer.Option(None, "--frame", help="override: world | goal"),
+    centroids: bool = typer.Option(None, "--centroids/--no-centroids",
+                                   help="override: the clouds' centroids join the tool vector"),
     steps: int = typer.Option(5000, help="optimizer steps (ignored with --epochs)"),
     epochs: float = typer.Option(0.0, help="budget in passes over the training set (> 0 replaces --steps)"),
     plateau_patience: int = typer.Option(0, help="stop after this many evaluations without improvement (0: off)"),
     plateau_min_delta: float = typer.Option(0.0, help="smallest improvement of the validation metric that counts"),
+    plateau_after: float = typer.Option(0.5, help="no plateau stop before this fraction of the budget"),
     batch_size: int = typer.Option(100, help="batch size (seed: 100)"),
     lr: float = typer.Option(1e-3, help="AdamW learning rate (cosine decay after warm-up)"),
     warmup_fraction: float = typer.Option(0.05, help="linear warm-up, fraction of the run (at most 0.05)"),
@@ -70,10 +73,11 @@ def train_cmd(
         torch.set_num_threads(threads)
     try:
         chosen = get_setting(setting, obs_frames=obs_frames, prev_actions=prev_actions, chunk=chunk,
-                             execute=execute, tool_features=tool_features, frame=frame)
+                             execute=execute, tool_features=tool_features, frame=frame, centroids=centroids)
         cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                           ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
-                          plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta)
+                          plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta,
+                          plateau_after=plateau_after)
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,

@@ -71,6 +71,15 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
             "comparisons": comparisons({m: data[m] for m in out})}
 
 
+def _budget(s: dict) -> str:
+    """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps."""
+    if s.get("train_epochs"):
+        rule = (f", stopped after {s['plateau_patience']} validations without improvement once half has run"
+                if s.get("plateau_patience") else "")
+        return f"{s['train_epochs']:g} epochs{rule}"
+    return f"{s['train_steps']} steps"
+
+
 def _pm(mean: Any, std: Any, digits: int = 2) -> str:
     if mean is None or std is None or not (math.isfinite(mean) and math.isfinite(std)):
         return "–"
@@ -149,7 +158,7 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         "",
         f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
         f"{_pm(meta['demos'].get('expert_score_mean'), meta['demos'].get('expert_score_std'))}); BC/IBC "
-        f"training: {s['train_steps']} steps, batch {s['batch_size']}; SAC: "
+        f"training: {_budget(s)}, batch {s['batch_size']}; SAC: "
         f"{meta.get('sac_steps', '–')} environment steps. Machine: {mach.get('cpu', '?')}, "
         f"{mach.get('cores_available', mach.get('cpu_count'))} cores, {s['workers']} workers; wall time "
         f"{total / 60:.1f} min over {len(meta['timings']['runs'])} invocation(s).",

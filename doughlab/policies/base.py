@@ -247,7 +247,7 @@ class Policy(nn.Module):
         self.env_action_dim: int = action_dim // self.chunk
         s = self.setting
         if spec.kind == "vector":
-            if (s.obs_frames, s.prev_actions, s.tool_features, s.frame) != (1, 0, "quat", "world"):
+            if (s.obs_frames, s.prev_actions, s.tool_features, s.frame, s.centroids) != (1, 0, "quat", "world", False):
                 raise SettingError(f"vector observations take no frames, previous actions, tool features or goal "
                                    f"frame; setting {s.name!r} asks for them")
             self.encoder: nn.Module = VectorEncoder(spec.dim)
@@ -257,7 +257,7 @@ class Policy(nn.Module):
                                    f"actions but the data has {spec.describe()}")
             enc_cfg: EncoderConfig = config.encoder
             tool_width = spec.tool_dim if s.tool_features == "quat" else s.tool_width
-            self.encoder = PointCloudEncoder(enc_cfg, s.obs_frames * tool_width + s.prev_actions * self.env_action_dim,
+            self.encoder = PointCloudEncoder(enc_cfg, s.tool_input_dim(self.env_action_dim, tool_width),
                                              radius_scale=normalizer.cloud_radius, frames=s.obs_frames)
         self.feature_dim: int = self.encoder.out_dim
 
@@ -300,7 +300,7 @@ class Policy(nn.Module):
         geom = processing.geometry(t, self.setting)
         prev = geom.pop("prev_action", None)
         prev = self.normalizer.normalize_step_action(prev) if prev is not None else None
-        return processing.model_inputs(self.normalizer.normalize_obs(geom), prev), batched
+        return processing.model_inputs(self.normalizer.normalize_obs(geom), prev, self.setting.centroids), batched
 
     def prepare_action(self, action: Tensor | np.ndarray) -> Tensor:
         """Raw flat action chunks ``(B, H·A)`` → normalized, on the policy's device."""

@@ -36,16 +36,23 @@ class EncoderConfig:
     kind: str = "pointnet2"  # "pointnet2" | "pointnet"
     feature_dim: int = 1024  # seed: 1024-d state vector
     # PointNet++ branch for the observed cloud: one entry per set-abstraction level
-    sa_centroids: tuple[int, ...] = (128, 32)
+    # quick: half the centroids and neighbours of the first version (128/32 centroids, 16 neighbours): 2× the
+    # training samples/s at the same held-out score (README "Encoder at quick", bench/results/policies_quick.json)
+    sa_centroids: tuple[int, ...] = (64, 16)
     sa_radius: tuple[float, ...] = (0.3, 0.7)
-    sa_neighbors: tuple[int, ...] = (16, 16)
+    sa_neighbors: tuple[int, ...] = (8, 8)
     sa_mlp: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128))
     global_mlp: tuple[int, ...] = (128, 256)
     # the goal cloud uses the same widths with these centroid counts
-    goal_centroids: tuple[int, ...] = (64, 16)
+    goal_centroids: tuple[int, ...] = (32, 8)
     # plain PointNet branch (kind == "pointnet"): shared per-point MLP then max-pool
     pointnet_mlp: tuple[int, ...] = (64, 128, 256)
     tool_hidden: int = 64
+    # the normalized tool vector also goes straight to the output, beside the fused features (on at ``tiny`` and
+    # ``quick``, :func:`doughlab.policies.presets.encoder_config`; off here so that a checkpoint saved before the
+    # field existed loads as it was built): through the fusion layer alone BC did not learn the yaw turn in 4
+    # epochs at quick, an MLP on the same vector in 4 (README "Encoder at quick"); the paper's encoder has none
+    tool_skip: bool = False
 
 
 ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
@@ -292,7 +299,8 @@ class PointCloudEncoder(nn.Module):
     Each of the ``frames`` = k observed clouds goes through one shared branch (PointNet++ or PointNet) and
     their features are concatenated, oldest first; the goal cloud has its own branch; the tool vector (the
     k frames' tool features and any previous actions, ``policies.processing``) a small MLP; a linear layer +
-    ReLU fuses them into the state vector. With k = 1 this is the paper's encoder.
+    ReLU fuses them into the state vector; with ``cfg.tool_skip`` the tool vector is appended to it
+    (``out_dim = feature_dim + tool_dim``). With k = 1 and no skip this is the paper's encoder.
     """
 
     def __init__(self, cfg: EncoderConfig, tool_dim: int = 7, radius_scale: float = 1.0, frames: int = 1):
@@ -311,7 +319,8 @@ class PointCloudEncoder(nn.Module):
         self.tool_mlp = mlp([tool_dim, cfg.tool_hidden, cfg.tool_hidden], last_activation=True)
         fused = frames * self.points_branch.out_features + self.goal_branch.out_features + cfg.tool_hidden
         self.fuse = nn.Sequential(nn.Linear(fused, cfg.feature_dim), nn.ReLU())
-        self.out_dim = cfg.feature_dim
+        self.tool_skip = cfg.tool_skip
+        self.out_dim = cfg.feature_dim + (tool_dim if cfg.tool_skip else 0)
 
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
         pts = obs["points"]
@@ -322,7 +331,8 @@ class PointCloudEncoder(nn.Module):
             raise ValueError(f"encoder built for {self.frames} frames got {k}")
         frames = self.points_branch(pts.flatten(0, 1)).reshape(B, -1)  # (B, k·F), oldest frame first
         parts = [frames, self.goal_branch(obs["goal"]), self.tool_mlp(obs["tool"])]
-        return self.fuse(torch.cat(parts, dim=-1))
+        fused = self.fuse(torch.cat(parts, dim=-1))
+        return torch.cat([fused, obs["tool"]], dim=-1) if self.tool_skip else fused
 
 
 class VectorEncoder(nn.Module):

@@ -31,12 +31,12 @@ def encoder_config(preset: str = "quick", kind: str = "pointnet2") -> EncoderCon
     if preset == "tiny":
         return EncoderConfig(kind=kind, feature_dim=64, sa_centroids=(32, 8), goal_centroids=(16, 4),
                              sa_neighbors=(8, 8), sa_mlp=((16, 32), (32, 64)), global_mlp=(64,),
-                             pointnet_mlp=(32, 64), tool_hidden=16)
+                             pointnet_mlp=(32, 64), tool_hidden=16, tool_skip=True)
     if preset == "paper":
         return EncoderConfig(kind=kind, sa_centroids=(256, 64), goal_centroids=(128, 32), sa_neighbors=(32, 32),
                              sa_mlp=((64, 64, 128), (128, 128, 256)), global_mlp=(256, 512, 1024),
-                             pointnet_mlp=(64, 128, 1024), tool_hidden=64)
-    return EncoderConfig(kind=kind)
+                             pointnet_mlp=(64, 128, 1024), tool_hidden=64, tool_skip=False)
+    return EncoderConfig(kind=kind, tool_skip=True)
 
 
 def default_config(kind: str, preset: str = "quick", encoder: str = "pointnet2") -> Any:

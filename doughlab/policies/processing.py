@@ -10,8 +10,9 @@ A raw point-cloud observation (one dataset item, or a batch with a leading ``B``
 So with k = 1 and p = 0 (``single-frame``) an observation is exactly the env's. :func:`geometry` puts a window
 into the setting's frame and tool features (world units); the policy's :class:`~doughlab.policies.base.Normalizer`
 then scales it (its statistics are computed on :func:`geometry` output), and :func:`model_inputs` assembles what
-the encoder takes: ``{"points": (B, k, N, 3), "goal": (B, M, 3), "tool": (B, k·T + p·A)}`` with T the tool
-feature width (7 ``quat``, 5 ``pose``) and the previous actions normalized like the actions.
+the encoder takes: ``{"points": (B, k, N, 3), "goal": (B, M, 3), "tool": (B, k·T + p·A [+ 3k + 3])}`` with T the
+tool feature width (7 ``quat``, 5 ``pose``), the previous actions normalized like the actions and, with the
+setting's ``centroids``, the normalized centroids of the k clouds and of the goal.
 """
 
 from __future__ import annotations
@@ -118,12 +119,17 @@ def geometry(batch: dict[str, Tensor], setting: Setting) -> dict[str, Tensor]:
     return out
 
 
-def model_inputs(normalized: dict[str, Tensor], prev_action: Tensor | None) -> dict[str, Tensor]:
+def model_inputs(normalized: dict[str, Tensor], prev_action: Tensor | None, centroids: bool = False
+                 ) -> dict[str, Tensor]:
     """Normalized geometry + normalized previous actions ``(B, p, A)`` → the encoder's input: the tool features
-    of the k frames and the previous actions flattened into one tool vector ``(B, k·T + p·A)``."""
-    tool = normalized["tool"].flatten(1)
+    of the k frames, the previous actions and (``centroids``) the k clouds' and the goal's centroids flattened
+    into one tool vector ``(B, k·T + p·A [+ 3k + 3])``."""
+    parts = [normalized["tool"].flatten(1)]
     if prev_action is not None:
-        tool = torch.cat([tool, prev_action.flatten(1)], dim=-1)
+        parts.append(prev_action.flatten(1))
+    if centroids:
+        parts += [normalized["points"].mean(dim=2).flatten(1), normalized["goal"].mean(dim=1)]
+    tool = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
     return {"points": normalized["points"], "goal": normalized["goal"], "tool": tool}
 
 

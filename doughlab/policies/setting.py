@@ -6,8 +6,8 @@ A :class:`Setting` is part of every learner's config (saved in its checkpoint; a
 
 - ``single-frame`` — the paper: one frame, no previous action, one action per step, the tool as raw position
   + quaternion, world coordinates (exactly the inputs of a policy trained before settings existed);
-- ``history`` — two frames, the previous action, ``pose`` tool features, ``goal`` frame, one action per step (the
-  study's default, :data:`DEFAULT_SETTING`);
+- ``history`` — two frames, the previous action, ``pose`` tool features, ``goal`` frame, the clouds' centroids,
+  one action per step (the study's default, :data:`DEFAULT_SETTING`);
 - ``chunked`` — ``history`` predicting 8 actions and executing 4 (diffusion_policy's 16/8, halved for 24-step
   episodes). Why: README "Observation and action settings", ``docs/settings/study.json``.
 
@@ -16,7 +16,10 @@ the current step), ``chunk`` H ≥ 1 (actions predicted from the current step), 
 executed before re-planning), ``tool_features`` ``quat`` (centre (3) + quaternion xyzw (4)) or ``pose`` (centre
 (3) + cos/sin of the yaw (2); the roll about the capsule's own axis is left out: the capsule is symmetric about
 it), ``frame`` ``world`` or ``goal`` (clouds and tool centre relative to the goal cloud's horizontal centre, so
-one frame is shared by configurations that differ by a horizontal translation; heights stay above the floor).
+one frame is shared by configurations that differ by a horizontal translation; heights stay above the floor),
+``centroids`` (the mean of each observed cloud and of the goal cloud, normalized, join the tool vector: where the
+dough is against the goal and the roller, which the max-pooled PointNet++ features of centred neighbourhoods
+carry only weakly; README "Observation and action settings").
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class Setting:
     execute: int = 1
     tool_features: str = "quat"
     frame: str = "world"
+    centroids: bool = False
 
     def __post_init__(self) -> None:
         for f in ("obs_frames", "prev_actions", "chunk", "execute"):
@@ -63,6 +67,8 @@ class Setting:
         if self.tool_features not in TOOL_FEATURES:
             raise SettingError(f"setting {self.name!r}: tool_features must be one of {sorted(TOOL_FEATURES)}, "
                                f"got {self.tool_features!r}")
+        if not isinstance(self.centroids, bool):
+            raise SettingError(f"setting {self.name!r}: centroids must be true or false, got {self.centroids!r}")
         if self.frame not in FRAMES:
             raise SettingError(f"setting {self.name!r}: frame must be one of {list(FRAMES)}, got {self.frame!r}")
 
@@ -71,9 +77,12 @@ class Setting:
         """Width of one frame's tool features (7 for ``quat``, 5 for ``pose``)."""
         return TOOL_FEATURES[self.tool_features]
 
-    def tool_input_dim(self, action_dim: int) -> int:
-        """Width of the tool MLP's input: k frames of tool features + p previous actions of ``action_dim``."""
-        return self.obs_frames * self.tool_width + self.prev_actions * action_dim
+    def tool_input_dim(self, action_dim: int, tool_width: int | None = None) -> int:
+        """Width of the tool MLP's input: k frames of tool features (``tool_width`` each, default the setting's)
+        + p previous actions of ``action_dim`` + with ``centroids`` the k clouds' and the goal's centroids (3 each)."""
+        width = self.tool_width if tool_width is None else tool_width
+        extra = 3 * (self.obs_frames + 1) if self.centroids else 0
+        return self.obs_frames * width + self.prev_actions * action_dim + extra
 
     @property
     def is_paper(self) -> bool:
@@ -89,9 +98,9 @@ SETTINGS: dict[str, Setting] = {
     # README "Observation and action settings" / docs/settings/study.json: with 8-action chunks (``chunked``)
     # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
     "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
-                       frame="goal"),
+                       frame="goal", centroids=True),
     "chunked": Setting(name="chunked", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
-                       frame="goal"),
+                       frame="goal", centroids=True),
 }
 DEFAULT_SETTING = "history"
 """The study's default candidate (the paper-faithful one is ``single-frame``). The cheap measurement in
@@ -132,6 +141,16 @@ def setting_from_dict(data: dict[str, Any] | None) -> Setting:
         raise SettingError(f"bad saved setting {data}: {e}") from e
 
 
+def _field_value(key: str, text: str) -> Any:
+    """A ``field=value`` override's value: a boolean for ``centroids`` (1/0, true/false, yes/no), an integer
+    where it reads as one, else the text."""
+    if key == "centroids":
+        if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
+            raise SettingError(f"centroids must be true or false, got {text!r}")
+        return text.lower() in ("1", "true", "yes")
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
 def parse_setting(text: str) -> Setting:
     """``NAME`` or ``NAME:field=value,...`` (e.g. ``history:chunk=1,execute=1``) → :func:`get_setting`."""
     name, _, rest = text.strip().partition(":")
@@ -140,5 +159,5 @@ def parse_setting(text: str) -> Setting:
         key, eq, value = item.partition("=")
         if not eq:
             raise SettingError(f"bad setting override {item!r} in {text!r}; expected field=value")
-        overrides[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else value.strip()
+        overrides[key.strip()] = _field_value(key.strip(), value.strip())
     return get_setting(name, **overrides)

@@ -1,16 +1,16 @@
-"""Training loop shared by every policy kind.
-
-Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a vector ``(D,)`` or a point-cloud
-dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}`` (or a window of the policy's setting,
-``policies.processing``). A budget in steps or in ``epochs`` (passes over the training set), optionally cut
-short at a plateau of the validation metric (``plateau_patience`` evaluations without a ``plateau_min_delta``
-improvement); AdamW with a linear warm-up of at most 5 % of the run (``warmup_fraction``) then cosine decay,
-seeded, gradient clipping, the paper's N(0, σ) action noise (``noise_std``, raw action units), a validation
-metric every ``eval_every`` steps (``doughlab train``: closed-loop normalized EMD of rollouts on validation
-configurations; default here: MSE of ``predict`` against the held-out actions) keeping ``best/``, ``last/``
-every ``ckpt_every`` steps with the optimizer state for resuming, ``Policy.on_train_step()`` after each
-optimizer step, learning curves in ``train_log.json`` (``history``: training loss per ``log_every`` steps;
-``val``: validation metric per evaluation) and in TensorBoard (``tb/``), and a progress bar.
+"""Training loop shared by every policy kind. Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a
+vector ``(D,)`` or a point-cloud dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}`` (or a window of the
+policy's setting, ``policies.processing``). A budget in steps or in ``epochs`` (passes over the training set),
+optionally cut short at a plateau of the validation metric (``plateau_patience`` evaluations without a
+``plateau_min_delta`` improvement, never before ``plateau_after`` of the budget: a closed-loop score can sit at its
+floor for the first validations of a model that is still learning); AdamW with a linear warm-up of at most 5 % of
+the run (``warmup_fraction``) then cosine decay, seeded, gradient clipping, the paper's N(0, σ) action noise
+(``noise_std``, raw action units), a validation metric every ``eval_every`` steps (``doughlab train``: closed-loop
+normalized EMD of rollouts on validation configurations; default here: MSE of ``predict`` against the held-out
+actions) keeping ``best/``, ``last/`` every ``ckpt_every`` steps with the optimizer state for resuming,
+``Policy.on_train_step()`` after each optimizer step, learning curves in ``train_log.json`` (``history``: training
+loss per ``log_every`` steps; ``val``: validation metric per evaluation) and in TensorBoard (``tb/``), and a
+progress bar.
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ class TrainConfig:
     warmup_fraction: float = 0.05
     plateau_patience: int = 0  # stop after this many evaluations without improvement (0: run the budget)
     plateau_min_delta: float = 0.0
+    plateau_after: float = 0.5  # no plateau stop before this fraction of the budget has run
     lr_schedule: str = "cosine"  # "cosine" (to min_lr_ratio·lr) | "constant"
     min_lr_ratio: float = 0.05
     grad_clip: float = 1.0  # max gradient norm; <= 0 disables
@@ -89,6 +90,8 @@ class TrainConfig:
             raise TrainDataError(f"warmup_fraction must be in [0, 0.05], got {self.warmup_fraction}")
         if self.plateau_patience < 0:
             raise TrainDataError(f"plateau_patience must be ≥ 0, got {self.plateau_patience}")
+        if not 0 <= self.plateau_after <= 1:
+            raise TrainDataError(f"plateau_after must be in [0, 1], got {self.plateau_after}")
 
     def resolved(self, n_train: int) -> TrainConfig:
         """The config with ``steps`` from ``epochs`` (at ``n_train`` samples) and the warm-up steps fixed."""
@@ -250,7 +253,8 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
             else:
                 stale += 1
             log["stale_evals"] = stale
-            if cfg.plateau_patience and stale >= cfg.plateau_patience and not final:
+            if (cfg.plateau_patience and stale >= cfg.plateau_patience and not final
+                    and step >= cfg.plateau_after * cfg.steps):
                 log["plateau_stop"] = {"step": step, "evaluations_without_improvement": stale}
                 final = True
             if val_metric is None or value < best or log["best"] is None:

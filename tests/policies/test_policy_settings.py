@@ -50,6 +50,11 @@ def test_single_frame_is_the_paper_and_overrides_are_named():
             Setting(**bad)
     with pytest.raises(SettingError, match="unknown setting"):
         get_setting("nope")
+    assert parse_setting("history:centroids=true").centroids is True
+    with pytest.raises(SettingError, match="centroids"):
+        parse_setting("history:centroids=maybe")
+    with pytest.raises(SettingError, match="centroids"):
+        Setting(centroids=1)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -134,6 +139,23 @@ def test_goal_frame_is_translation_invariant_and_pose_features():
     assert torch.allclose(a["tool"][..., 4], torch.sin(yaw), atol=1e-5)
     # heights are kept (the goal frame only moves horizontally)
     assert torch.allclose(a["tool"][..., 1], obs["tool"][..., 1])
+
+
+def test_centroids_join_the_tool_vector():
+    # the normalized centroids of each observed frame and of the goal are appended after the previous actions
+    setting = Setting(name="c", obs_frames=2, prev_actions=1, tool_features="pose", frame="goal", centroids=True)
+    assert setting.tool_input_dim(3) == 2 * 5 + 3 + 3 * 3
+    ds = _window_dataset(setting)
+    policy = build_policy("bc", ds, "tiny", "pointnet", setting=setting)
+    obs, _ = ds.take(torch.arange(4))
+    x, _ = policy.prepare_obs(obs)
+    without = Setting(**{**setting.to_dict(), "centroids": False})
+    plain, _ = build_policy("bc", ds, "tiny", "pointnet", setting=without).prepare_obs(obs)
+    assert x["tool"].shape == (4, 2 * 5 + 3 + 9) and plain["tool"].shape == (4, 13)
+    assert torch.equal(x["tool"][:, :13], plain["tool"])
+    want = torch.cat([x["points"].mean(2).flatten(1), x["goal"].mean(1)], dim=-1)
+    assert torch.allclose(x["tool"][:, 13:], want)
+    assert policy.predict(obs).shape == (4, 3)
 
 
 def _window_dataset(setting: Setting, n=24, N=12, M=8, seed=0):
@@ -272,3 +294,17 @@ def test_plateau_stops_training(tmp_path):
     log = train(policy, ds, None, tmp_path, cfg, val_metric=lambda p: next(values))
     assert log["plateau_stop"]["step"] == 40 and log["best"]["step"] == 20
     assert [v["step"] for v in log["val"]] == [10, 20, 30, 40]
+
+
+@pytest.mark.parametrize("after, stop", [(0.0, 20), (0.5, 40), (1.0, None)])
+def test_no_plateau_stop_before_plateau_after(tmp_path, after, stop):
+    # a closed-loop score at its floor from the first validation: the stop waits for `after` of the 70 steps
+    ds = _window_dataset(SETTINGS["single-frame"], n=32)
+    policy = build_policy("bc", ds, "tiny", "pointnet")
+    cfg = TrainConfig(steps=70, batch_size=8, ckpt_every=10, plateau_patience=1, plateau_after=after,
+                      tensorboard=False, progress=False)
+    log = train(policy, ds, None, tmp_path, cfg, val_metric=lambda p: 0.0)
+    assert (log.get("plateau_stop") or {}).get("step") == stop
+    assert log["val"][-1]["step"] == (stop or 70)
+    with pytest.raises(Exception, match="plateau_after"):
+        TrainConfig(plateau_after=1.5)
