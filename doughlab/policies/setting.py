@@ -103,9 +103,9 @@ SETTINGS: dict[str, Setting] = {
                        frame="goal", centroids=True),
 }
 DEFAULT_SETTING = "history"
-"""The study's default candidate (the paper-faithful one is ``single-frame``). The cheap measurement in
-``docs/settings/study.json`` did not show it ahead of ``single-frame`` (under-trained, see the README); the full
-study, which runs both, decides."""
+"""The study's default (the paper-faithful one is ``single-frame``). With the quick encoder's tool skip, BC in
+``history`` scored 0.42 held-out against 0.26 in ``single-frame`` on the same demonstrations and budget
+(``docs/pilots/bc_quick.json``); the study runs both for every learner (README "Encoder at quick")."""
 
 
 def get_setting(name: str | Setting = "single-frame", **overrides: Any) -> Setting:
