@@ -145,7 +145,7 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
                               train_configs=10, videos=2, contact_configs=4),
     # the CPU default (issue: the learners learn): every training configuration demonstrated once (125),
     # training by epochs with closed-loop checkpoint choice and a plateau stop. Sized by measurement to
-    # about two hours per seed on 2 cores (README "Cost"); resumable across invocations.
+    # about 40 min per seed on 2 cores after an hour of demonstrations (README "Results"); resumable.
     "quick": ReproduceSettings(preset="quick", demo_episodes=125, train_steps=400, train_epochs=6.0,
                                plateau_patience=4, batch_size=32, sac_steps=2000, val_rollouts=3, heldout_configs=10,
                                train_configs=10, expert_train="demonstrated", videos=3, contact_configs=5),

@@ -248,8 +248,8 @@ class Policy(nn.Module):
         s = self.setting
         if spec.kind == "vector":
             if (s.obs_frames, s.prev_actions, s.tool_features, s.frame, s.centroids) != (1, 0, "quat", "world", False):
-                raise SettingError(f"vector observations take no frames, previous actions, tool features or goal "
-                                   f"frame; setting {s.name!r} asks for them")
+                raise SettingError(f"vector observations take no frames, previous actions, tool features, centroids "
+                                   f"or goal frame; setting {s.name!r} asks for them")
             self.encoder: nn.Module = VectorEncoder(spec.dim)
         else:
             if (spec.frames, spec.prev_actions) != (s.obs_frames, s.prev_actions):

@@ -29,8 +29,8 @@ class EncoderConfig:
     """Point-cloud encoder hyper-parameters (ignored for vector observations).
 
     Radii are in units of the dataset's median cloud radius (``Normalizer.cloud_radius``), so they keep
-    their meaning whatever the scene's scale. Defaults are the ``quick`` preset (fits the CPU latency
-    targets); the ``paper`` preset doubles the centroid counts.
+    their meaning whatever the scene's scale. Defaults are the ``quick`` preset's PointNet++ (without its
+    tool skip); the ``paper`` preset has 4× the centroid counts, 32 neighbours and the paper's widths.
     """
 
     kind: str = "pointnet2"  # "pointnet2" | "pointnet"
@@ -50,8 +50,8 @@ class EncoderConfig:
     tool_hidden: int = 64
     # the normalized tool vector also goes straight to the output, beside the fused features (on at ``tiny`` and
     # ``quick``, :func:`doughlab.policies.presets.encoder_config`; off here so that a checkpoint saved before the
-    # field existed loads as it was built): through the fusion layer alone BC did not learn the yaw turn in 4
-    # epochs at quick, an MLP on the same vector in 4 (README "Encoder at quick"); the paper's encoder has none
+    # field existed loads as it was built): through the fusion layer alone, BC's yaw turn at quick had R² 0.01
+    # after 4 epochs, with the skip 0.86 (README "Encoder at quick"); the paper's encoder has none
     tool_skip: bool = False
 
 

@@ -155,3 +155,19 @@ def test_grouping_cache_hits_only_on_the_same_cloud_and_changes_nothing():
         assert GROUPING_CACHE.hits == 2  # unchanged: off
     finally:
         GROUPING_CACHE.size = 4
+
+
+def test_tool_skip_appends_the_tool_vector_and_paper_has_none():
+    g = torch.Generator().manual_seed(3)
+    obs = {"points": torch.randn(2, 64, 3, generator=g), "goal": torch.randn(2, 32, 3, generator=g),
+           "tool": torch.randn(2, 7, generator=g)}
+    quick = encoder_config("quick")
+    assert quick.tool_skip and not encoder_config("paper").tool_skip and not EncoderConfig().tool_skip
+    enc = PointCloudEncoder(quick)
+    feat = enc(obs)
+    assert enc.out_dim == quick.feature_dim + 7 and feat.shape == (2, quick.feature_dim + 7)
+    assert torch.equal(feat[:, -7:], obs["tool"])
+    # the fused part is the encoder without the skip, with the same weights
+    plain = PointCloudEncoder(EncoderConfig(**{**quick.__dict__, "tool_skip": False}))
+    plain.load_state_dict(enc.state_dict())
+    assert torch.allclose(plain(obs), feat[:, :-7])
