@@ -74,8 +74,10 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
 def _budget(s: dict) -> str:
     """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps."""
     if s.get("train_epochs"):
-        rule = (f", stopped after {s['plateau_patience']} validations without improvement once half has run"
-                if s.get("plateau_patience") else "")
+        from doughlab.policies.train import TrainConfig  # the study trains with its plateau_after
+
+        rule = (f", stopped after {s['plateau_patience']} validations without improvement once "
+                f"{TrainConfig.plateau_after:.0%} of it has run" if s.get("plateau_patience") else "")
         return f"{s['train_epochs']:g} epochs{rule}"
     return f"{s['train_steps']} steps"
 

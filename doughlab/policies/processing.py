@@ -129,8 +129,7 @@ def model_inputs(normalized: dict[str, Tensor], prev_action: Tensor | None, cent
         parts.append(prev_action.flatten(1))
     if centroids:
         parts += [normalized["points"].mean(dim=2).flatten(1), normalized["goal"].mean(dim=1)]
-    tool = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
-    return {"points": normalized["points"], "goal": normalized["goal"], "tool": tool}
+    return {"points": normalized["points"], "goal": normalized["goal"], "tool": torch.cat(parts, dim=-1)}
 
 
 def stats_view(geom: dict[str, Tensor]) -> dict[str, Tensor]:

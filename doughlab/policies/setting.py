@@ -142,11 +142,11 @@ def setting_from_dict(data: dict[str, Any] | None) -> Setting:
 
 
 def _field_value(key: str, text: str) -> Any:
-    """A ``field=value`` override's value: a boolean for ``centroids`` (1/0, true/false, yes/no), an integer
+    """A ``field=value`` override's value: a boolean for a boolean field (1/0, true/false, yes/no), an integer
     where it reads as one, else the text."""
-    if key == "centroids":
+    if isinstance(getattr(SETTINGS["single-frame"], key, None), bool):
         if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
-            raise SettingError(f"centroids must be true or false, got {text!r}")
+            raise SettingError(f"{key} must be true or false, got {text!r}")
         return text.lower() in ("1", "true", "yes")
     return int(text) if text.lstrip("-").isdigit() else text
 
