@@ -5,7 +5,9 @@ included, torch on one CPU thread, median over ``calls`` after warm-up. With act
 actions predicted per call, the first ``execute`` K of them executed before re-planning) the latency per
 executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it);
 ``cpu_ms_*`` are the same in process CPU time (one thread: the wall time less the waits for a core).
-Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100).
+Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100), with the
+PointNet++ grouping stored beside each observation as training does (``train_samples_per_s``) and recomputed in
+every batch (``train_samples_per_s_online``).
 Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
 
@@ -20,6 +22,7 @@ import torch
 
 from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
+from doughlab.policies.batches import with_groupings
 
 TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core)."""
@@ -110,7 +113,8 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
         if kind == "diffusion":
             row["denoiser"] = policy.denoiser_kind
         row["meets_target"] = row["target_ms"] is None or row["latency_ms_per_action"] <= row["target_ms"]
-        row["train_samples_per_s"] = _throughput(policy, data, batch_size, train_steps)
+        row["train_samples_per_s"] = _throughput(policy, with_groupings(policy, data), batch_size, train_steps)
+        row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps)
         row["train_batch_size"] = batch_size
         row["parameters"] = sum(p.numel() for p in policy.parameters())
         out["methods"][kind] = row

@@ -26,6 +26,8 @@ def evaluate_cmd(
     seed: int = typer.Option(0, help="observation-sampling and inference seed"),
     videos: int = typer.Option(3, help="record a video of the first N configurations"),
     workers: int = typer.Option(2, help="parallel worker processes"),
+    batch: int = typer.Option(5, help="a trained policy's episodes stepped together in one batched simulator "
+                                      "(1: one at a time)"),
     executor: str = typer.Option("local", help="local | ray"),
     address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
     demos: Path = typer.Option(None, help="expert only: a demo store whose plans are replayed where they match"),
@@ -38,7 +40,8 @@ def evaluate_cmd(
     names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
     try:
         summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
-                           videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos)
+                           videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos,
+                           batch=batch)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:

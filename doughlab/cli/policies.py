@@ -61,6 +61,8 @@ def train_cmd(
     noise_std: float = typer.Option(0.01, help="std of the Gaussian noise added to actions (seed: 0.01)"),
     resume: bool = typer.Option(True, help="continue from OUT/last if it holds a run of this kind"),
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
+    cache_grouping: bool = typer.Option(True, "--cache-grouping/--no-cache-grouping",
+                                        help="compute each training observation's PointNet++ grouping once"),
 ) -> None:
     """Train a policy on a demonstration store; keeps the best checkpoint by closed-loop validation score."""
     import torch
@@ -77,7 +79,7 @@ def train_cmd(
         cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                           ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
                           plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta,
-                          plateau_after=plateau_after)
+                          plateau_after=plateau_after, cache_grouping=cache_grouping)
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,
@@ -99,7 +101,8 @@ def toy_cmd(
     seed: int = typer.Option(0, help="seed (data and training)"),
     methods: str = typer.Option("bc,bc-gaussian,ibc-dfo,ibc-langevin,diffusion", help="comma-separated methods"),
     langevin_noise: str = typer.Option("paper", help="paper | true: Langevin noise scaling"),
-    diffusion_steps: int = typer.Option(10, help="diffusion: DDIM steps at inference"),
+    diffusion_steps: int = typer.Option(20, help="diffusion: DDIM steps at inference (20: as many network "
+                                                 "evaluations per sample as Langevin's 20 steps)"),
     threads: int = typer.Option(1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""

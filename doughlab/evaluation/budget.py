@@ -139,6 +139,7 @@ def evaluate_heldout(ctx: BudgetContext) -> None:
                             f"held-out {num(summary.get('score_mean'), 3)} ± {num(summary.get('score_std'), 3)}")
 
     run_evaluations(specs, workers=ctx.settings.workers, kind=ctx.executor, address=ctx.address,
+                    batch=ctx.settings.eval_batch,
                     on_record=lambda spec, rec, prog: ctx.progress.advance(postfix=spec.meta["method"]),
                     on_complete=on_complete)
 

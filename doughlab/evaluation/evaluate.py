@@ -17,7 +17,9 @@ An evaluation directory ``DIR`` holds
 Rerunning with the same ``DIR`` skips the configurations already recorded; every file is written to a
 temporary name then moved into place. Configurations run in parallel as tasks of
 :func:`doughlab.parallel.make_executor` (local processes or Ray); many evaluations can share one pool
-(:func:`run_evaluations`).
+(:func:`run_evaluations`). A trained policy's configurations without a video run ``batch`` at a time in one
+batched simulator (:func:`doughlab.evaluation.episodes.run_episode_batch`); the worker side is
+:mod:`doughlab.evaluation.episodes`.
 """
 
 from __future__ import annotations
@@ -32,29 +34,17 @@ from typing import Any
 import numpy as np
 
 from doughlab.errors import DoughlabError
-from doughlab.evaluation.agents import AgentSpec, agent_spec, build_agent
-from doughlab.evaluation.scoring import score_final
+from doughlab.evaluation.agents import AgentSpec, agent_spec
+from doughlab.evaluation.episodes import EpisodeJob, run_episode, run_job  # noqa: F401  (run_episode re-exported)
 from doughlab.evaluation.subsets import resolve_configs
-from doughlab.io import clean_partials, read_json, save_npz, tmp_path, write_json
-from doughlab.tasks import get_preset, load_config
+from doughlab.io import clean_partials, read_json, save_npz, write_json
+from doughlab.tasks import get_preset
 
 EVAL_FORMAT = 1
 
 
 class EvaluationError(DoughlabError, RuntimeError):
     """An evaluation directory holds results of another evaluation, or an episode failed."""
-
-
-@dataclass(frozen=True)
-class EpisodeJob:
-    """One configuration to roll out (picklable; run by :func:`run_episode` in a worker)."""
-
-    agent: AgentSpec
-    preset: str
-    config: str  # canonical configuration name
-    seed: int
-    video: str | None = None  # where to write the video (None: no video)
-    video_size: int = 256
 
 
 @dataclass
@@ -90,95 +80,6 @@ class EvalSpec:
     def identity(self) -> dict[str, Any]:
         return {"format": EVAL_FORMAT, "agent": self.agent.fingerprint(), "preset": get_preset(self.preset).name,
                 "split": self.split, "seed": self.seed, "configs": list(self.configs)}
-
-
-# ----------------------------------------------------------------------------------------------------
-# worker side
-# ----------------------------------------------------------------------------------------------------
-_ENVS: dict[tuple, Any] = {}
-
-
-def _env(preset: str, render: bool, size: int):
-    from doughlab.tasks import RollDoughEnv
-
-    key = (preset, render, size)
-    if key not in _ENVS:
-        _ENVS[key] = RollDoughEnv(preset, render_mode="rgb_array" if render else None, render_size=size)
-    return _ENVS[key]
-
-
-def run_episode(job: EpisodeJob) -> dict[str, Any]:
-    """Roll ``job.agent`` on one configuration; returns the record plus ``_final`` particles (N,3)."""
-    p = get_preset(job.preset)
-    cfg = load_config(job.config)
-    agent = build_agent(job.agent)
-    env = _env(p.name, job.video is not None, job.video_size)
-    t_start = time.perf_counter()
-    obs, _ = env.reset(seed=int(job.seed), options={"config": cfg})
-    agent.prepare(p)
-    t0 = time.perf_counter()
-    agent.reset(cfg, p, int(job.seed))
-    plan_s = time.perf_counter() - t0
-    frames = [env.render()] if job.video else []
-    act_s, clipped, steps, sim_error, info = 0.0, 0, 0, None, {}
-    for _ in range(p.horizon):
-        t0 = time.perf_counter()
-        a = np.asarray(agent.act(obs), dtype=np.float64)
-        act_s += time.perf_counter() - t0
-        if not np.isfinite(a).all():  # a broken policy: this episode fails (score NaN), the others go on
-            sim_error = f"{job.agent.label}: non-finite action {a.tolist()} at step {steps}"
-            break
-        if np.abs(a).max() > 1.0:
-            clipped += 1
-            a = np.clip(a, -1.0, 1.0)
-        obs, _, terminated, truncated, info = env.step(a)
-        steps += 1
-        if job.video:
-            frames.append(env.render())
-        if terminated:
-            sim_error = str(info.get("sim_error", "terminated"))
-            break
-        if truncated:
-            break
-    final = agent.final_hook(env.particles(), cfg, p)
-    s = score_final(cfg, p, final)
-    if sim_error and sim_error.startswith(f"{job.agent.label}: non-finite action"):
-        s["score"] = s["emd"] = math.nan
-    record = {
-        "config": cfg.name, "split": cfg.name.split("-")[0], "index": cfg.extras.get("index"),
-        "volume": cfg.volume, "radius": cfg.radius, "target_distance": cfg.target_distance,
-        "roller_index": cfg.extras.get("roller_index"), **s,
-        "env_normalized_emd": info.get("normalized_emd"),
-        "inference_ms_per_step": 1000.0 * (plan_s + act_s) / max(steps, 1),
-        "act_ms_per_step": 1000.0 * act_s / max(steps, 1), "plan_seconds": plan_s, "steps": steps,
-        "clipped_fraction": clipped / max(steps, 1), "sim_error": sim_error,
-        "agent_info": dict(agent.info), "seed": int(job.seed),
-    }
-    if job.video:
-        record["video_file"] = str(_write_video_atomic(frames, Path(job.video), fps=max(1, min(10, p.horizon // 2))))
-    record["episode_seconds"] = time.perf_counter() - t_start
-    record["_final"] = np.asarray(final, dtype=np.float32)
-    return record
-
-
-def _write_video_atomic(frames: list, target: Path, fps: int) -> Path:
-    """Write a video to a temporary name and move it onto ``target`` (``.gif`` if MP4 writing failed)."""
-    import contextlib
-    import os
-
-    from doughlab.tasks import write_video
-
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path(target)
-    try:
-        written = write_video(frames, tmp, fps=fps)
-        final = target if written.suffix == target.suffix else target.with_suffix(written.suffix)
-        os.replace(written, final)
-        return final
-    finally:
-        for q in (tmp, tmp.with_suffix(".gif")):
-            with contextlib.suppress(FileNotFoundError):
-                q.unlink()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -298,16 +199,34 @@ def load_evaluation(out: str | Path) -> tuple[list[dict], dict | None]:
     return read_json(out / "per_config.json", default=[]), read_json(out / "summary.json")
 
 
-def _job_cost(job: EpisodeJob) -> int:
-    """Rough ordering key: long jobs first (expert optimisation, then videos)."""
-    return (0 if job.agent.kind == "expert" else 1, 0 if job.video else 1)
+def _tasks(state: _EvalState, batch: int) -> list[EpisodeJob | tuple[EpisodeJob, ...]]:
+    """The worker tasks of one evaluation: a trained policy's configurations without a video in batches of at
+    most ``batch`` (of near-equal sizes), everything else one configuration per task."""
+    jobs = state.jobs()
+    if batch <= 1 or state.spec.agent.kind != "checkpoint":
+        return list(jobs)
+    solo = [j for j in jobs if j.video]
+    rest = [j for j in jobs if not j.video]
+    n = math.ceil(len(rest) / batch) if rest else 0
+    return [*solo, *(tuple(rest[i::n]) for i in range(n))]
+
+
+def _job_cost(job: EpisodeJob | tuple[EpisodeJob, ...]) -> tuple[int, int, int]:
+    """Rough ordering key: long jobs first (expert optimisation, then batches, then videos)."""
+    first = job[0] if isinstance(job, tuple) else job
+    size = len(job) if isinstance(job, tuple) else 1
+    return (0 if first.agent.kind == "expert" else 1, -size, 0 if first.video else 1)
 
 
 def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: int | None = None,
                     kind: str = "local", address: str | None = None,
                     on_record: Callable[[EvalSpec, dict, dict], None] | None = None,
-                    on_complete: Callable[[EvalSpec, dict], None] | None = None) -> list[dict[str, Any]]:
+                    on_complete: Callable[[EvalSpec, dict], None] | None = None, batch: int = 1
+                    ) -> list[dict[str, Any]]:
     """Run (or resume) several evaluations on one executor; returns their summaries (in ``specs`` order).
+
+    ``batch`` > 1: a trained policy's configurations (those without a video) run up to that many at a time in
+    one batched simulator (:mod:`doughlab.evaluation.episodes`); 1: one configuration per task.
 
     ``executor``: an executor of :mod:`doughlab.parallel` (else one is made from ``kind``/``workers``/
     ``address`` and closed afterwards). ``on_record(spec, record, progress)`` is called after each
@@ -317,12 +236,12 @@ def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: in
     from doughlab.parallel import make_executor
 
     states = [_EvalState(s) for s in specs]
-    jobs: list[tuple[int, EpisodeJob]] = []
+    jobs: list[tuple[int, EpisodeJob | tuple[EpisodeJob, ...]]] = []
     for i, st in enumerate(states):
-        jobs.extend((i, j) for j in st.jobs())
+        jobs.extend((i, j) for j in _tasks(st, batch))
     jobs.sort(key=lambda ij: _job_cost(ij[1]))
     total = sum(len(s.spec.configs) for s in states)
-    done = total - len(jobs)
+    done = total - sum(len(j) if isinstance(j, tuple) else 1 for _, j in jobs)
     summaries: list[dict | None] = [None] * len(states)
     for i, st in enumerate(states):
         if not st.pending:
@@ -333,13 +252,14 @@ def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: in
         own = executor is None
         ex = make_executor(kind, workers=min(workers or 2, len(jobs)), address=address) if own else executor
         try:
-            for k, record in ex.imap_unordered(run_episode, [j for _, j in jobs]):
+            for k, records in ex.imap_unordered(run_job, [j for _, j in jobs]):
                 i = jobs[k][0]
                 st = states[i]
-                st.add(record)
-                done += 1
-                if on_record:
-                    on_record(st.spec, record, {"done": done, "total": total})
+                for record in records:
+                    st.add(record)
+                    done += 1
+                    if on_record:
+                        on_record(st.spec, record, {"done": done, "total": total})
                 if not st.pending:
                     summaries[i] = st.finish()
                     if on_complete:
@@ -354,15 +274,17 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
              episodes: int | None = None, configs: Sequence[str] | None = None, seed: int = 0, videos: int = 3,
              workers: int | None = 2, executor: str = "local", address: str | None = None,
              expert_settings: Any = None, plan_cache: str | Path | None = None,
-             on_record: Callable[[EvalSpec, dict, dict], None] | None = None) -> dict[str, Any]:
+             on_record: Callable[[EvalSpec, dict, dict], None] | None = None, batch: int = 1) -> dict[str, Any]:
     """Evaluate one policy (checkpoint dir or ``expert``/``scripted``/``noop``/``oracle``) on a split.
 
     episodes: evaluate a spread of this many configurations (:mod:`doughlab.evaluation.subsets`; default
     all); configs: explicit canonical names instead. Returns the summary (``score_mean``, ``score_std``,
-    ``n``, ``inference_ms_per_step``, ...) also written to ``out/summary.json``.
+    ``n``, ``inference_ms_per_step``, ...) also written to ``out/summary.json``. ``batch``: as for
+    :func:`run_evaluations`.
     """
     spec_agent = policy if isinstance(policy, AgentSpec) else agent_spec(policy, expert_settings, plan_cache)
     names = [c.name for c in resolve_configs(split, episodes, configs)]
     spec = EvalSpec(out=Path(out), agent=spec_agent, preset=preset, split=split, configs=names, seed=seed,
                     videos=videos)
-    return run_evaluations([spec], workers=workers, kind=executor, address=address, on_record=on_record)[0]
+    return run_evaluations([spec], workers=workers, kind=executor, address=address, on_record=on_record,
+                           batch=batch)[0]

@@ -12,8 +12,10 @@ from doughlab.evaluation.methods import REGISTRY
 from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
-EXECUTION_FIELDS = ("workers", "demo_batch")
-"""Fields a rerun into the same directory may change (they do not change any result)."""
+EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
+"""Fields a rerun into the same directory may change (they change how the work is run, not the protocol:
+``eval_batch`` changes only the inference random stream of stochastic samplers and float rounding,
+:mod:`doughlab.evaluation.episodes`)."""
 
 
 class SettingsError(DoughlabError, ValueError):
@@ -42,8 +44,9 @@ class ReproduceSettings:
     undemonstrated ones), ``demonstrated`` only on those with a demonstration (their stored plans are
     replayed: free; used at ``quick``, where one optimisation costs ~2 CPU-minutes);
     videos: held-out configurations recorded per method (seed 0); contact_configs: columns of the contact
-    sheet; workers: parallel processes for demos, training and evaluation; methods: what to run (names of
-    :data:`doughlab.evaluation.methods.REGISTRY`).
+    sheet; workers: parallel processes for demos, training and evaluation; eval_batch: a trained policy's
+    evaluation episodes stepped together in one batched simulator (1: one at a time); methods: what to run
+    (names of :data:`doughlab.evaluation.methods.REGISTRY`).
     """
 
     preset: str
@@ -65,6 +68,7 @@ class ReproduceSettings:
     videos: int = 3
     contact_configs: int = 4
     workers: int = 2
+    eval_batch: int = 5
     encoder: str = "pointnet2"
     methods: tuple[str, ...] = tuple(REGISTRY)
 
@@ -85,6 +89,7 @@ class ReproduceSettings:
                   ("videos", self.videos >= 0, "must be ≥ 0"),
                   ("contact_configs", self.contact_configs >= 0, "must be ≥ 0"),
                   ("workers", self.workers >= 1, "must be ≥ 1"),
+                  ("eval_batch", self.eval_batch >= 1, "must be ≥ 1"),
                   ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]

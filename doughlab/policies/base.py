@@ -38,7 +38,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from doughlab.policies import processing
-from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder, VectorEncoder
+from doughlab.policies.encoders import GROUP_PREFIX, EncoderConfig, PointCloudEncoder, VectorEncoder
 from doughlab.policies.setting import SETTINGS, Setting, SettingError
 
 CHECKPOINT_FORMAT = "doughlab.policy"
@@ -300,7 +300,21 @@ class Policy(nn.Module):
         geom = processing.geometry(t, self.setting)
         prev = geom.pop("prev_action", None)
         prev = self.normalizer.normalize_step_action(prev) if prev is not None else None
-        return processing.model_inputs(self.normalizer.normalize_obs(geom), prev, self.setting.centroids), batched
+        x = processing.model_inputs(self.normalizer.normalize_obs(geom), prev, self.setting.centroids)
+        x.update({k: torch.as_tensor(v, device=dev) for k, v in obs.items() if k.startswith(GROUP_PREFIX)})
+        return x, batched
+
+    @torch.no_grad()
+    def groupings(self, obs: Obs) -> dict[str, Tensor]:
+        """The encoder's point-cloud groupings (FPS and ball-query indices, ``group/…`` int32 tensors on the CPU,
+        batch first) of a raw observation batch, {} where the encoder has none. They are functions of the
+        observation only: a dataset may store them beside it and pass them in with each batch (exactly the
+        indices that :meth:`predict` and :meth:`loss` would compute; ``policies.batches.with_groupings``)."""
+        group = getattr(self.encoder, "group", None)
+        if group is None:
+            return {}
+        x, _ = self.prepare_obs(obs)
+        return {k: v.cpu() for k, v in group(x).items()}
 
     def prepare_action(self, action: Tensor | np.ndarray) -> Tensor:
         """Raw flat action chunks ``(B, H·A)`` → normalized, on the policy's device."""

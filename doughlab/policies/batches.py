@@ -12,6 +12,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from doughlab.policies.base import ObservationError, ObsSpec, Policy
+from doughlab.policies.encoders import GROUP_PREFIX
 
 
 class TrainDataError(ValueError):
@@ -25,7 +26,7 @@ class ArrayDataset(Dataset):
     """In-memory ``(obs, action)`` dataset: ``obs (N, D)`` or a dict of ``(N, …)`` tensors, ``actions (N, A)``."""
 
     def __init__(self, obs: Tensor | dict[str, Tensor], actions: Tensor):
-        self.obs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in obs.items()} if isinstance(obs, dict) \
+        self.obs = {k: _stored(v, k) for k, v in obs.items()} if isinstance(obs, dict) \
             else torch.as_tensor(obs, dtype=torch.float32)
         self.actions = torch.as_tensor(actions, dtype=torch.float32)
         n = len(self.actions)
@@ -46,6 +47,30 @@ class ArrayDataset(Dataset):
 
     def subset(self, idx: Tensor) -> ArrayDataset:
         return ArrayDataset(*self.take(torch.as_tensor(idx)))
+
+
+def _stored(v: Any, key: str) -> Tensor:
+    """An observation array as stored: float32, except index arrays (``group/…`` groupings) kept integer."""
+    if key.startswith(GROUP_PREFIX):
+        return torch.as_tensor(v, dtype=torch.int32)
+    return torch.as_tensor(v, dtype=torch.float32)
+
+
+def with_groupings(policy: Policy, dataset: Dataset, batch_size: int = 256) -> Dataset:
+    """``dataset`` with the policy's point-cloud groupings (:meth:`Policy.groupings`) stored beside every
+    observation, so that training batches carry them and the encoder does not recompute farthest-point sampling
+    and the ball query for a stored observation at every step; ``dataset`` itself where it is not held as
+    tensors (or has per-access noise) or the encoder has no grouping. Index arrays: int32; with the quick
+    encoder 2.9 kB per observed frame and 1.4 kB for the goal, about 20 MB for the quick study's history set."""
+    arrays = as_arrays(dataset)
+    if arrays is None or not isinstance(arrays.obs, dict) or len(arrays) == 0:
+        return dataset
+    parts = [policy.groupings(arrays.take(torch.arange(s, min(s + batch_size, len(arrays))))[0])
+             for s in range(0, len(arrays), batch_size)]
+    if not parts[0]:
+        return dataset
+    extra = {k: torch.cat([part[k] for part in parts]) for k in parts[0]}
+    return ArrayDataset({**arrays.obs, **extra}, arrays.actions)
 
 
 def as_arrays(dataset: Dataset) -> ArrayDataset | None:

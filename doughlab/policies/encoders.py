@@ -12,7 +12,9 @@ PointNet++ (Qi et al. 2017) set abstraction = farthest-point sampling of centroi
 ``k`` neighbours within a radius, a shared MLP on ``[relative xyz, features]`` and a max over the
 neighbours; a final "group all" layer pools everything into one vector. The grouping (FPS and ball-query
 indices) depends on the cloud only: :meth:`PointNet2Branch.group` computes it, ``forward(xyz, groups)``
-reuses it (a caller may cache it per stored observation); by default it is computed on every call.
+reuses it; by default it is computed on every call. :meth:`PointCloudEncoder.group` gives a whole
+observation's grouping as ``group/…`` index tensors that a dataset can store beside each observation and pass
+back in with its batches (``policies.batches.with_groupings``): training then never recomputes it.
 """
 
 from __future__ import annotations
@@ -186,7 +188,7 @@ class SetAbstraction(nn.Module):
 
         group: ``(cidx, nidx)`` from :meth:`group` on this ``xyz`` (computed here when None)."""
         cidx, nidx = self.group(xyz) if group is None else group
-        cidx, nidx = cidx.to(xyz.device), nidx.to(xyz.device)
+        cidx, nidx = cidx.to(xyz.device, torch.long), nidx.to(xyz.device, torch.long)
         centroids = gather_points(xyz, cidx)
         # first layer W·[x_n − c, f_n] + b = (W_x·x_n + W_f·f_n) − (W_x·c − b): computed once per point and
         # once per centroid, then gathered, instead of once per (centroid, neighbour) pair
@@ -225,7 +227,7 @@ class PointNet2Branch(nn.Module):
         for level in self.levels:
             g = level.group(xyz)
             groups.append(g)
-            xyz = gather_points(xyz, g[0].to(xyz.device))
+            xyz = gather_points(xyz, g[0].to(xyz.device, torch.long))
         return groups
 
     def forward(self, xyz: Tensor, groups: list[tuple[Tensor, Tensor]] | None = None) -> Tensor:
@@ -277,6 +279,9 @@ class GroupingCache:
 
 GROUPING_CACHE = GroupingCache()
 
+GROUP_PREFIX = "group/"
+"""Key prefix of precomputed groupings in an encoder input (:meth:`PointCloudEncoder.group`)."""
+
 
 class PointNetBranch(nn.Module):
     """Plain PointNet for one cloud: shared per-point MLP on xyz, max-pool → ``(B, pointnet_mlp[-1])``."""
@@ -322,15 +327,46 @@ class PointCloudEncoder(nn.Module):
         self.tool_skip = cfg.tool_skip
         self.out_dim = cfg.feature_dim + (tool_dim if cfg.tool_skip else 0)
 
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+    @torch.no_grad()
+    def group(self, obs: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The PointNet++ groupings of an input batch (as :meth:`forward` takes it) as int32 index tensors with
+        the batch first: ``group/points/{level}/centroids (B,k,S)`` and ``…/neighbors (B,k,S,K)`` for the k
+        observed clouds, ``group/goal/{level}/…`` ``(B,S)``, ``(B,S,K)`` for the goal; {} for plain PointNet.
+        Passed back in with the same batch, :meth:`forward` uses them instead of grouping again."""
+        if not isinstance(self.points_branch, PointNet2Branch):
+            return {}
+        pts = self._frames(obs)
+        out = {}
+        for name, branch, xyz, lead in (("points", self.points_branch, pts.flatten(0, 1), pts.shape[:2]),
+                                        ("goal", self.goal_branch, obs["goal"], obs["goal"].shape[:1])):
+            for i, (cidx, nidx) in enumerate(branch.group(xyz)):
+                out[f"{GROUP_PREFIX}{name}/{i}/centroids"] = cidx.reshape(*lead, -1).to(torch.int32)
+                out[f"{GROUP_PREFIX}{name}/{i}/neighbors"] = nidx.reshape(*lead, *nidx.shape[1:]).to(torch.int32)
+        return out
+
+    def _frames(self, obs: dict[str, Tensor]) -> Tensor:
         pts = obs["points"]
         if pts.ndim == 3:
             pts = pts.unsqueeze(1)
-        B, k = pts.shape[:2]
-        if k != self.frames:
-            raise ValueError(f"encoder built for {self.frames} frames got {k}")
-        frames = self.points_branch(pts.flatten(0, 1)).reshape(B, -1)  # (B, k·F), oldest frame first
-        parts = [frames, self.goal_branch(obs["goal"]), self.tool_mlp(obs["tool"])]
+        if pts.shape[1] != self.frames:
+            raise ValueError(f"encoder built for {self.frames} frames got {pts.shape[1]}")
+        return pts
+
+    def _encode(self, branch: nn.Module, name: str, xyz: Tensor, obs: dict[str, Tensor]) -> Tensor:
+        """One branch on clouds ``xyz (B', N, 3)``, with the stored grouping ``group/{name}/…`` if ``obs`` has it."""
+        if not isinstance(branch, PointNet2Branch) or f"{GROUP_PREFIX}{name}/0/centroids" not in obs:
+            return branch(xyz)
+        groups = []
+        for i in range(len(branch.levels)):
+            cidx, nidx = obs[f"{GROUP_PREFIX}{name}/{i}/centroids"], obs[f"{GROUP_PREFIX}{name}/{i}/neighbors"]
+            groups.append((cidx.reshape(len(xyz), -1), nidx.reshape(len(xyz), cidx.shape[-1], nidx.shape[-1])))
+        return branch(xyz, groups)
+
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        pts = self._frames(obs)
+        B = pts.shape[0]
+        frames = self._encode(self.points_branch, "points", pts.flatten(0, 1), obs).reshape(B, -1)  # oldest first
+        parts = [frames, self._encode(self.goal_branch, "goal", obs["goal"], obs), self.tool_mlp(obs["tool"])]
         fused = self.fuse(torch.cat(parts, dim=-1))
         return torch.cat([fused, obs["tool"]], dim=-1) if self.tool_skip else fused
 

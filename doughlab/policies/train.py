@@ -48,6 +48,7 @@ from doughlab.policies.batches import (  # noqa: F401  (re-exported: the trainin
     iterate_batches,
     split_dataset,
     val_action_mse,
+    with_groupings,
 )
 from doughlab.policies.presets import make_policy
 from doughlab.policies.setting import SETTINGS, Setting
@@ -81,6 +82,9 @@ class TrainConfig:
     progress: bool = True
     resume: bool = True
     stop_after: int = 0  # stop this invocation after this many steps (0: run to ``steps``); resume later
+    # store the PointNet++ groupings (FPS, ball query) of every training observation once, before the first step,
+    # instead of recomputing them in every batch (the same indices, so the same numbers; README "Throughput")
+    cache_grouping: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 1 and self.epochs <= 0:
@@ -196,6 +200,10 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         from tqdm.auto import tqdm
         bar = tqdm(total=cfg.steps, initial=step, desc=f"train {policy.kind}", unit="step", dynamic_ncols=True)
 
+    if cfg.cache_grouping:
+        t_group = time.perf_counter()
+        train_set = with_groupings(policy, train_set)
+        log["grouping_seconds"] = time.perf_counter() - t_group
     batches = iterate_batches(train_set, cfg.batch_size, cfg.seed, step)
     t0, seen, ema = time.perf_counter(), 0, None
     stop = min(cfg.steps, step + cfg.stop_after) if cfg.stop_after > 0 else cfg.steps

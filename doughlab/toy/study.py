@@ -51,7 +51,9 @@ class ToySettings:
     langevin_steps: int = 20
     langevin_chains: int = 64
     langevin_noise: str = "paper"
-    diffusion_steps: int = 10  # DDIM steps at inference
+    # DDIM steps at inference: 20, the network evaluations per sample of Langevin's 20 steps (10 left 5 % of the
+    # multimodal samples between the modes; bench/results/toy/diffusion_sweep.json, README "Diffusion policy")
+    diffusion_steps: int = 20
     n_train: int | None = None
     n_test: int | None = None
     dim: int = 2

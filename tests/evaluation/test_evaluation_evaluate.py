@@ -112,3 +112,41 @@ def test_foreign_evaluation_directory_is_refused(tmp_path):
         evaluate("scripted", tmp_path / "ev", preset="tiny", split="heldout", episodes=1, videos=0, workers=1)
     with pytest.raises(EvaluationError, match="configs"):
         evaluate("noop", tmp_path / "ev", preset="tiny", split="heldout", episodes=2, videos=0, workers=1)
+
+
+def test_batched_evaluation_scores_as_one_episode_at_a_time(bc_checkpoint, tmp_path):
+    names = ["heldout-00", "heldout-03", "heldout-07", "heldout-09"]
+    solo = evaluate(bc_checkpoint, tmp_path / "solo", preset="tiny", configs=names, videos=1, workers=1)
+    both = evaluate(bc_checkpoint, tmp_path / "batch", preset="tiny", configs=names, videos=1, workers=1, batch=3)
+    a = json.loads((tmp_path / "solo" / "per_config.json").read_text())
+    b = json.loads((tmp_path / "batch" / "per_config.json").read_text())
+    assert [r["config"] for r in b] == names and both["n"] == solo["n"] == 4
+    assert "batch" not in b[0]["agent_info"] and all(r["agent_info"]["batch"] == 3 for r in b[1:])  # video: alone
+    for ra, rb in zip(a, b, strict=True):
+        assert rb["steps"] == ra["steps"] == get_preset("tiny").horizon and rb["sim_error"] is None
+        # a deterministic policy: the same episode up to the rounding of batched products
+        assert rb["score"] == pytest.approx(ra["score"], abs=2e-3)
+        assert rb["score"] == pytest.approx(rb["env_normalized_emd"], abs=1e-12)
+        xa, xb = (np.load(tmp_path / d / r["final"])["x"] for d, r in (("solo", ra), ("batch", rb)))
+        assert np.abs(xa - xb).max() < 1e-3
+
+
+def test_batched_episode_with_a_non_finite_action_fails_alone(bc_checkpoint, monkeypatch):
+    from doughlab.evaluation.episodes import EpisodeJob, run_episode_batch
+    from doughlab.policies.runner import PolicyRunner
+
+    real = PolicyRunner.act_batch
+
+    def broken(self, obs):  # the second scene's policy output turns NaN at step 2
+        a = real(self, obs)
+        if self.replans == 3:
+            a = a.copy()
+            a[1] = np.nan
+        return a
+
+    monkeypatch.setattr(PolicyRunner, "act_batch", broken)
+    spec = agent_spec(bc_checkpoint)
+    recs = run_episode_batch(tuple(EpisodeJob(spec, "tiny", c, 0) for c in ("heldout-01", "heldout-02")))
+    assert np.isnan(recs[1]["score"]) and "non-finite action" in recs[1]["sim_error"] and recs[1]["steps"] == 2
+    assert np.isfinite(recs[0]["score"]) and recs[0]["sim_error"] is None
+    assert recs[0]["steps"] == get_preset("tiny").horizon

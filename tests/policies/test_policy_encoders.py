@@ -171,3 +171,19 @@ def test_tool_skip_appends_the_tool_vector_and_paper_has_none():
     plain = PointCloudEncoder(EncoderConfig(**{**quick.__dict__, "tool_skip": False}))
     plain.load_state_dict(enc.state_dict())
     assert torch.allclose(plain(obs), feat[:, :-7])
+
+
+def test_stored_groupings_are_used_and_give_the_same_features():
+    g = torch.Generator().manual_seed(8)
+    obs = {"points": torch.randn(3, 2, 64, 3, generator=g), "goal": torch.randn(3, 32, 3, generator=g),
+           "tool": torch.randn(3, 7, generator=g)}
+    enc = PointCloudEncoder(encoder_config("tiny"), frames=2)
+    groups = enc.group(obs)
+    levels = len(enc.points_branch.levels)
+    assert len(groups) == 4 * levels
+    c0, n0 = groups["group/points/0/centroids"], groups["group/points/0/neighbors"]
+    assert c0.shape[:2] == (3, 2) and n0.shape[:3] == c0.shape and groups["group/goal/0/centroids"].shape[0] == 3
+    assert torch.equal(enc({**obs, **groups}), enc(obs))
+    # the stored indices are what the encoder uses: other neighbours, other features
+    wrong = {**groups, "group/points/0/neighbors": torch.zeros_like(n0)}
+    assert not torch.allclose(enc({**obs, **wrong}), enc(obs))

@@ -113,3 +113,29 @@ def test_point_cloud_policies_train(tmp_path):
         log = train(policy, ds, None, tmp_path / kind, quick_cfg(steps=30, batch_size=16))
         first, last = log["history"][0]["loss"], log["history"][-1]["loss"]
         assert last < first, (kind, first, last)
+
+
+def test_stored_groupings_train_exactly_as_recomputed_ones(tmp_path):
+    from doughlab.policies.batches import with_groupings
+
+    g = torch.Generator().manual_seed(1)
+    n = 48
+    obs = {"points": torch.rand(n, 40, 3, generator=g), "goal": torch.rand(n, 20, 3, generator=g),
+           "tool": torch.rand(n, 7, generator=g)}
+    ds = ArrayDataset(obs, torch.rand(n, 3, generator=g) * 2 - 1)
+    weights = {}
+    for cache in (True, False):
+        torch.manual_seed(0)
+        policy = build_policy("bc", ds, preset="tiny", encoder="pointnet2")
+        log = train(policy, ds, None, tmp_path / str(cache), quick_cfg(steps=6, batch_size=16, cache_grouping=cache))
+        assert ("grouping_seconds" in log) == cache
+        weights[cache] = policy.state_dict()
+    assert all(torch.equal(weights[True][k], weights[False][k]) for k in weights[True])
+    stored = with_groupings(policy, ds)
+    keys = [k for k in stored.obs if k.startswith("group/")]
+    assert keys and all(stored.obs[k].dtype == torch.int32 and len(stored.obs[k]) == n for k in keys)
+    assert torch.equal(stored.obs["points"], ds.obs["points"])
+    # nothing to store: a vector policy, a plain PointNet
+    vec = linear_dataset(20)
+    assert with_groupings(build_policy("bc", vec, preset="tiny"), vec) is vec
+    assert with_groupings(build_policy("bc", ds, preset="tiny", encoder="pointnet"), ds) is ds

@@ -59,4 +59,5 @@ def run(ctx: RunContext) -> None:
                             f"{num(summary.get('inference_ms_per_step'), 3)} ms/step")
 
     run_evaluations(specs, workers=ctx.settings.workers, kind=ctx.executor, address=ctx.address,
+                    batch=ctx.settings.eval_batch,
                     on_record=on_record, on_complete=on_complete)
