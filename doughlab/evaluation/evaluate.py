@@ -235,6 +235,8 @@ def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: in
     """
     from doughlab.parallel import make_executor
 
+    if batch < 1:
+        raise ValueError(f"the evaluation batch must be ≥ 1 episode, got {batch}")
     states = [_EvalState(s) for s in specs]
     jobs: list[tuple[int, EpisodeJob | tuple[EpisodeJob, ...]]] = []
     for i, st in enumerate(states):

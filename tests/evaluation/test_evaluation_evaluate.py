@@ -129,6 +129,9 @@ def test_batched_evaluation_scores_as_one_episode_at_a_time(bc_checkpoint, tmp_p
         assert rb["score"] == pytest.approx(rb["env_normalized_emd"], abs=1e-12)
         xa, xb = (np.load(tmp_path / d / r["final"])["x"] for d, r in (("solo", ra), ("batch", rb)))
         assert np.abs(xa - xb).max() < 1e-3
+    with pytest.raises(ValueError, match="batch must be ≥ 1"):
+        evaluate(bc_checkpoint, tmp_path / "zero", preset="tiny", configs=names, workers=1, batch=0)
+    assert not (tmp_path / "zero").exists()  # refused before anything is written
 
 
 def test_batched_episode_with_a_non_finite_action_fails_alone(bc_checkpoint, monkeypatch):
