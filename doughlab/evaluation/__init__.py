@@ -10,13 +10,13 @@ whole study (``reproduce``).
 """
 
 from doughlab.evaluation.agents import SPECIAL_AGENTS, AgentError, AgentSpec, agent_spec, resolve_checkpoint
+from doughlab.evaluation.episodes import run_episode
 from doughlab.evaluation.evaluate import (
     EvalSpec,
     EvaluationError,
     evaluate,
     load_evaluation,
     pending_configs,
-    run_episode,
     run_evaluations,
     summarize_records,
 )

@@ -151,9 +151,11 @@ def run_episode_batch(jobs: tuple[EpisodeJob, ...]) -> list[dict[str, Any]]:
         a = np.asarray(runner.act_batch(obs), dtype=np.float64).reshape(B, -1)
         act_s += time.perf_counter() - t0
         bad = live & ~np.isfinite(a).all(-1)
-        for i in np.flatnonzero(bad):  # a broken action fails its episode (score NaN), the others go on
-            errors[i] = f"{first.agent.label}: non-finite action {a[i].tolist()} at step {int(steps[i])}"
-            finals[i], live[i] = env.particles()[i], False
+        if bad.any():  # a broken action fails its episode (score NaN), the others go on
+            x = env.particles()
+            for i in np.flatnonzero(bad):
+                errors[i] = f"{first.agent.label}: non-finite action {a[i].tolist()} at step {int(steps[i])}"
+                finals[i], live[i] = x[i], False
         a = np.where(live[:, None] & np.isfinite(a), a, 0.0)
         clipped += live & (np.abs(a).max(-1) > 1.0)
         obs, _, terminated, truncated, info = env.step(np.clip(a, -1.0, 1.0))

@@ -35,7 +35,7 @@ import numpy as np
 
 from doughlab.errors import DoughlabError
 from doughlab.evaluation.agents import AgentSpec, agent_spec
-from doughlab.evaluation.episodes import EpisodeJob, run_episode, run_job  # noqa: F401  (run_episode re-exported)
+from doughlab.evaluation.episodes import EpisodeJob, run_job
 from doughlab.evaluation.subsets import resolve_configs
 from doughlab.io import clean_partials, read_json, save_npz, write_json
 from doughlab.tasks import get_preset

@@ -11,7 +11,7 @@ import pytest
 
 from doughlab.evaluation import AgentError, evaluate, score_final
 from doughlab.evaluation.agents import agent_spec, resolve_checkpoint
-from doughlab.evaluation.evaluate import EpisodeJob, run_episode
+from doughlab.evaluation.episodes import EpisodeJob, run_episode
 from doughlab.evaluation.scoring import initial_cloud, target_cloud
 from doughlab.tasks import get_preset, load_config
 
