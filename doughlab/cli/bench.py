@@ -132,3 +132,45 @@ def env(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
     if "batch1" in result:
         flat["batch1.env_steps_per_s"] = result["batch1"]["env_steps_per_s"]
     print_table("doughlab bench env", flat)
+
+
+@app.command("departures")
+def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
+               variants: str = typer.Option("base,vertical-half,support-pl,episode-2x",
+                                            help="comma-separated variants (the others are paired with base)"),
+               train: int = typer.Option(6, help="training configurations (spread over the 125)"),
+               heldout: int = typer.Option(4, help="held-out configurations (the first N)"),
+               sigmas: str = typer.Option("0.1,0.3", help="comma-separated action-noise standard deviations"),
+               draws: int = typer.Option(2, help="noisy replays per σ and configuration"),
+               workers: int = typer.Option(1, help="processes (one core each)"),
+               seed: int = typer.Option(0, help="seed of the action noise"),
+               json_path: Path = typer.Option(None, "--json", help="write (and resume) the result here")) -> None:
+    """The task's departures from PlasticineLab: expert score and score lost to action noise per variant."""
+    from doughlab.bench.departures import VARIANTS, run_departures_bench
+
+    chosen = tuple(v.strip() for v in variants.split(",") if v.strip())
+    unknown = [v for v in chosen if v not in VARIANTS]
+    if unknown or train < 0 or heldout < 0 or draws < 1 or not chosen:
+        problem = (f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}" if unknown
+                   else "--train and --heldout must be ≥ 0, --draws ≥ 1, and at least one variant given")
+        typer.echo(f"error: {problem}", err=True)
+        raise typer.Exit(2)
+    try:
+        noise = tuple(float(s) for s in sigmas.split(","))
+    except ValueError:
+        typer.echo(f"error: --sigmas must be comma-separated numbers, got {sigmas!r}", err=True)
+        raise typer.Exit(2) from None
+
+    def show(row: dict) -> None:
+        lost = ", ".join(f"σ {s}: {row['score'] - sum(v) / len(v):+.3f}" for s, v in row["noisy_scores"].items())
+        Console().print(f"{row['variant']} {row['config']}: expert {row['score']:.3f} (warm start "
+                        f"{row['warm_start_score']:.3f}); lost to noise {lost}")
+
+    result = run_departures_bench(preset.value, chosen, train, heldout, noise, draws, workers, seed, json_path, show)
+    for name, row in result["variants"].items():
+        flat = {k: v for k, v in row.items() if not isinstance(v, dict | type(None))}
+        flat.update({f"lost σ={s}": v for s, v in row["score_lost_to_noise"].items()})
+        if row["expert_score_vs_base"]:
+            d = row["expert_score_vs_base"]
+            flat["expert − base [95 % CI]"] = f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]"
+        print_table(f"doughlab bench departures: {name}", flat)

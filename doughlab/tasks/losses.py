@@ -46,7 +46,7 @@ class TorchTarget:
         p = get_preset(preset)
         particles = torch.tensor(target_particles(config, p.n_particles), dtype=dtype, device=device)
         mass = grid_mass(particles[None].cpu(), 1.0 / p.n_particles, p.sim_config(device="cpu"))[0]
-        sdf = torch.tensor(support_sdf(mass.double().numpy(), p.dx), dtype=dtype, device=device)
+        sdf = torch.tensor(support_sdf(mass.double().numpy(), p.dx, p.support_threshold), dtype=dtype, device=device)
         return cls(particles, mass.to(device), sdf)
 
 

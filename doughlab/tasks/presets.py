@@ -33,6 +33,13 @@ class LossWeights:
     contact: float = 1.0
 
 
+SUPPORT_THRESHOLD = 1e-6
+"""Default fraction of the target's grid mass above which a node is in the target's support (SDF = 0).
+PL uses an absolute 1e-4 with its total mass ~0.6, i.e. ≈ 1.7e-4 of the mass: a lower threshold leaves
+the target's own SDF loss ~1e-7 instead of ~1e-4 (the support is then the B-spline footprint of the
+target particles, one cell wider). ``doughlab bench departures`` measures both."""
+
+
 @dataclass(frozen=True)
 class Preset:
     """One resolution of the task.
@@ -41,7 +48,10 @@ class Preset:
     n_particles: dough particles (fixed for every volume, as in PL); n_obs / n_goal: points in the
     observation's partial cloud and goal cloud; emd_samples: subsample size of the EMD metric;
     bound: boundary band (cells); opt_softness / env_softness: roller contact softness for trajectory
-    optimisation and for the env; weights: loss weights.
+    optimisation and for the env; weights: loss weights; roll_per_episode / vertical_per_episode: the
+    per-episode roll path and vertical travel (PL units) of full-scale actions; support_threshold: the
+    target support's share of the target's grid mass (:data:`SUPPORT_THRESHOLD`). The last three are the
+    task's departures from PL that ``doughlab bench departures`` varies; validated on construction.
     """
 
     name: str
@@ -59,6 +69,19 @@ class Preset:
     env_softness: float = 0.0
     weights: LossWeights = LossWeights()
     description: str = ""
+    roll_per_episode: float = ROLL_PER_EPISODE
+    vertical_per_episode: float = VERTICAL_PER_EPISODE
+    support_threshold: float = SUPPORT_THRESHOLD
+
+    def __post_init__(self) -> None:
+        for name in ("dx", "dt", "roll_per_episode", "vertical_per_episode"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"preset {self.name}: {name} must be a positive number, got {value}")
+        if not 0 < self.support_threshold < 1:
+            raise ValueError(f"preset {self.name}: support_threshold must lie in (0, 1), got {self.support_threshold}")
+        if self.substeps < 1 or self.horizon < 1:
+            raise ValueError(f"preset {self.name}: substeps and horizon must be ≥ 1")
 
     # ------------------------------------------------------------------ derived
     @property
@@ -94,7 +117,7 @@ class Preset:
     def action_scale(self) -> tuple[float, float, float]:
         """Per-env-step displacement of an action of 1: (roll length, yaw rad, vertical length)."""
         T = self.horizon
-        return (ROLL_PER_EPISODE / T, YAW_PER_EPISODE / T, VERTICAL_PER_EPISODE / T)
+        return (self.roll_per_episode / T, YAW_PER_EPISODE / T, self.vertical_per_episode / T)
 
     def sim_config(self, device: str | None = None, dtype: str | None = None):
         """The :class:`doughlab.sim.SimConfig` of this preset (physics per DESIGN §3)."""
@@ -107,8 +130,13 @@ class Preset:
         return replace(self, **changes)
 
     def summary(self) -> dict[str, Any]:
-        """Table row: sizes, time step and derived numbers."""
-        return {"name": self.name, "grid": list(self.grid), "cells": self.n_cells, "dx": self.dx,
+        """Table row: sizes, time step and derived numbers (the demonstrations' fingerprint hashes it).
+
+        The per-episode budgets enter through ``action_scale``; ``support_threshold`` appears only when it
+        differs from the default, so stores made before it existed keep their fingerprints.
+        """
+        extra = {} if self.support_threshold == SUPPORT_THRESHOLD else {"support_threshold": self.support_threshold}
+        return {**extra, "name": self.name, "grid": list(self.grid), "cells": self.n_cells, "dx": self.dx,
                 "particles": self.n_particles, "dt": self.dt, "substeps": self.substeps,
                 "horizon": self.horizon, "substeps_per_episode": self.substeps * self.horizon,
                 "episode_time_s": self.episode_time, "action_scale": list(self.action_scale),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from doughlab.tasks.configs import DISC_THICKNESS, TaskConfig
-from doughlab.tasks.presets import Preset, get_preset
+from doughlab.tasks.presets import SUPPORT_THRESHOLD, Preset, get_preset
 
 FLOOR_CLEARANCE = 1e-4
 """The dough sphere's lowest particle sits this far above the floor."""
@@ -70,8 +70,9 @@ class Target:
     """The goal of one configuration at one preset.
 
     particles (N,3); mass: grid mass of the particles with total mass 1, (nx,ny,nz); sdf: distance
-    (PL units) of every grid node to the target's mass support (nodes with mass > SUPPORT_THRESHOLD),
-    0 on it (nx,ny,nz) — PlasticineLab's definition, so the target itself has zero SDF loss.
+    (PL units) of every grid node to the target's mass support (nodes with more than the preset's
+    ``support_threshold`` of the mass), 0 on it (nx,ny,nz) — PlasticineLab's definition, so the target
+    itself has zero SDF loss.
     """
 
     particles: np.ndarray
@@ -89,12 +90,6 @@ def grid_mass_np(x: np.ndarray, preset: Preset, total_mass: float = 1.0) -> np.n
     return grid_mass(xt, total_mass / len(xt[0]), preset.sim_config(device="cpu", dtype="float64"))[0].numpy()
 
 
-SUPPORT_THRESHOLD = 1e-6
-"""Grid nodes holding more than this fraction of the target's mass form its support (SDF = 0). PL uses
-an absolute 1e-4 with its total mass ~0.6; a lower threshold leaves the target's own SDF loss ~1e-7
-instead of ~1e-4 (the support is then the B-spline footprint of the target particles)."""
-
-
 def support_sdf(mass: np.ndarray, dx: float, threshold: float = SUPPORT_THRESHOLD) -> np.ndarray:
     """Euclidean distance (PL units) from each node to the nearest node with mass > threshold·Σmass."""
     from scipy.ndimage import distance_transform_edt
@@ -110,4 +105,4 @@ def make_target(config: TaskConfig, preset: str | Preset) -> Target:
     p = get_preset(preset)
     particles = target_particles(config, p.n_particles)
     mass = grid_mass_np(particles, p)
-    return Target(particles=particles, mass=mass, sdf=support_sdf(mass, p.dx))
+    return Target(particles=particles, mass=mass, sdf=support_sdf(mass, p.dx, p.support_threshold))
