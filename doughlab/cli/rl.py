@@ -34,6 +34,7 @@ def sac(
     device: str = typer.Option("", help="torch device of the networks (default: preset's; cpu | cuda | auto)"),
     env_device: str = typer.Option("", help="simulator device of every env (default: cpu)"),
     threads: int = typer.Option(1, help="torch threads per process"),
+    reward: str = typer.Option("step", help="training reward: step (L(t−1) − L(t)) | pl (PlasticineLab's L(0) − L(t))"),
 ) -> None:
     """Train the SAC baseline on random training configurations; evaluate on held-out ones; resumable."""
     from doughlab.rl import BufferTooLargeError, RunConfigError, train_sac
@@ -42,7 +43,7 @@ def sac(
                  "obs_points": None if obs_points < 0 else obs_points, "obs_goal": None if obs_goal < 0 else obs_goal,
                  "batch_size": batch_size or None, "eval_every": None if eval_every < 0 else eval_every,
                  "ckpt_every": None if ckpt_every < 0 else ckpt_every, "device": device or None,
-                 "env_device": env_device or None, "torch_threads": threads}
+                 "env_device": env_device or None, "torch_threads": threads, "reward": reward}
     try:
         path = train_sac(preset.value, steps=steps or None, seed=seed, out=out, n_envs=n_envs or None,
                          encoder=encoder.value, resume=resume, progress=progress, log=typer.echo, **overrides)

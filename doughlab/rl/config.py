@@ -16,6 +16,7 @@ from typing import Any
 
 from doughlab.policies.encoders import EncoderConfig
 from doughlab.policies.presets import encoder_config
+from doughlab.tasks.env import REWARDS
 
 PRESETS = ("tiny", "quick", "paper")
 ENCODERS = ("pointnet2", "pointnet")
@@ -49,7 +50,8 @@ class SACConfig:
     (``float32`` or ``float16``: half the memory, 1e-3 relative rounding); eval_every/ckpt_every:
     environment steps between held-out evaluations / checkpoints; eval_configs: how many of the 10
     held-out configurations each evaluation runs (0 = all); torch_threads: per process; device: of the
-    networks (``auto``: CUDA if present); env_device: of each env's simulator.
+    networks (``auto``: CUDA if present); env_device: of each env's simulator; reward: the training envs'
+    reward, ``step`` (L(t−1) − L(t)) or PlasticineLab's ``pl`` (L(0) − L(t); :mod:`doughlab.tasks.env`).
     """
 
     preset: str = "quick"
@@ -79,6 +81,7 @@ class SACConfig:
     torch_threads: int = 1
     device: str = "cpu"
     env_device: str = "cpu"
+    reward: str = "step"
 
     def validate(self) -> SACConfig:
         """Raise ValueError naming the first bad field."""
@@ -105,6 +108,7 @@ class SACConfig:
             ("ckpt_every", self.ckpt_every >= 0, "must be ≥ 0 (0 = only at the end)"),
             ("keep_checkpoints", self.keep_checkpoints >= 1, "must be ≥ 1"),
             ("torch_threads", self.torch_threads >= 1, "must be ≥ 1"),
+            ("reward", self.reward in REWARDS, f"must be one of {list(REWARDS)}"),
         ]
         for name, ok, why in checks:
             if not ok:

@@ -47,10 +47,10 @@ def make_train_vec_env(cfg: SACConfig):
 
         torch.set_num_threads(cfg.torch_threads)
         venv = BatchedRollDoughVecEnv(cfg.n_envs, cfg.preset, cfg.obs_points, cfg.obs_goal, split="train",
-                                      device=cfg.env_device)
+                                      device=cfg.env_device, reward=cfg.reward)
         return VecMonitor(venv, info_keywords=("normalized_emd",))
     fn = functools.partial(make_env, cfg.preset, "train", cfg.obs_points, cfg.obs_goal, cfg.torch_threads,
-                           device=cfg.env_device)
+                           device=cfg.env_device, reward=cfg.reward)
     fns = [fn] * cfg.n_envs
     if cfg.vec_env == "subproc" and cfg.n_envs > 1:
         venv = SubprocVecEnv(fns, start_method="forkserver")

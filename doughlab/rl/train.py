@@ -97,7 +97,7 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
                 if latest and (out / "train_log.json").is_file() else [])
     venv = make_train_vec_env(cfg)
     eval_env = make_env(cfg.preset, "heldout", cfg.obs_points, cfg.obs_goal, cfg.torch_threads,
-                        device=cfg.env_device)
+                        device=cfg.env_device, reward=cfg.reward)
     try:
         if latest is not None:
             model = SAC.load(latest["model_path"], env=venv, device=cfg.device)
@@ -200,6 +200,8 @@ def _prepare_run_dir(out: Path, cfg: SACConfig, resume: bool) -> dict[str, Any] 
     if path.is_file():
         saved = json.loads(path.read_text())
         new = json.loads(json.dumps(cfg.to_dict()))
+        # a field added after the run was made compares as its default (e.g. ``reward``)
+        saved = {**json.loads(json.dumps(SACConfig(preset=cfg.preset).to_dict())), **saved}
         diff = sorted(k for k in set(saved) | set(new) if saved.get(k) != new.get(k) and k not in RESUMABLE_CHANGES)
         if diff and latest is not None:
             detail = "; ".join(f"{k}: {saved.get(k)!r} → {new.get(k)!r}" for k in diff)

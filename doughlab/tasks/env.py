@@ -7,11 +7,13 @@ oblique camera sees it (z-buffer visible surface, resampled to n_obs with the en
 heading, yaw, vertical), scaled by the preset's ``action_scale``; NaN or out-of-range actions raise
 ValueError.
 
-Reward r_t = loss(s_{t−1}) − loss(s_t), the decrease of the task loss (:mod:`doughlab.tasks.losses`,
-hard roller contact: softness 0). The episode truncates after the preset's horizon T. ``info`` holds
-the loss terms (``loss``, ``density_loss``, ``sdf_loss``, ``contact_loss``), ``step`` and, at the last
-step (or every step with ``info_emd_every_step=True``; exact EMD costs ~0.1 s), ``emd`` =
-D(P_t, P_g) and ``normalized_emd``. If the simulation fails (SimulationError) the episode terminates
+Reward (``reward="step"``, the default) r_t = loss(s_{t−1}) − loss(s_t), the decrease of the task loss
+(:mod:`doughlab.tasks.losses`, hard roller contact: softness 0); its episode return is L(0) − L(T).
+``reward="pl"`` is PlasticineLab's, r_t = loss(s_0) − loss(s_t), whose return rewards every step's
+progress (T·L(0) − Σₜ L(t)). Only SAC uses the reward. The episode truncates after the preset's
+horizon T. ``info`` holds the loss terms (``loss``, ``density_loss``, ``sdf_loss``, ``contact_loss``),
+``step`` and, at the last step (or every step with ``info_emd_every_step=True``; exact EMD costs
+~0.1 s), ``emd`` = D(P_t, P_g) and ``normalized_emd``. If the simulation fails (SimulationError) the episode terminates
 with reward 0 and ``info["sim_error"]`` holding the message.
 """
 
@@ -52,6 +54,17 @@ class EnvState:
     config: TaskConfig
     d0: float | None
     rng_state: dict
+    start_loss: float = 0.0
+
+
+REWARDS = ("step", "pl")
+"""Reward definitions: ``step`` L(t−1) − L(t) (this project's), ``pl`` L(0) − L(t) (PlasticineLab's)."""
+
+
+def check_reward(reward: str) -> str:
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
+    return reward
 
 
 def env_spaces(preset: str | Preset) -> tuple[spaces.Dict, spaces.Box]:
@@ -80,12 +93,14 @@ class RollDoughEnv(gym.Env):
 
     def __init__(self, preset: str | Preset = "quick", config: TaskConfig | str | dict | None = None,
                  split: str = "train", render_mode: str | None = None, device: str | None = "cpu",
-                 info_emd_every_step: bool = False, softness: float | None = None, render_size: int = 256):
+                 info_emd_every_step: bool = False, softness: float | None = None, render_size: int = 256,
+                 reward: str = "step"):
         from doughlab.sim import MPMSim, default_device
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.preset = get_preset(preset)
+        self.reward = check_reward(reward)
         self.render_mode = render_mode
         self.render_size = int(render_size)
         self.info_emd_every_step = bool(info_emd_every_step)
@@ -168,7 +183,7 @@ class RollDoughEnv(gym.Env):
         self._d0 = None
         x = self._positions()
         terms = self._terms(x)
-        self._last_loss = terms["loss"]
+        self._last_loss = self._start_loss = terms["loss"]
         info = {**terms, "step": 0, "config": cfg.name}
         if self.info_emd_every_step:
             info.update(self._emd_info(x))
@@ -200,7 +215,7 @@ class RollDoughEnv(gym.Env):
         self.t += 1
         x = self._positions()
         terms = self._terms(x)
-        reward = self._last_loss - terms["loss"]
+        reward = (self._last_loss if self.reward == "step" else self._start_loss) - terms["loss"]
         self._last_loss = terms["loss"]
         truncated = self.t >= self.preset.horizon
         info.update(terms, step=self.t)
@@ -223,7 +238,7 @@ class RollDoughEnv(gym.Env):
             raise RuntimeError("call reset() before get_state()")
         return EnvState(self.sim.get_state(), self.center.clone(), self.yaw.clone(), self.roll.clone(),
                         self.t, self._last_loss, self.config, self._d0,
-                        copy.deepcopy(self.np_random.bit_generator.state))
+                        copy.deepcopy(self.np_random.bit_generator.state), self._start_loss)
 
     def set_state(self, state: EnvState) -> None:
         """Restore a state from :meth:`get_state` (same preset); later steps reproduce exactly."""
@@ -232,7 +247,7 @@ class RollDoughEnv(gym.Env):
         self.sim.set_state(state.sim_state)
         self.sim.steps_taken = state.t
         self.center, self.yaw, self.roll = state.center.clone(), state.yaw.clone(), state.roll.clone()
-        self.t, self._last_loss, self._d0 = state.t, state.last_loss, state.d0
+        self.t, self._last_loss, self._d0, self._start_loss = state.t, state.last_loss, state.d0, state.start_loss
         self.np_random.bit_generator.state = copy.deepcopy(state.rng_state)
 
     # ------------------------------------------------------------------ extras

@@ -33,7 +33,7 @@ from gymnasium.vector.utils import batch_space
 
 from doughlab.tasks.camera import Camera, partial_point_cloud, particle_spacing
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, configs_for_split, load_config
-from doughlab.tasks.env import env_spaces
+from doughlab.tasks.env import check_reward, env_spaces
 from doughlab.tasks.losses import TorchTarget, roller_spec, state_loss
 from doughlab.tasks.metric import emd, subsample_indices
 from doughlab.tasks.presets import Preset, get_preset
@@ -56,7 +56,7 @@ class RollDoughVectorEnv(VectorEnv):
     def __init__(self, num_envs: int = 1, preset: str | Preset = "quick", config: TaskConfig | str | dict | None = None,
                  split: str = "train", device: str | None = "cpu", info_emd_every_step: bool = False,
                  softness: float | None = None, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, reward: str = "step"):
         from doughlab.sim import MPMSim, default_device
 
         if int(num_envs) != num_envs or num_envs < 1:
@@ -71,6 +71,7 @@ class RollDoughVectorEnv(VectorEnv):
         self.render_mode = None
         self.num_envs = B = int(num_envs)
         self.preset = p = get_preset(preset)
+        self.reward = check_reward(reward)
         self.info_emd_every_step = bool(info_emd_every_step)
         self.fixed_config = load_config(config) if config is not None else None
         self.split = split
@@ -92,6 +93,7 @@ class RollDoughVectorEnv(VectorEnv):
         self.roll = torch.zeros(B, dtype=dt, device=dev)
         self.t = np.zeros(B, dtype=np.int64)
         self._last_loss = np.zeros(B)
+        self._start_loss = np.zeros(B)
         self.scene_configs: list[TaskConfig | None] = [None] * B
         self._rngs: list[np.random.Generator | None] = [None] * B
         self._x0: list[np.ndarray] = [np.zeros(0)] * B
@@ -205,7 +207,7 @@ class RollDoughVectorEnv(VectorEnv):
     def _reset_infos(self, scenes: np.ndarray, x: torch.Tensor, terms: dict[str, np.ndarray]) -> list[dict]:
         infos = []
         for i in scenes:
-            self._last_loss[i] = terms["loss"][i]
+            self._last_loss[i] = self._start_loss[i] = terms["loss"][i]
             info = {**{k: float(v[i]) for k, v in terms.items()}, "step": 0, "config": self.scene_configs[i].name}
             if self.info_emd_every_step:
                 info.update(self._emd_info(i, x[i].cpu().numpy()))
@@ -281,7 +283,8 @@ class RollDoughVectorEnv(VectorEnv):
         self.steps += 1
         x = self.sim.positions()
         terms = self._terms(x)
-        rewards = np.where(stepped, self._last_loss - terms["loss"], 0.0)
+        base = self._last_loss if self.reward == "step" else self._start_loss
+        rewards = np.where(stepped, base - terms["loss"], 0.0)
         self._last_loss = np.where(stepped, terms["loss"], self._last_loss)
         terminated = failed.copy()
         truncated = stepped & (self.t >= p.horizon)
@@ -289,7 +292,7 @@ class RollDoughVectorEnv(VectorEnv):
         x_np = x.cpu().numpy()
         for i in range(B):
             if resetting[i]:
-                self._last_loss[i] = terms["loss"][i]
+                self._last_loss[i] = self._start_loss[i] = terms["loss"][i]
                 info = {**{k: float(v[i]) for k, v in terms.items()}, "step": 0, "config": self.scene_configs[i].name}
                 if self.info_emd_every_step:
                     info.update(self._emd_info(i, x_np[i]))

@@ -82,6 +82,13 @@ def test_resume_and_settings_check(run):
         train_sac("tiny", out=out, progress=False, log=logs.append, **{**SHORT, "batch_size": 32})
     with pytest.raises(RunConfigError, match="already holds"):
         train_sac("tiny", out=out, progress=False, log=logs.append, resume=False, **SHORT)
+    with pytest.raises(RunConfigError, match="reward: 'step' → 'pl'"):
+        train_sac("tiny", out=out, progress=False, log=logs.append, **{**SHORT, "reward": "pl"})
+    # a run saved before a field existed resumes: the missing field compares as its default
+    saved = json.loads((out / "config.json").read_text())
+    saved.pop("reward")
+    (out / "config.json").write_text(json.dumps(saved))
+    assert train_sac("tiny", out=out, progress=False, log=logs.append, **SHORT) == ckpt
     # more steps: continues from step 1000 with the saved replay buffer
     before = load_sac_policy(ckpt).state_dict()
     train_sac("tiny", out=out, progress=False, log=logs.append, **{**SHORT, "steps": 1060})

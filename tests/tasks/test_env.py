@@ -157,3 +157,21 @@ def test_roller_cannot_be_driven_through_the_floor():
         obs, *_ = env.step(np.array([1.0, 0.0, -1.0], dtype=np.float32))
     assert obs["tool"][1] == pytest.approx(ROLLER_RADIUS, abs=1e-6)
     assert np.isfinite(env.particles()).all() and (env.particles()[:, 1] > -0.05).all()
+
+
+def test_plasticinelab_reward_is_start_loss_minus_loss():
+    cfg = "train-062"
+    step, pl = RollDoughEnv(preset="tiny", reward="step"), RollDoughEnv(preset="tiny", reward="pl")
+    _, i0 = step.reset(seed=3, options={"config": cfg})
+    pl.reset(seed=3, options={"config": cfg})
+    acts = T.scripted_actions(T.load_config(cfg), T.get_preset("tiny"))
+    cumulative = 0.0
+    for a in acts:
+        _, r_step, *_ = step.step(a)
+        _, r_pl, *_, info_pl = pl.step(a)
+        cumulative += r_step
+        assert r_pl == pytest.approx(cumulative, rel=1e-6, abs=1e-9)  # L(0) − L(t) = Σ_{s≤t} (L(s−1) − L(s))
+        assert r_pl == pytest.approx(i0["loss"] - info_pl["loss"], rel=1e-6, abs=1e-9)
+    assert abs(cumulative) > 1e-3  # the scripted plan changes the loss, so the two rewards differ
+    with pytest.raises(ValueError, match="reward must be one of"):
+        RollDoughEnv(preset="tiny", reward="final")

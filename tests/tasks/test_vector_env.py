@@ -118,3 +118,20 @@ def test_bad_input_is_refused():
         venv.reset(options={"configs": _configs(3)})
     with pytest.raises(ValueError, match="num_envs"):
         RollDoughVectorEnv(0, PRESET)
+
+
+def test_plasticinelab_reward_matches_single_envs():
+    names = _configs(2)
+    venv = RollDoughVectorEnv(2, PRESET, reward="pl")
+    singles = [RollDoughEnv(preset=PRESET, reward="pl") for _ in names]
+    venv.reset(seed=5, options={"configs": names})
+    for i, (e, c) in enumerate(zip(singles, names, strict=True)):
+        e.reset(seed=5 + i, options={"config": c})
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        a = rng.uniform(-1, 1, (2, 3)).astype(np.float32)
+        _, rewards, *_ = venv.step(a)
+        expected = [e.step(a[i])[1] for i, e in enumerate(singles)]
+        np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="reward must be one of"):
+        RollDoughVectorEnv(1, PRESET, reward="bogus")
