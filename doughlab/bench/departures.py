@@ -4,8 +4,9 @@ Each variant is the preset with one setting moved to (or toward) PlasticineLab's
 each variant and configuration the expert (the preset's settings) optimises the plan from the scripted
 warm start; the plan is then replayed open loop ``draws`` times with Gaussian noise of standard deviation
 σ added to every action component (clipped to [−1, 1]). The expert's score says what the variant does to
-the demonstrations; the score lost under noise says what a learner's small action error costs in it (the
-learners' errors are of that size: BC's validation action RMSE at ``quick`` is 0.2–0.3).
+the demonstrations; the score lost under noise says what a learner's small action error costs in it
+(σ = 0.1 and 0.3 bracket BC's: its final training loss at ``quick``, an MSE of ≈ 0.04 in normalised units,
+is an RMSE of ≈ 0.2 in action units). Every variant gets the same noise draws for a configuration.
 
 Work items run in ``workers`` processes; the JSON at ``json_path`` is rewritten after every item and
 finished items are skipped when the same command runs again, so an interrupted run resumes.

@@ -43,7 +43,7 @@ ENV_ID = "doughlab/RollDough-v0"
 @dataclass
 class EnvState:
     """Everything needed to restore an env exactly: simulator state, roller kinematics, step count,
-    last loss, configuration, EMD reference and the observation RNG state."""
+    last loss, configuration, EMD reference, the observation RNG state and the episode's first loss."""
 
     sim_state: Any
     center: torch.Tensor

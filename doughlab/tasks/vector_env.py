@@ -46,7 +46,7 @@ PHASES = ("simulation", "observation", "loss", "emd", "reset")
 class RollDoughVectorEnv(VectorEnv):
     """B rolling-task scenes in one batched simulator (see module docstring).
 
-    num_envs: B; preset, config, split, device, info_emd_every_step, softness: as for
+    num_envs: B; preset, config, split, device, info_emd_every_step, softness, reward: as for
     :class:`~doughlab.tasks.env.RollDoughEnv` (``config`` fixes every scene's configuration; otherwise each
     scene's reset draws one from ``split`` with the scene's RNG); autoreset_mode: an ``AutoresetMode`` or
     its value (``"NextStep"``, ``"SameStep"``). ``reset(options={"configs": [...]})`` gives one
