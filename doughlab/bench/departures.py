@@ -113,7 +113,7 @@ def summarize(rows: list[dict]) -> dict[str, dict]:
 
 
 def run_departures_bench(preset: str = "quick", variants: tuple[str, ...] = tuple(VARIANTS), train: int = 6,
-                         heldout: int = 4, sigmas: tuple[float, ...] = NOISE_SIGMAS, draws: int = 2,
+                         heldout: int = 4, sigmas: tuple[float, ...] = NOISE_SIGMAS, draws: int = 4,
                          workers: int = 1, seed: int = 0, json_path: str | Path | None = None,
                          progress: Callable[[dict], None] | None = None) -> dict:
     """Expert score and noise sensitivity per variant over ``train`` training configurations (spread over

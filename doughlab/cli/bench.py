@@ -141,7 +141,7 @@ def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
                train: int = typer.Option(6, help="training configurations (spread over the 125)"),
                heldout: int = typer.Option(4, help="held-out configurations (the first N)"),
                sigmas: str = typer.Option("0.1,0.3", help="comma-separated action-noise standard deviations"),
-               draws: int = typer.Option(2, help="noisy replays per σ and configuration"),
+               draws: int = typer.Option(4, help="noisy replays per σ and configuration"),
                workers: int = typer.Option(1, help="processes (one core each)"),
                seed: int = typer.Option(0, help="seed of the action noise"),
                json_path: Path = typer.Option(None, "--json", help="write (and resume) the result here")) -> None:
