@@ -35,8 +35,8 @@ VARIANTS: dict[str, tuple[str, Callable[[Preset], dict[str, Any]]]] = {
     "vertical-half": ("half the vertical travel per episode (0.3 instead of 0.6; PL's 0.05 would not reach "
                       "the disc from the canonical start)",
                       lambda p: {"vertical_per_episode": 0.5 * p.vertical_per_episode}),
-    "support-pl": ("PL's target support (nodes above ≈1.7e-4 of the mass instead of 1e-6: a zero-SDF zone one "
-                   "cell narrower)", lambda p: {"support_threshold": PL_SUPPORT_SHARE}),
+    "support-pl": ("PL's target support (nodes above ≈1.7e-4 of the mass instead of 1e-6: a smaller zero-SDF "
+                   "zone)", lambda p: {"support_threshold": PL_SUPPORT_SHARE}),
     "episode-2x": ("twice the simulated time per env step (substeps ×2): roll, yaw and vertical speeds halved, "
                    "PL's episode time", lambda p: {"substeps": 2 * p.substeps}),
 }

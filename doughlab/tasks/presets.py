@@ -37,7 +37,8 @@ SUPPORT_THRESHOLD = 1e-6
 """Default fraction of the target's grid mass above which a node is in the target's support (SDF = 0).
 PL uses an absolute 1e-4 with its total mass ~0.6, i.e. ≈ 1.7e-4 of the mass: a lower threshold leaves
 the target's own SDF loss ~1e-7 instead of ~1e-4 (the support is then the B-spline footprint of the
-target particles, one cell wider). ``doughlab bench departures`` measures both."""
+target particles: 326 zero-SDF nodes against 256, mean of ten ``quick`` configurations). ``doughlab bench
+departures`` measures both."""
 
 
 @dataclass(frozen=True)
