@@ -28,6 +28,8 @@ def evaluate_cmd(
     workers: int = typer.Option(2, help="parallel worker processes"),
     batch: int = typer.Option(5, help="a trained policy's episodes stepped together in one batched simulator "
                                       "(1: one at a time)"),
+    rollouts: int = typer.Option(1, help="episodes per configuration, seeds SEED, SEED+1, …; their mean is the "
+                                         "configuration's score (OUT/rollout-<r>/, OUT/rollouts.json)"),
     executor: str = typer.Option("local", help="local | ray"),
     address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
     demos: Path = typer.Option(None, help="expert only: a demo store whose plans are replayed where they match"),
@@ -41,12 +43,16 @@ def evaluate_cmd(
     try:
         summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
                            videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos,
-                           batch=batch)
+                           batch=batch, rollouts=rollouts)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
+    if rollouts > 1:
+        means = summary["rollout_means"]
+        typer.echo(f"{summary['label']}: {rollouts} rollouts per configuration (rollout means {min(means):.3f} to "
+                   f"{max(means):.3f}; per-configuration std {summary['per_config_std_mean']:.3f} on average)")
     typer.echo(f"{summary['label']} on {summary['n']} {split} configurations ({preset.value}): normalized EMD "
                f"{summary['score_mean']:.3f} ± {summary['score_std']:.3f} (min {summary['score_min']:.3f}, max "
                f"{summary['score_max']:.3f}), {summary['inference_ms_per_step']:.2f} ms/step; "

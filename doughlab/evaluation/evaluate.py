@@ -276,17 +276,62 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
              episodes: int | None = None, configs: Sequence[str] | None = None, seed: int = 0, videos: int = 3,
              workers: int | None = 2, executor: str = "local", address: str | None = None,
              expert_settings: Any = None, plan_cache: str | Path | None = None,
-             on_record: Callable[[EvalSpec, dict, dict], None] | None = None, batch: int = 1) -> dict[str, Any]:
+             on_record: Callable[[EvalSpec, dict, dict], None] | None = None, batch: int = 1,
+             rollouts: int = 1) -> dict[str, Any]:
     """Evaluate one policy (checkpoint dir or ``expert``/``scripted``/``noop``/``oracle``) on a split.
 
     episodes: evaluate a spread of this many configurations (:mod:`doughlab.evaluation.subsets`; default
     all); configs: explicit canonical names instead. Returns the summary (``score_mean``, ``score_std``,
     ``n``, ``inference_ms_per_step``, ...) also written to ``out/summary.json``. ``batch``: as for
-    :func:`run_evaluations`.
+    :func:`run_evaluations`. ``rollouts`` R > 1: R evaluations with seeds ``seed``, ``seed + 1``, … in
+    ``out/rollout-<r>/`` (one pool, each resumable; videos of the first only), combined by
+    :func:`combine_rollouts` into ``out/rollouts.json``, which is returned.
     """
+    if int(rollouts) != rollouts or rollouts < 1:
+        raise ValueError(f"rollouts must be a positive integer, got {rollouts!r}")
+    out = Path(out)
+    marker = "eval.json" if rollouts > 1 else "rollouts.json"
+    if (out / marker).is_file():
+        held = "a single evaluation" if rollouts > 1 else "an evaluation of several rollouts"
+        raise EvaluationError(f"{out} holds {held}; use another --out or the same --rollouts")
     spec_agent = policy if isinstance(policy, AgentSpec) else agent_spec(policy, expert_settings, plan_cache)
     names = [c.name for c in resolve_configs(split, episodes, configs)]
-    spec = EvalSpec(out=Path(out), agent=spec_agent, preset=preset, split=split, configs=names, seed=seed,
-                    videos=videos)
-    return run_evaluations([spec], workers=workers, kind=executor, address=address, on_record=on_record,
-                           batch=batch)[0]
+    specs = [EvalSpec(out=out if rollouts == 1 else out / f"rollout-{r}", agent=spec_agent, preset=preset,
+                      split=split, configs=names, seed=seed + r, videos=videos if r == 0 else 0)
+             for r in range(rollouts)]
+    summaries = run_evaluations(specs, workers=workers, kind=executor, address=address, on_record=on_record,
+                                batch=batch)
+    return summaries[0] if rollouts == 1 else combine_rollouts(out, specs)
+
+
+def combine_rollouts(out: str | Path, specs: Sequence[EvalSpec]) -> dict[str, Any]:
+    """Per-configuration mean and std over complete evaluations of the same configurations (one per seed),
+    written to ``out/rollouts.json``.
+
+    Scores are floored at −1 (:mod:`doughlab.evaluation.stats`) before averaging; a failed episode is left out
+    of its configuration's mean. ``score_mean``/``score_std``: over configurations of their means;
+    ``rollout_means``: each evaluation's mean; ``per_config_std_mean``: the inference/observation noise of one
+    rollout, averaged over configurations.
+    """
+    from doughlab.evaluation.stats import floored
+
+    names = list(specs[0].configs)
+    records = [{r["config"]: r for r in load_evaluation(s.out)[0]} for s in specs]
+    raw = np.array([[records[k][c]["score"] if records[k][c].get("score") is not None else math.nan for c in names]
+                    for k in range(len(specs))], dtype=float)  # (R, C)
+    scores = floored(raw)  # NaN (a failed episode) kept
+    means = np.nanmean(scores, axis=0)
+    summary = {"label": specs[0].agent.label, "preset": specs[0].preset, "split": specs[0].split,
+               "rollouts": len(specs), "seeds": [s.seed for s in specs], "n": len(names),
+               "n_failed": int(np.isnan(scores).sum()),
+               "score_mean": float(np.nanmean(means)), "score_std": float(np.nanstd(means)),
+               "score_min": float(np.nanmin(means)), "score_max": float(np.nanmax(means)),
+               "rollout_means": [float(np.nanmean(row)) for row in scores],
+               "per_config_std_mean": float(np.nanmean(np.nanstd(scores, axis=0))),
+               "inference_ms_per_step": float(np.nanmean([r.get("inference_ms_per_step", math.nan)
+                                                          for rec in records for r in rec.values()])),
+               "per_config": {c: {"mean": float(means[j]), "scores": scores[:, j].tolist()}
+                              for j, c in enumerate(names)},
+               "evaluations": [str(Path(s.out).relative_to(out)) for s in specs]}
+    write_json(Path(out) / "rollouts.json", summary)
+    return summary

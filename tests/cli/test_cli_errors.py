@@ -126,3 +126,11 @@ def test_every_project_error_type_is_one_line(cls):
 
     res = CliRunner().invoke(bug, ["boom"])
     assert res.exit_code == 1 and isinstance(res.exception, KeyError)  # a bug keeps its traceback
+
+
+def test_bad_rollouts_and_sac_reward_are_one_line(tmp_path):
+    _assert_one_line(_invoke(["evaluate", "--policy", "noop", "--preset", "tiny", "--out", str(tmp_path / "e"),
+                              "--rollouts", "0"]), "rollouts must be a positive integer")
+    assert not (tmp_path / "e").exists()  # refused before anything is written
+    _assert_one_line(_invoke(["train", "sac", "--preset", "tiny", "--out", str(tmp_path / "s"), "--reward", "final"]),
+                     "reward")

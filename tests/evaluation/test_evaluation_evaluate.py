@@ -153,3 +153,24 @@ def test_batched_episode_with_a_non_finite_action_fails_alone(bc_checkpoint, mon
     assert np.isnan(recs[1]["score"]) and "non-finite action" in recs[1]["sim_error"] and recs[1]["steps"] == 2
     assert np.isfinite(recs[0]["score"]) and recs[0]["sim_error"] is None
     assert recs[0]["steps"] == get_preset("tiny").horizon
+
+
+def test_rollouts_average_the_evaluations_of_consecutive_seeds(bc_checkpoint, tmp_path):
+    kw = dict(preset="tiny", split="heldout", episodes=2, videos=0, workers=1)
+    combined = evaluate(bc_checkpoint, tmp_path / "r", seed=3, rollouts=2, **kw)
+    singles = [evaluate(bc_checkpoint, tmp_path / f"s{s}", seed=s, **kw) for s in (3, 4)]
+    per = [{r["config"]: r["score"] for r in json.loads((tmp_path / f"s{s}" / "per_config.json").read_text())}
+           for s in (3, 4)]
+    assert combined["seeds"] == [3, 4] and combined["rollouts"] == 2
+    for name, row in combined["per_config"].items():
+        assert row["scores"] == pytest.approx([per[0][name], per[1][name]], abs=1e-9)
+        assert row["mean"] == pytest.approx((per[0][name] + per[1][name]) / 2, abs=1e-9)
+    assert combined["rollout_means"] == pytest.approx([s["score_mean"] for s in singles], abs=1e-9)
+    assert json.loads((tmp_path / "r" / "rollouts.json").read_text())["score_mean"] == combined["score_mean"]
+    assert evaluate(bc_checkpoint, tmp_path / "r", seed=3, rollouts=2, **kw) == combined  # resumed: nothing new
+    with pytest.raises(EvaluationError, match="several rollouts"):
+        evaluate(bc_checkpoint, tmp_path / "r", seed=3, **kw)
+    with pytest.raises(EvaluationError, match="a single evaluation"):
+        evaluate(bc_checkpoint, tmp_path / "s3", seed=3, rollouts=2, **kw)
+    with pytest.raises(ValueError, match="rollouts must be a positive integer"):
+        evaluate(bc_checkpoint, tmp_path / "x", rollouts=0, **kw)
