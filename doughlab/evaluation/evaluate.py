@@ -330,8 +330,8 @@ def combine_rollouts(out: str | Path, specs: Sequence[EvalSpec]) -> dict[str, An
                "per_config_std_mean": float(np.nanmean(np.nanstd(scores, axis=0))),
                "inference_ms_per_step": float(np.nanmean([r.get("inference_ms_per_step", math.nan)
                                                           for rec in records for r in rec.values()])),
-               "per_config": {c: {"mean": float(means[j]), "scores": scores[:, j].tolist()}
-                              for j, c in enumerate(names)},
+               "per_config": {c: {"mean": float(means[j]), "std": float(np.nanstd(scores[:, j])),
+                                  "scores": scores[:, j].tolist()} for j, c in enumerate(names)},
                "evaluations": [str(Path(s.out).relative_to(out)) for s in specs]}
     write_json(Path(out) / "rollouts.json", summary)
     return summary

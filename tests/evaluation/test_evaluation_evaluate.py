@@ -165,6 +165,7 @@ def test_rollouts_average_the_evaluations_of_consecutive_seeds(bc_checkpoint, tm
     for name, row in combined["per_config"].items():
         assert row["scores"] == pytest.approx([per[0][name], per[1][name]], abs=1e-9)
         assert row["mean"] == pytest.approx((per[0][name] + per[1][name]) / 2, abs=1e-9)
+        assert row["std"] == pytest.approx(abs(per[0][name] - per[1][name]) / 2, abs=1e-9)
     assert combined["rollout_means"] == pytest.approx([s["score_mean"] for s in singles], abs=1e-9)
     assert json.loads((tmp_path / "r" / "rollouts.json").read_text())["score_mean"] == combined["score_mean"]
     assert evaluate(bc_checkpoint, tmp_path / "r", seed=3, rollouts=2, **kw) == combined  # resumed: nothing new
