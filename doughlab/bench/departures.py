@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from doughlab.bench.expert import spread_train_configs
+from doughlab.evaluation.stats import bootstrap_ci
 from doughlab.io import write_json
-from doughlab.tasks import Preset, get_preset, heldout_configs, train_configs
+from doughlab.tasks import Preset, get_preset, heldout_configs
 
 PL_SUPPORT_SHARE = 1.7e-4
 """PlasticineLab's support threshold (absolute grid mass 1e-4 at its total mass ≈ 0.6) as a share of the mass."""
@@ -52,9 +54,7 @@ def variant_preset(preset: str | Preset, variant: str) -> Preset:
 
 
 def _configs(n_train: int, n_heldout: int) -> list:
-    pool = train_configs()
-    chosen = [pool[i] for i in np.linspace(0, len(pool) - 1, n_train).round().astype(int)] if n_train else []
-    return chosen + heldout_configs()[:n_heldout]
+    return spread_train_configs(n_train) + heldout_configs()[:n_heldout]
 
 
 def _item(args: tuple) -> dict:
@@ -79,16 +79,15 @@ def _item(args: tuple) -> dict:
             "noisy_scores": noisy, "support_nodes": support}
 
 
-def _paired(rows: list[dict], variant: str, key: Callable[[dict], float], n_boot: int = 2000) -> dict | None:
-    """Mean difference variant − base over the configurations both have, with a bootstrap 95 % CI."""
+def _paired(rows: list[dict], variant: str, key: Callable[[dict], float]) -> dict | None:
+    """Mean difference variant − base over the configurations both have, with the study's bootstrap 95 % CI
+    (:func:`doughlab.evaluation.stats.bootstrap_ci`, over configurations)."""
     base = {r["config"]: key(r) for r in rows if r["variant"] == "base"}
     pairs = [(key(r), base[r["config"]]) for r in rows if r["variant"] == variant and r["config"] in base]
     if variant == "base" or not pairs:
         return None
     d = np.array([a - b for a, b in pairs])
-    boot = np.random.default_rng(0).choice(d, (n_boot, len(d))).mean(1)
-    return {"mean": float(d.mean()), "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))],
-            "pairs": len(d)}
+    return {"mean": float(d.mean()), "ci95": list(bootstrap_ci(d[None])), "pairs": len(d)}
 
 
 def summarize(rows: list[dict]) -> dict[str, dict]:
@@ -121,6 +120,8 @@ def run_departures_bench(preset: str = "quick", variants: tuple[str, ...] = tupl
     settings."""
     from doughlab.parallel import make_executor
 
+    if not variants or train < 0 or heldout < 0 or draws < 1:
+        raise ValueError("train and heldout must be ≥ 0, draws ≥ 1, and at least one variant given")
     for v in variants:
         variant_preset(preset, v)  # unknown names fail before any work
     settings = {"preset": get_preset(preset).name, "sigmas": list(sigmas), "draws": draws, "seed": seed}

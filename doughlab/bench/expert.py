@@ -33,10 +33,8 @@ def run_expert_bench(preset: str = "tiny", configs: int = 4, iterations: int | N
     p = get_preset(preset)
     base = expert_settings(p, iterations=iterations, lr=lr)
     every = score_every or max(1, base.iterations // 6)
-    pool = train_configs()
-    chosen = [pool[i] for i in np.linspace(0, len(pool) - 1, configs).round().astype(int)]
     rows = []
-    for cfg in chosen:
+    for cfg in spread_train_configs(configs):
         row = {"config": cfg.name}
         for init in ("scripted", "zero"):
             t0 = time.perf_counter()
@@ -55,7 +53,8 @@ def run_expert_bench(preset: str = "tiny", configs: int = 4, iterations: int | N
             "rows": rows}
 
 
-def _spread(n: int) -> list:
+def spread_train_configs(n: int) -> list:
+    """``n`` training configurations evenly spaced over the 125 (first and last included; none for 0)."""
     pool = train_configs()
     return [pool[i] for i in np.linspace(0, len(pool) - 1, n).round().astype(int)]
 
@@ -84,7 +83,7 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
     torch.set_num_threads(1)
     p = get_preset(preset)
     s = expert_settings(p, iterations=iterations, lr=lr, score_every=score_every)
-    chosen = _spread(configs)
+    chosen = spread_train_configs(configs)
     rows = [{"config": c.name, "batched": {"score_curve": []}} for c in chosen]
     result = {"preset": p.name, "iterations": s.iterations, "lr": s.lr, "score_every": s.score_every,
               "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,

@@ -146,15 +146,9 @@ def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
                seed: int = typer.Option(0, help="seed of the action noise"),
                json_path: Path = typer.Option(None, "--json", help="write (and resume) the result here")) -> None:
     """The task's departures from PlasticineLab: expert score and score lost to action noise per variant."""
-    from doughlab.bench.departures import VARIANTS, run_departures_bench
+    from doughlab.bench.departures import run_departures_bench
 
     chosen = tuple(v.strip() for v in variants.split(",") if v.strip())
-    unknown = [v for v in chosen if v not in VARIANTS]
-    if unknown or train < 0 or heldout < 0 or draws < 1 or not chosen:
-        problem = (f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}" if unknown
-                   else "--train and --heldout must be ≥ 0, --draws ≥ 1, and at least one variant given")
-        typer.echo(f"error: {problem}", err=True)
-        raise typer.Exit(2)
     try:
         noise = tuple(float(s) for s in sigmas.split(","))
     except ValueError:
@@ -166,7 +160,12 @@ def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
         Console().print(f"{row['variant']} {row['config']}: expert {row['score']:.3f} (warm start "
                         f"{row['warm_start_score']:.3f}); lost to noise {lost}")
 
-    result = run_departures_bench(preset.value, chosen, train, heldout, noise, draws, workers, seed, json_path, show)
+    try:
+        result = run_departures_bench(preset.value, chosen, train, heldout, noise, draws, workers, seed, json_path,
+                                      show)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     for name, row in result["variants"].items():
         flat = {k: v for k, v in row.items() if not isinstance(v, dict | type(None))}
         flat.update({f"lost σ={s}": v for s, v in row["score_lost_to_noise"].items()})

@@ -178,7 +178,7 @@ def summarize_records(records: Sequence[dict]) -> dict[str, Any]:
     counted), the raw mean, min/max (raw), mean inference ms/step."""
     from doughlab.evaluation.stats import SCORE_FLOOR, floored
 
-    scores = np.array([r["score"] if r.get("score") is not None else math.nan for r in records], dtype=float)
+    scores = record_scores(records)
     raw = scores[np.isfinite(scores)]
     ok = floored(raw)
     ms = np.array([r.get("inference_ms_per_step", math.nan) for r in records], dtype=float)
@@ -191,6 +191,11 @@ def summarize_records(records: Sequence[dict]) -> dict[str, Any]:
             "score_max": float(raw.max()) if len(raw) else math.nan,
             "inference_ms_per_step": float(np.nanmean(ms)) if len(ms) and np.isfinite(ms).any() else math.nan,
             "sim_errors": int(sum(1 for r in records if r.get("sim_error")))}
+
+
+def record_scores(records: Sequence[dict]) -> np.ndarray:
+    """Raw scores of evaluation records (NaN for a failed episode, whose score is None)."""
+    return np.array([r["score"] if r.get("score") is not None else math.nan for r in records], dtype=float)
 
 
 def load_evaluation(out: str | Path) -> tuple[list[dict], dict | None]:
@@ -317,9 +322,7 @@ def combine_rollouts(out: str | Path, specs: Sequence[EvalSpec]) -> dict[str, An
 
     names = list(specs[0].configs)
     records = [{r["config"]: r for r in load_evaluation(s.out)[0]} for s in specs]
-    raw = np.array([[records[k][c]["score"] if records[k][c].get("score") is not None else math.nan for c in names]
-                    for k in range(len(specs))], dtype=float)  # (R, C)
-    scores = floored(raw)  # NaN (a failed episode) kept
+    scores = floored(np.stack([record_scores([rec[c] for c in names]) for rec in records]))  # (R, C), NaN kept
     means = np.nanmean(scores, axis=0)
     summary = {"label": specs[0].agent.label, "preset": specs[0].preset, "split": specs[0].split,
                "rollouts": len(specs), "seeds": [s.seed for s in specs], "n": len(names),
