@@ -24,8 +24,11 @@ from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes t
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
 
-TARGET_MS = {"bc": 10.0, "bc-gaussian": 10.0, "ibc-dfo": 20.0, "ibc-langevin": 100.0, "diffusion": 20.0}
-"""Latency targets per executed action (ms, one core)."""
+TARGET_MS = {"bc": 5.0, "ibc-dfo": 15.0, "ibc-langevin": 50.0, "diffusion": 20.0}
+"""Latency targets per executed action (ms, one core): issue 11's for BC and IBC, issue 13's for diffusion; Gaussian
+BC has none (``target_ms`` null)."""
+TARGET_SAMPLES_PER_S = {"bc": 1500.0, "ibc-dfo": 800.0, "ibc-langevin": 400.0}
+"""Training-throughput targets (samples/s at batch 100, stored grouping, one core): issue 11's."""
 
 
 def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int = 0, chunk: int = 1) -> ArrayDataset:
@@ -112,8 +115,11 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                                "target_ms": TARGET_MS.get(kind)}
         if kind == "diffusion":
             row["denoiser"] = policy.denoiser_kind
-        row["meets_target"] = row["target_ms"] is None or row["latency_ms_per_action"] <= row["target_ms"]
+        row["meets_target"] = None if row["target_ms"] is None else row["latency_ms_per_action"] <= row["target_ms"]
         row["train_samples_per_s"] = _throughput(policy, with_groupings(policy, data), batch_size, train_steps)
+        row["train_target_samples_per_s"] = TARGET_SAMPLES_PER_S.get(kind)
+        row["meets_train_target"] = (None if kind not in TARGET_SAMPLES_PER_S
+                                     else row["train_samples_per_s"] >= TARGET_SAMPLES_PER_S[kind])
         row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps)
         row["train_batch_size"] = batch_size
         row["parameters"] = sum(p.numel() for p in policy.parameters())

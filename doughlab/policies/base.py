@@ -326,7 +326,8 @@ class Policy(nn.Module):
     @torch.no_grad()
     def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor | np.ndarray:
         """Flat action chunks ``(B, H·A)`` for an observation batch (numpy in → numpy out). Sets eval mode."""
-        self.eval()
+        if self.training:  # ``eval()`` walks every submodule: ≈ 1 ms a call at quick, so only when needed
+            self.eval()
         is_numpy = not isinstance(obs.get("tool") if isinstance(obs, dict) else obs, Tensor)
         x, batched = self.prepare_obs(obs)
         a = self.normalizer.unnormalize_action(self._act(self.encoder(x), generator))

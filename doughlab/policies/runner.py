@@ -84,32 +84,31 @@ def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick"
                    obs_transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None
                    ) -> list[float]:
     """Final normalized EMD of closed-loop episodes of ``policy`` on each of ``configs`` (task configurations,
-    names or dicts), all B envs stepped together so the policy sees one batch per step. Actions are clipped to
-    [−1, 1]; an episode whose simulation fails scores −1. Inference is seeded by ``seed``; ``obs_transform``
-    (optional) maps each batched raw observation before the runner sees it (e.g. subsampling the clouds)."""
-    from doughlab.tasks import RollDoughEnv, get_preset, load_config
+    names or dicts): the B episodes run as the B scenes of one batched simulator
+    (:class:`~doughlab.tasks.vector_env.RollDoughVectorEnv`; scene i seeded ``seed + i``, each scene exactly the
+    single env's episode), and the policy sees one batch per step. Actions are clipped to [−1, 1]; an episode whose
+    simulation fails scores −1. Inference is seeded by ``seed``; ``obs_transform`` (optional) maps each batched raw
+    observation before the runner sees it (e.g. subsampling the clouds)."""
+    from doughlab.tasks import get_preset, load_config
+    from doughlab.tasks.vector_env import RollDoughVectorEnv
 
     p = get_preset(preset)
-    envs = [RollDoughEnv(preset=p, config=load_config(c)) for c in configs]
-    obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+    cfgs = [load_config(c) for c in configs]
+    if not cfgs:
+        return []
+    env = RollDoughVectorEnv(len(cfgs), preset=p)
+    obs, _ = env.reset(seed=[seed + i for i in range(len(cfgs))], options={"configs": cfgs})
     gen = torch.Generator(device=policy.device).manual_seed(seed)
     runner = PolicyRunner(policy, gen)
-    scores = [float("nan")] * len(envs)
-    alive = list(range(len(envs)))
+    scores = np.full(len(cfgs), np.nan)
+    live = np.ones(len(cfgs), bool)
     for _ in range(p.horizon):
-        batch = {k: np.stack([obs[i][k] for i in range(len(envs))]) for k in obs[0]}
-        if obs_transform is not None:
-            batch = obs_transform(batch)
+        batch = obs_transform(obs) if obs_transform is not None else obs
         actions = np.clip(runner.act_batch(batch), -1.0, 1.0)
-        for i in list(alive):
-            o, _, terminated, truncated, info = envs[i].step(actions[i])
-            obs[i] = o
-            if terminated:
-                scores[i] = -1.0
-                alive.remove(i)
-            elif truncated:
-                scores[i] = float(info["normalized_emd"])
-                alive.remove(i)
-        if not alive:
+        obs, _, terminated, truncated, info = env.step(np.where(live[:, None], actions, 0.0))
+        for i in np.flatnonzero(live & (terminated | truncated)):
+            scores[i] = -1.0 if terminated[i] else float(info["normalized_emd"][i])
+            live[i] = False
+        if not live.any():
             break
-    return scores
+    return [float(x) for x in scores]

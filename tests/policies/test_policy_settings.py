@@ -235,6 +235,38 @@ def test_runner_replans_every_execute_steps_and_feeds_history():
     assert runner.replans == 1 and (pol.calls[-1]["prev_action"] == 0).all()
 
 
+class _FeedbackPolicy:
+    """Stand-in policy whose action depends on the observation (so a closed loop differs from replaying)."""
+
+    setting, env_action_dim, device = Setting(name="f"), 3, torch.device("cpu")
+
+    def predict(self, win, generator=None):
+        pts, tool = np.asarray(win["points"]), np.asarray(win["tool"])
+        d = pts.mean(1) - tool[:, :3]
+        return np.tanh(np.stack([8 * d[:, 0] + 0.5, 4 * d[:, 2], -0.6 + 0 * d[:, 1]], 1))
+
+
+def test_rollout_scores_batch_equals_single_env_episodes():
+    """The trainer's closed-loop validation: B configurations as the scenes of one batched simulator give each
+    configuration's single-env episode score exactly (scene i seeded seed + i)."""
+    from doughlab.policies import rollout_scores
+    from doughlab.tasks import RollDoughEnv, configs_for_split, get_preset
+
+    p, cfgs, seed = get_preset("tiny"), configs_for_split("train")[:2], 5
+    batched = rollout_scores(_FeedbackPolicy(), cfgs, "tiny", seed)
+    single = []
+    for i, cfg in enumerate(cfgs):
+        env, runner = RollDoughEnv(preset=p, config=cfg), PolicyRunner(_FeedbackPolicy())
+        obs, _ = env.reset(seed=seed + i)
+        for _ in range(p.horizon):
+            obs, _, terminated, truncated, info = env.step(np.clip(runner.act(obs), -1, 1))
+            if terminated or truncated:
+                break
+        single.append(float(info["normalized_emd"]))
+    assert batched == single
+    assert len(set(batched)) == 2 and all(-1 < x < 1 for x in batched)
+
+
 # ----------------------------------------------------------------------------------------------------
 # data: configuration split, coverage
 # ----------------------------------------------------------------------------------------------------
