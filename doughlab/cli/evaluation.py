@@ -99,3 +99,30 @@ def reproduce_cmd(
     if results and (out / "results.md").is_file():
         typer.echo((out / "results.md").read_text())
         typer.echo(f"report: {out / 'report.html'}")
+
+
+def compare_cmd(
+    run_a: Path = typer.Argument(..., help="run directory A (the reference)"),
+    run_b: Path = typer.Argument(..., help="run directory B (the variant)"),
+    methods: str = typer.Option(None, help="comma-separated methods (default: every method evaluated in both)"),
+    json_out: Path = typer.Option(None, "--json", help="write the comparison here as JSON"),
+    md_out: Path = typer.Option(None, "--md", help="write the markdown table here"),
+) -> None:
+    """Two reproduce runs side by side: per method and split, the paired difference B − A over the (seed,
+    configuration) episodes both evaluated, with a 95 % bootstrap CI, and the settings that differ."""
+    from doughlab.evaluation.compare import compare_markdown, compare_runs
+    from doughlab.evaluation.context import ReproduceError
+    from doughlab.io import write_json
+
+    names = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
+    try:
+        result = compare_runs(run_a, run_b, names)
+    except ReproduceError as e:
+        _fail(str(e))
+    text = compare_markdown(result)
+    if json_out is not None:
+        write_json(json_out, result)
+    if md_out is not None:
+        md_out.parent.mkdir(parents=True, exist_ok=True)
+        md_out.write_text(text)
+    typer.echo(text)

@@ -23,6 +23,7 @@ policies.register(app)  # train ..., toy ...
 rl.register(app)  # train sac (joins the train group)
 app.command("evaluate")(evaluation.evaluate_cmd)
 app.command("reproduce")(evaluation.reproduce_cmd)
+app.command("compare")(evaluation.compare_cmd)
 app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":

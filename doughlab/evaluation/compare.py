@@ -1,0 +1,113 @@
+"""``doughlab compare``: two ``reproduce`` runs side by side, method by method, as paired differences.
+
+The ablation workflow: rerun part of a study into a second run directory with one setting changed (``reproduce
+--out B --set train_epochs=24 --set methods=bc``, reusing A's ``demos/``), then compare B with A. For every
+method evaluated in both runs and each split, the (seed, configuration) episodes the two runs share are paired
+and d = score(B) − score(A) is summarised with the study's bootstrap CI
+(:func:`doughlab.evaluation.comparisons.paired_difference`: scores floored at −1, seeds then configurations
+resampled). The settings that differ between the two runs' ``settings.json`` are listed beside the numbers, so
+the result says what was changed. Reading a run directory never writes to it.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doughlab.evaluation.comparisons import paired_difference
+from doughlab.evaluation.context import SPLITS, ReproduceError
+from doughlab.evaluation.evaluate import load_evaluation
+from doughlab.evaluation.stats import floored
+from doughlab.io import read_json
+
+_SEED_DIR = re.compile(r"seed(\d+)$")
+
+
+def load_run(run: str | Path, methods: list[str] | None = None) -> dict[str, dict[str, dict[int, list[dict]]]]:
+    """``{method: {split: {seed: records}}}`` of the finished evaluations under ``run/eval/`` (an evaluation
+    without its ``summary.json`` is unfinished and left out); ``methods``: only these."""
+    root = Path(run)
+    if not (root / "settings.json").is_file() or not (root / "eval").is_dir():
+        raise ReproduceError(f"{root} is not a reproduce run directory (settings.json and eval/ expected)")
+    data: dict[str, dict[str, dict[int, list[dict]]]] = {}
+    for mdir in sorted(p for p in (root / "eval").iterdir() if p.is_dir()):
+        if methods is not None and mdir.name not in methods:
+            continue
+        per_split: dict[str, dict[int, list[dict]]] = {s: {} for s in SPLITS}
+        for sdir in sorted(mdir.iterdir()):
+            m = _SEED_DIR.match(sdir.name)
+            if not m:
+                continue
+            for split in SPLITS:
+                records, summary = load_evaluation(sdir / split)
+                if summary is not None and records:
+                    per_split[split][int(m.group(1))] = records
+        if any(per_split.values()):
+            data[mdir.name] = per_split
+    return data
+
+
+def settings_diff(a: str | Path, b: str | Path) -> dict[str, list[Any]]:
+    """``{field: [value in a, value in b]}`` for every reproduce setting that differs between the two runs."""
+    sa = (read_json(Path(a) / "settings.json", default={}) or {}).get("settings", {})
+    sb = (read_json(Path(b) / "settings.json", default={}) or {}).get("settings", {})
+    return {k: [sa.get(k), sb.get(k)] for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)}
+
+
+def _mean(per_seed: dict[int, list[dict]], configs: set[str]) -> float:
+    s = floored([r["score"] if r.get("score") is not None else math.nan
+                 for recs in per_seed.values() for r in recs if r["config"] in configs])
+    return float(np.nanmean(s)) if np.isfinite(s).any() else math.nan
+
+
+def compare_runs(a: str | Path, b: str | Path, methods: list[str] | None = None) -> dict[str, Any]:
+    """Paired differences B − A for every method evaluated in both runs (or ``methods``), both splits.
+
+    Returns ``{"a", "b", "settings_differ", "rows"}``; each row: ``method``, ``split``, ``a_mean`` and ``b_mean``
+    (over the shared episodes), ``mean`` (of B − A), ``ci95``, ``n`` (pairs), ``seeds``, ``configs``, ``resolved``.
+    """
+    da, db = load_run(a), load_run(b)
+    shared = [m for m in da if m in db and (methods is None or m in methods)]
+    if methods is not None:
+        missing = [m for m in methods if m not in shared]
+        if missing:
+            raise ReproduceError(f"not evaluated in both runs: {', '.join(missing)} (in {a}: {sorted(da)}; "
+                                 f"in {b}: {sorted(db)})")
+    if not shared:
+        raise ReproduceError(f"{a} and {b} have no finished evaluation of a common method")
+    rows = []
+    for m in shared:
+        for split in SPLITS:
+            seeds = sorted(set(da[m][split]) & set(db[m][split]))  # a seed is paired with the same seed only
+            pair = {"B": {split: {sd: db[m][split][sd] for sd in seeds}},
+                    "A": {split: {sd: da[m][split][sd] for sd in seeds}}}
+            d = paired_difference(pair, "B", "A", split) if seeds else None
+            if d is None:
+                continue
+            configs = ({r["config"] for sd in seeds for r in db[m][split][sd]}
+                       & {r["config"] for sd in seeds for r in da[m][split][sd]})
+            rows.append({"method": m, "split": split, "a_mean": _mean(pair["A"][split], configs),
+                         "b_mean": _mean(pair["B"][split], configs),
+                         **{k: d[k] for k in ("mean", "ci95", "n", "seeds", "configs", "resolved")}})
+    return {"a": str(a), "b": str(b), "settings_differ": settings_diff(a, b), "rows": rows}
+
+
+def compare_markdown(result: dict[str, Any]) -> str:
+    """The comparison as a markdown table, with the settings that differ above it."""
+    lines = [f"A = `{result['a']}`, B = `{result['b']}`.", ""]
+    diff = result["settings_differ"]
+    lines.append("Settings that differ: " + ("; ".join(f"`{k}` {va!r} → {vb!r}" for k, (va, vb) in diff.items())
+                                             if diff else "none") + ".")
+    lines += ["", "| method | split | A | B | B − A [95 % CI] | pairs | CI excludes 0 |",
+              "|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lo, hi = r["ci95"]
+        ci = f"[{lo:+.3f}, {hi:+.3f}]" if math.isfinite(lo) else "[–]"
+        verdict = ("yes: B > A" if lo > 0 else "yes: B < A") if r["resolved"] else "no"
+        lines.append(f"| {r['method']} | {r['split']} | {r['a_mean']:.3f} | {r['b_mean']:.3f} | "
+                     f"{r['mean']:+.3f} {ci} | {r['n']} | {verdict} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,70 @@
+"""`doughlab compare`: paired differences between two reproduce runs, the settings that differ, refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from doughlab.cli.main import app
+from doughlab.evaluation.compare import compare_runs
+from doughlab.evaluation.context import ReproduceError
+from doughlab.io import write_json
+
+
+def _run(root, settings: dict, scores: dict[str, dict[int, dict[str, list[float]]]]):
+    """A run directory: ``scores[method][seed][split]`` = one score per configuration c0, c1, …"""
+    write_json(root / "settings.json", {"settings": settings})
+    for m, per_seed in scores.items():
+        for sd, splits in per_seed.items():
+            for split, vals in splits.items():
+                d = root / "eval" / m / f"seed{sd}" / split
+                write_json(d / "per_config.json", [{"config": f"c{i}", "score": v} for i, v in enumerate(vals)])
+                write_json(d / "summary.json", {"n": len(vals)})
+    return root
+
+
+def test_paired_difference_per_method_and_split_with_the_settings_that_differ(tmp_path):
+    a = _run(tmp_path / "a", {"train_epochs": 6.0, "batch_size": 32},
+             {"bc": {0: {"heldout": [0.1, 0.2, 0.3], "train": [0.5, 0.5, 0.5]},
+                     1: {"heldout": [0.0, 0.4, 0.2], "train": [0.4, 0.4, 0.4]}},
+              "expert": {0: {"heldout": [0.6, 0.6, 0.6]}}})
+    b = _run(tmp_path / "b", {"train_epochs": 24.0, "batch_size": 32},
+             {"bc": {0: {"heldout": [0.3, 0.4, -3.0], "train": [0.5, 0.5, 0.5]},  # -3 is floored at -1
+                     2: {"heldout": [0.9, 0.9, 0.9]}}})  # seed 2 is in B only: not paired
+    res = compare_runs(a, b)
+    assert res["settings_differ"] == {"train_epochs": [6.0, 24.0]}
+    rows = {(r["method"], r["split"]): r for r in res["rows"]}
+    assert set(rows) == {("bc", "heldout"), ("bc", "train")}  # the expert is in A only
+    h = rows["bc", "heldout"]
+    assert h["n"] == 3 and h["seeds"] == 1  # seed 0 only
+    assert h["a_mean"] == pytest.approx(0.2) and h["b_mean"] == pytest.approx((0.3 + 0.4 - 1.0) / 3)
+    assert h["mean"] == pytest.approx(np.mean([0.2, 0.2, -1.3]))
+    assert rows["bc", "train"]["mean"] == 0 and not rows["bc", "train"]["resolved"]
+
+
+def test_refusals_name_the_problem(tmp_path):
+    a = _run(tmp_path / "a", {}, {"bc": {0: {"heldout": [0.1]}}})
+    b = _run(tmp_path / "b", {}, {"sac": {0: {"heldout": [0.1]}}})
+    with pytest.raises(ReproduceError, match="not a reproduce run directory"):
+        compare_runs(tmp_path / "missing", a)
+    with pytest.raises(ReproduceError, match="no finished evaluation of a common method"):
+        compare_runs(a, b)
+    with pytest.raises(ReproduceError, match=r"not evaluated in both runs: bc .*\['sac'\]"):
+        compare_runs(a, b, ["bc"])
+
+
+def test_cli_writes_json_and_markdown(tmp_path):
+    a = _run(tmp_path / "a", {"seedling": 1}, {"bc": {0: {"heldout": [0.1, 0.3]}}})
+    b = _run(tmp_path / "b", {"seedling": 2}, {"bc": {0: {"heldout": [0.2, 0.5]}}})
+    out = tmp_path / "out" / "cmp.json"
+    res = CliRunner().invoke(app, ["compare", str(a), str(b), "--methods", "bc", "--json", str(out),
+                                   "--md", str(tmp_path / "out" / "cmp.md")])
+    assert res.exit_code == 0, res.output
+    assert "| bc | heldout | 0.200 | 0.350 | +0.150" in res.output and "`seedling` 1 → 2" in res.output
+    assert json.loads(out.read_text())["rows"][0]["mean"] == pytest.approx(0.15)
+    assert (tmp_path / "out" / "cmp.md").read_text().startswith("A = ")
+    bad = CliRunner().invoke(app, ["compare", str(a), str(tmp_path / "none")])
+    assert bad.exit_code == 2 and "error: " in bad.output and "Traceback" not in bad.output
