@@ -149,9 +149,10 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
     "tiny": ReproduceSettings(preset="tiny", demo_episodes=8, train_steps=200, batch_size=50, heldout_configs=10,
                               train_configs=10, videos=2, contact_configs=4),
     # the CPU default (issue: the learners learn): the paper's 150 demonstrations, every training configuration
-    # once and 25 again (with other sampling seeds), training by epochs with closed-loop checkpoint choice and a
-    # plateau stop (4× the epochs gained BC nothing: README "Training budget"); resumable.
-    "quick": ReproduceSettings(preset="quick", demo_episodes=150, train_steps=400, train_epochs=6.0,
+    # once and 25 again (with other sampling seeds), 24 epochs with closed-loop checkpoint choice and a plateau
+    # stop — 4× the first study's 6, which left IBC-Langevin untrained and gained BC nothing (README "Training
+    # budget"); hours on 2 cores, resumable.
+    "quick": ReproduceSettings(preset="quick", demo_episodes=150, train_steps=400, train_epochs=24.0,
                                plateau_patience=4, batch_size=32, sac_steps=2000, val_rollouts=3, heldout_configs=10,
                                train_configs=10, expert_train="demonstrated", videos=3, contact_configs=5),
     # the paper's sizes (150 demonstrations, all configurations): a GPU and many cores.
