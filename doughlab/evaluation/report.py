@@ -350,10 +350,15 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
         for sd, d in seeds.items():
             if d:
                 best = d.get("best") or {}
-                tr_rows.append((m, sd, f"{d.get('seconds', 0):.0f}", d.get("steps"), best.get("step", "–"),
-                                f"{best['metric']:.4g}" if isinstance(best.get("metric"), float) else "–"))
+                if isinstance(best.get("score"), float):
+                    val = f"closed-loop score {best['score']:.3f}"
+                else:
+                    val = f"action MSE {best['metric']:.4g}" if isinstance(best.get("metric"), float) else "–"
+                steps = f"{d.get('steps')} of {d['budget_steps']}" if d.get("budget_steps") else d.get("steps")
+                tr_rows.append((m, sd, f"{d.get('seconds', 0):.0f}", steps, best.get("step", "–"), val))
     if tr_rows:
-        parts.append(_table_html(("training run", "seed", "seconds", "steps", "best step", "val action MSE"), tr_rows))
+        parts.append(_table_html(("training run", "seed", "seconds", "steps", "best step", "best validation"),
+                                 tr_rows))
     # timings
     parts.append("<h2>Timings</h2>")
     t_rows = []

@@ -167,3 +167,19 @@ def test_figures_videos_and_report(run_dir):
     for link in links:
         assert (out / link).is_file(), link
     assert "Timings" in html and "Machine" in html and "IBC (Langevin)" in html
+
+
+def test_training_runs_record_the_steps_they_ran(run_dir):
+    """DONE.json and the report give each imitation run's steps run and its budget (from its training log)."""
+    out = run_dir["out"]
+    from doughlab.evaluation.methods import REGISTRY
+
+    imitation = sorted(m for m in METHODS if REGISTRY[m].train == "imitation")
+    assert len(imitation) == 10  # five learners in two settings
+    logs = [out / "train" / m / "seed0" / "train_log.json" for m in imitation]
+    for log_path in logs:
+        log, done = json.loads(log_path.read_text()), json.loads((log_path.parent / "DONE.json").read_text())
+        budget = log["train_config"]["steps"]
+        assert done["budget_steps"] == budget == 60, log_path  # train_steps=60, no plateau stop at tiny
+        assert done["steps"] == (log.get("plateau_stop") or {}).get("step", budget)
+    assert "60 of 60" in (out / "report.html").read_text()

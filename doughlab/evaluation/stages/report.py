@@ -15,6 +15,7 @@ from doughlab.evaluation import report
 from doughlab.evaluation.context import SPLITS, ReproduceError, RunContext
 from doughlab.evaluation.evaluate import load_evaluation
 from doughlab.evaluation.progress import num
+from doughlab.evaluation.stages.train import trained_steps
 from doughlab.io import json_dumps, read_json
 
 REPORT_FILES = ("results.json", "results.md", "results.csv", "heatmap.png", "report.html", "run.json")
@@ -83,8 +84,19 @@ def inputs_digest(ctx: RunContext, data: dict[str, Any]) -> str:
 
 
 def _train_meta(ctx: RunContext) -> dict[str, Any]:
-    return {m.name: {f"seed{sd}": read_json(ctx.done_marker(m.name, sd)) for sd in ctx.seeds}
-            for m in ctx.methods() if m.train is not None}
+    """Each training run's ``DONE.json``; an imitation run's steps are read from its ``train_log.json`` (runs made
+    before ``DONE.json`` held them recorded the unused ``train_steps`` there)."""
+    out: dict[str, Any] = {}
+    for m in ctx.methods():
+        if m.train is None:
+            continue
+        out[m.name] = {}
+        for sd in ctx.seeds:
+            done = read_json(ctx.done_marker(m.name, sd))
+            log = (read_json(ctx.train_dir(m.name, sd) / "train_log.json", default=None)
+                   if m.train == "imitation" else None)
+            out[m.name][f"seed{sd}"] = {**done, **trained_steps(log)} if done and log else done
+    return out
 
 
 def _demo_meta(ctx: RunContext) -> dict[str, Any]:
@@ -112,7 +124,7 @@ def _learning_curves(ctx: RunContext) -> dict[str, dict[str, dict[str, list]]]:
                 "loss": [[h["step"], h.get("loss")] for h in log.get("history", []) if "step" in h],
                 "val": [[v["step"], v["score"]] for v in log.get("val", []) if v.get("score") is not None],
                 "best": log.get("best"), "samples_per_s": log.get("samples_per_s"),
-                "steps": log.get("steps"), "setting": (log.get("setting") or {}).get("name")}
+                **trained_steps(log), "setting": (log.get("setting") or {}).get("name")}
     return curves
 
 

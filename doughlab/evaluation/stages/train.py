@@ -65,13 +65,20 @@ def imitation_job(job: TrainJob, log: Callable[[str], None] | None = None) -> di
     data = log_.get("data") or {}
     return {"checkpoint": ckpt, "seconds": time.perf_counter() - t0, "best": log_.get("best"),
             "final_loss": hist[-1].get("loss"), "n_train": log_.get("n_train"), "n_val": log_.get("n_val"),
-            "val_episodes": data.get("val_episodes"), "steps": log_.get("steps", job.steps),
-            "setting": extra.get("setting"),
+            "val_episodes": data.get("val_episodes"), **trained_steps(log_), "setting": extra.get("setting"),
             "samples_per_s": log_.get("samples_per_s")}
 
 
 VALIDATIONS = 10
 """Closed-loop validations (and checkpoints) over an imitation run."""
+
+
+def trained_steps(log: dict[str, Any]) -> dict[str, int | None]:
+    """``steps`` (gradient steps run: the plateau stop's step, else the budget) and ``budget_steps`` (the budget,
+    epochs resolved) of an imitation run's ``train_log.json``."""
+    budget = (log.get("train_config") or {}).get("steps")
+    stop = (log.get("plateau_stop") or {}).get("step")
+    return {"steps": stop if stop is not None else budget, "budget_steps": budget}
 
 
 def _budget_steps(job: TrainJob) -> int:
@@ -118,7 +125,8 @@ def _describe_imitation(job: TrainJob, res: dict[str, Any]) -> str:
     best = res.get("best") or {}
     what = (f"closed-loop score {num(best['score'])}" if "score" in best
             else f"action MSE {num(best.get('metric'))}")
-    return (f"{res['seconds']:.0f} s, {res.get('steps', job.steps)} steps, setting {res.get('setting')}, "
+    return (f"{res['seconds']:.0f} s, {res.get('steps')} of {res.get('budget_steps')} steps, "
+            f"setting {res.get('setting')}, "
             f"best validation {what} at step {best.get('step')}")
 
 
