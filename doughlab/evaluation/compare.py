@@ -20,7 +20,7 @@ import numpy as np
 
 from doughlab.evaluation.comparisons import paired_difference
 from doughlab.evaluation.context import SPLITS, ReproduceError
-from doughlab.evaluation.evaluate import load_evaluation
+from doughlab.evaluation.evaluate import load_evaluation, record_scores
 from doughlab.evaluation.stats import floored
 from doughlab.io import read_json
 
@@ -59,8 +59,7 @@ def settings_diff(a: str | Path, b: str | Path) -> dict[str, list[Any]]:
 
 
 def _mean(per_seed: dict[int, list[dict]], configs: set[str]) -> float:
-    s = floored([r["score"] if r.get("score") is not None else math.nan
-                 for recs in per_seed.values() for r in recs if r["config"] in configs])
+    s = floored(record_scores([r for recs in per_seed.values() for r in recs if r["config"] in configs]))
     return float(np.nanmean(s)) if np.isfinite(s).any() else math.nan
 
 
