@@ -33,17 +33,23 @@ def evaluate_cmd(
     executor: str = typer.Option("local", help="local | ray"),
     address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
     demos: Path = typer.Option(None, help="expert only: a demo store whose plans are replayed where they match"),
+    policy_set: list[str] = typer.Option(None, "--policy-set",
+                                         help="checkpoints only: replace a config field when loading, e.g. "
+                                              "--policy-set samples=16 (diffusion: mode of 16 draws) or "
+                                              "--policy-set dfo.n_samples=4096; repeatable"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ) -> None:
     """Roll a policy on each configuration of a split: per-configuration normalized EMD, mean ± std,
     inference time per step, videos (OUT/per_config.json, OUT/summary.json, OUT/videos/)."""
     from doughlab.evaluation import AgentError, EvaluationError, evaluate
+    from doughlab.policies.overrides import parse_overrides
 
     names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
     try:
+        overrides = parse_overrides(policy_set or [])
         summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
                            videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos,
-                           batch=batch, rollouts=rollouts)
+                           batch=batch, rollouts=rollouts, overrides=overrides or None)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:

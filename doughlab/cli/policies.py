@@ -103,6 +103,8 @@ def toy_cmd(
     langevin_noise: str = typer.Option("paper", help="paper | true: Langevin noise scaling"),
     diffusion_steps: int = typer.Option(20, help="diffusion: DDIM steps at inference (20: as many network "
                                                  "evaluations per sample as Langevin's 20 steps)"),
+    diffusion_samples: int = typer.Option(1, help="diffusion: draws per input; N > 1 returns their kernel-density "
+                                                   "mode instead of one draw"),
     threads: int = typer.Option(1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
@@ -113,7 +115,8 @@ def toy_cmd(
     torch.set_num_threads(threads)
     chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
     s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
-                    langevin_noise=langevin_noise, diffusion_steps=diffusion_steps)
+                    langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
+                    diffusion_samples=diffusion_samples)
     study = run_study(task.value, s)
     write_json(study, json_path)
     if plot is not None:

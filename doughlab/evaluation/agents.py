@@ -48,7 +48,9 @@ class AgentSpec:
 
     kind: ``checkpoint`` or one of :data:`SPECIAL_AGENTS`; path: the checkpoint directory (resolved);
     expert: expert settings (dict of :class:`doughlab.expert.ExpertSettings` fields; None = the preset's);
-    plan_cache: demo store whose stored plans the expert may replay; label: display name.
+    plan_cache: demo store whose stored plans the expert may replay; label: display name; overrides: a
+    checkpoint's config fields replaced when it is loaded (``load_policy(..., overrides=)``, e.g. a sampler's
+    ``{"samples": 16}``).
     """
 
     kind: str
@@ -56,6 +58,7 @@ class AgentSpec:
     expert: dict | None = None
     plan_cache: str | None = None
     label: str = ""
+    overrides: dict | None = None
 
     @property
     def closed_loop(self) -> bool:
@@ -66,6 +69,8 @@ class AgentSpec:
         d: dict[str, Any] = {"kind": self.kind}
         if self.kind == "checkpoint":
             d["weights_sha256"] = _file_sha256(Path(self.path) / "model.safetensors")
+            if self.overrides:
+                d["overrides"] = self.overrides
         if self.kind == "expert":
             d["expert"] = self.expert
         return d
@@ -96,9 +101,11 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str | Path | None = None,
-               label: str | None = None) -> AgentSpec:
-    """An :class:`AgentSpec` from a special name or a checkpoint path."""
+               label: str | None = None, overrides: dict | None = None) -> AgentSpec:
+    """An :class:`AgentSpec` from a special name or a checkpoint path (``overrides``: checkpoints only)."""
     name = str(policy)
+    if overrides and name in SPECIAL_AGENTS:
+        raise AgentError(f"policy overrides {overrides} apply to a checkpoint, not to {name!r}")
     if name in SPECIAL_AGENTS:
         exp = None
         if name == "expert" and expert_settings is not None:
@@ -106,7 +113,13 @@ def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str 
         return AgentSpec(kind=name, expert=exp, plan_cache=str(plan_cache) if plan_cache and name == "expert"
                          else None, label=label or name)
     ckpt = resolve_checkpoint(name)
-    return AgentSpec(kind="checkpoint", path=str(ckpt.resolve()), label=label or _checkpoint_kind(ckpt))
+    if overrides:
+        from doughlab.policies import load_policy
+
+        load_policy(ckpt, overrides=overrides)  # refuse a bad key or value before anything is written
+    suffix = "".join(f" [{k}={v}]" for k, v in (overrides or {}).items())
+    return AgentSpec(kind="checkpoint", path=str(ckpt.resolve()), label=label or _checkpoint_kind(ckpt) + suffix,
+                     overrides=dict(overrides) if overrides else None)
 
 
 def _checkpoint_kind(ckpt: Path) -> str:
@@ -249,7 +262,7 @@ class PolicyAgent(Agent):
         from doughlab.policies.runner import PolicyRunner
 
         kind = _checkpoint_kind(Path(spec.path))
-        self.policy = load_policy(spec.path, map_location="cpu")
+        self.policy = load_policy(spec.path, map_location="cpu", overrides=spec.overrides)
         self.policy.eval()
         self._torch = torch
         self.runner = PolicyRunner(self.policy)

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from doughlab.policies import processing
 from doughlab.policies.encoders import GROUP_PREFIX, EncoderConfig, PointCloudEncoder, VectorEncoder
+from doughlab.policies.overrides import OverrideError, apply_overrides
 from doughlab.policies.setting import SETTINGS, Setting, SettingError
 
 CHECKPOINT_FORMAT = "doughlab.policy"
@@ -376,9 +377,12 @@ LAZY_KINDS: dict[str, str] = {"sac": "doughlab.rl.policy"}
 """Policy kinds registered by a module outside this package: imported by :func:`load_policy` when needed."""
 
 
-def load_policy(directory: str | Path, kind: str | None = None,
-                map_location: str | torch.device = "cpu") -> Policy:
-    """Rebuild a policy from a checkpoint directory; ``kind`` (if given) must match the checkpoint's."""
+def load_policy(directory: str | Path, kind: str | None = None, map_location: str | torch.device = "cpu",
+                overrides: dict[str, Any] | None = None) -> Policy:
+    """Rebuild a policy from a checkpoint directory; ``kind`` (if given) must match the checkpoint's.
+
+    overrides: config fields replaced before the policy is built (dotted keys, ``policies.overrides``), e.g.
+    ``{"samples": 16}`` for a diffusion policy's sampler; a bad key or value raises :class:`OverrideError`."""
     import doughlab.policies  # noqa: F401  (registers every policy class)
 
     d = Path(directory)
@@ -395,7 +399,15 @@ def load_policy(directory: str | Path, kind: str | None = None,
             raise CheckpointError(f"{d} is incomplete: {name} not found")
     spec = ObsSpec(**meta["obs_spec"])
     normalizer = Normalizer(json.loads((d / "normalization.json").read_text()))
-    policy = cls(spec, int(meta["action_dim"]), normalizer, config_from_dict(cls.config_cls, meta["config"]))
+    if overrides:
+        changed = apply_overrides(meta["config"], overrides, cls.config_cls, meta["kind"])
+        try:
+            config = config_from_dict(cls.config_cls, changed)
+        except (TypeError, ValueError) as e:
+            raise OverrideError(f"{d}: overrides {overrides} rejected: {e}") from e
+    else:
+        config = config_from_dict(cls.config_cls, meta["config"])
+    policy = cls(spec, int(meta["action_dim"]), normalizer, config)
     state = load_file(str(d / "model.safetensors"))
     try:
         policy.load_state_dict(state)

@@ -8,7 +8,9 @@ denoiser ε_θ(aₜ, t, f) conditioned on the shared encoder's features f (:mod:
     L = E_{a₀, ε ~ N(0, I), t ~ U{0..T−1}} ‖ε − ε_θ(√ᾱₜ·a₀ + √(1−ᾱₜ)·ε, t, f(o))‖²
 
 and sampled with DDIM (η = 0, ``inference_steps`` steps from Gaussian noise, predicted a₀ clipped to
-[−1, 1]). Schedules come from ``diffusers`` (DDPMScheduler for training, DDIMScheduler for sampling; it is
+[−1, 1]). With ``samples`` = N > 1 it draws N chunks per observation and returns the one of highest kernel
+density among them (:func:`kde_mode`): the mode of the sampled distribution rather than a draw from it.
+Schedules come from ``diffusers`` (DDPMScheduler for training, DDIMScheduler for sampling; it is
 imported when a policy is built, not with :mod:`doughlab.policies`: importing it takes seconds).
 
 An exponential moving average of the encoder and denoiser weights (the ``ema.`` entries of the state
@@ -45,7 +47,10 @@ class DiffusionConfig:
     else the MLP; chosen with ``doughlab toy``, see README "Diffusion policy"). ``hidden``: the MLP's widths;
     ``unet_*``: channels per level, kernel size and GroupNorm groups. ``train_timesteps`` T of the DDPM
     schedule, ``inference_steps`` DDIM steps. ``setting``: observation window and action chunk (H =
-    ``setting.chunk``; the denoiser works on the whole flat chunk).
+    ``setting.chunk``; the denoiser works on the whole flat chunk). ``samples``: chunks drawn per observation
+    (1: one draw, as Chi et al.; N > 1: the draw of highest Gaussian-kernel density among the N, bandwidth
+    ``mode_bandwidth`` in RMS normalized-action units; an inference setting, overridable when a checkpoint is
+    loaded).
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -64,6 +69,8 @@ class DiffusionConfig:
     clip_sample: bool = True
     prediction: str = "epsilon"
     ema_decay: float = 0.995
+    samples: int = 1
+    mode_bandwidth: float = 0.1
 
     def __post_init__(self) -> None:
         if self.denoiser not in DENOISERS:
@@ -88,6 +95,8 @@ class DiffusionConfig:
                              f"got {self.inference_steps}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.samples < 1 or not self.mode_bandwidth > 0:
+            raise ValueError(f"need samples ≥ 1 and mode_bandwidth > 0; got {self.samples}, {self.mode_bandwidth}")
         if self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
             raise ValueError(f"need unet_min_horizon ≥ 1 and an even time_dim ≥ 4; got "
                              f"{self.unet_min_horizon}, {self.time_dim}")
@@ -174,6 +183,16 @@ class DiffusionPolicy(Policy):
             return super().predict(obs, generator)
 
     def _act(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Normalized chunks ``(B, H·A)`` given features ``(B, F)``: one DDIM sample from Gaussian noise, or with
+        ``samples`` = N > 1 the :func:`kde_mode` of N samples."""
+        N = self.config.samples
+        if N == 1:
+            return self._sample(feats, generator)
+        B = feats.shape[0]
+        candidates = self._sample(feats.repeat_interleave(N, dim=0), generator).reshape(B, N, -1)
+        return kde_mode(candidates, self.config.mode_bandwidth)
+
+    def _sample(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """DDIM sample of normalized chunks ``(B, H·A)`` from Gaussian noise given features ``(B, F)``."""
         B = feats.shape[0]
         x = torch.randn((B, self.action_dim), generator=generator, device=feats.device)
@@ -181,3 +200,17 @@ class DiffusionPolicy(Policy):
             eps = self.denoiser(x, t.to(feats.device).expand(B), feats)
             x = self.sampler.step(eps, t, x, eta=0.0).prev_sample
         return x
+
+
+def kde_mode(candidates: Tensor, bandwidth: float) -> Tensor:
+    """The candidate of highest Gaussian-kernel density among its batch's: ``candidates (B, N, D)`` → ``(B, D)``.
+
+    density_i = Σ_j exp(−r²_ij / (2h²)), r_ij the RMS distance ‖a_i − a_j‖ / √D, h = ``bandwidth``; ties go to
+    the first. Near a discontinuity, where the samples split between two levels, it returns one from the larger
+    group instead of a random one; with two equally likely modes it returns a sample in one of them (a mean or
+    median would land between them)."""
+    D = candidates.shape[-1]
+    r2 = torch.cdist(candidates, candidates).square() / D
+    density = torch.exp(-r2 / (2.0 * bandwidth ** 2)).sum(dim=-1)  # (B, N)
+    best = density.argmax(dim=1)
+    return candidates[torch.arange(candidates.shape[0], device=candidates.device), best]

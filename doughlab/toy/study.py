@@ -54,6 +54,8 @@ class ToySettings:
     # DDIM steps at inference: 20, the network evaluations per sample of Langevin's 20 steps (10 left 5 % of the
     # multimodal samples between the modes; bench/results/toy/diffusion_sweep.json, README "Diffusion policy")
     diffusion_steps: int = 20
+    # chunks drawn per test input; N > 1 returns their kernel-density mode (DiffusionConfig.samples)
+    diffusion_samples: int = 1
     n_train: int | None = None
     n_test: int | None = None
     dim: int = 2
@@ -72,7 +74,8 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.dfo_negatives,
                                   dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
     elif kind == "diffusion":
-        cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps)
+        cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps,
+                                  samples=s.diffusion_samples)
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,

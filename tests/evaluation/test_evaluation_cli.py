@@ -32,6 +32,12 @@ def test_evaluate_cli_errors_name_the_problem(tmp_path):
     assert r.exit_code == 2 and "not in the heldout split" in r.output
     r = runner.invoke(app, ["evaluate", "--policy", "noop", "--out", str(tmp_path / "o"), "--split", "test"])
     assert r.exit_code == 2 and "split must be" in r.output
+    r = runner.invoke(app, ["evaluate", "--policy", "noop", "--out", str(tmp_path / "o"), "--preset", "tiny",
+                            "--policy-set", "samples"])
+    assert r.exit_code == 2 and "key=value" in r.output
+    r = runner.invoke(app, ["evaluate", "--policy", "noop", "--out", str(tmp_path / "o"), "--preset", "tiny",
+                            "--policy-set", "samples=16"])
+    assert r.exit_code == 2 and "apply to a checkpoint, not to 'noop'" in r.output
 
 
 def test_reproduce_refuses_a_directory_of_other_settings(tmp_path):

@@ -175,3 +175,21 @@ def test_rollouts_average_the_evaluations_of_consecutive_seeds(bc_checkpoint, tm
         evaluate(bc_checkpoint, tmp_path / "s3", seed=3, rollouts=2, **kw)
     with pytest.raises(ValueError, match="rollouts must be a positive integer"):
         evaluate(bc_checkpoint, tmp_path / "x", rollouts=0, **kw)
+
+
+def test_policy_overrides_are_applied_and_part_of_the_evaluation(bc_checkpoint, tmp_path):
+    from doughlab.policies.overrides import OverrideError
+
+    kw = dict(preset="tiny", split="heldout", configs=["heldout-01"], videos=0, workers=1)
+    plain = evaluate(bc_checkpoint, tmp_path / "plain", **kw)
+    other = evaluate(bc_checkpoint, tmp_path / "elu", overrides={"activation": "elu"}, **kw)
+    assert other["label"] == "bc [activation=elu]" and plain["label"] == "bc"
+    assert other["score_mean"] != pytest.approx(plain["score_mean"], abs=1e-9)  # the same weights, another net
+    ident = json.loads((tmp_path / "elu" / "eval.json").read_text())["agent"]
+    assert ident["overrides"] == {"activation": "elu"} and "overrides" not in json.loads(
+        (tmp_path / "plain" / "eval.json").read_text())["agent"]
+    with pytest.raises(EvaluationError, match="another evaluation"):
+        evaluate(bc_checkpoint, tmp_path / "elu", **kw)  # resuming without the override is refused
+    with pytest.raises(OverrideError, match="no field 'activaton'"):
+        evaluate(bc_checkpoint, tmp_path / "typo", overrides={"activaton": "elu"}, **kw)
+    assert not (tmp_path / "typo").exists()  # refused before anything is written

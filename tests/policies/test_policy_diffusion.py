@@ -18,6 +18,8 @@ from doughlab.policies import (
     load_policy,
     train,
 )
+from doughlab.policies.diffusion import kde_mode
+from doughlab.policies.overrides import OverrideError, apply_overrides, parse_overrides
 
 
 def bimodal_dataset(n=256, seed=0):
@@ -145,7 +147,8 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
 
 @pytest.mark.parametrize("bad", [dict(denoiser="transformer"), dict(inference_steps=0), dict(inference_steps=200),
                                  dict(ema_decay=1.0), dict(unet_channels=(12,)), dict(unet_kernel=4),
-                                 dict(beta_schedule="cosine"), dict(prediction="v")])
+                                 dict(beta_schedule="cosine"), dict(prediction="v"), dict(samples=0),
+                                 dict(mode_bandwidth=0.0)])
 def test_bad_configs_fail_clearly(bad):
     with pytest.raises(ValueError):
         DiffusionConfig(**bad)
@@ -194,3 +197,58 @@ def test_train_cli_on_a_store_resumes_the_ema(tmp_path):
     assert isinstance(last, DiffusionPolicy) and int(last.ema_updates) == 6
     log = json.loads((out / "train_log.json").read_text())
     assert log["kind"] == "diffusion" and log["resumed_at"] == [4] and log["history"][-1]["step"] == 6
+
+
+def test_kde_mode_picks_a_member_of_the_largest_cluster():
+    # batch 0: three draws near +0.5, two near −0.5, one between; batch 1: all in one cluster but one outlier
+    c = torch.tensor([[[0.0], [0.51], [-0.5], [0.49], [-0.49], [0.5]],
+                      [[0.9], [-0.1], [-0.12], [-0.08], [-0.1], [-0.11]]])
+    m = kde_mode(c, bandwidth=0.1)
+    assert m.shape == (2, 1)
+    assert abs(float(m[0, 0]) - 0.5) <= 0.011 and abs(float(m[1, 0]) + 0.1) <= 0.021
+    # the RMS distance makes the bandwidth independent of the chunk's size: tiling a chunk 8× keeps the choice
+    assert torch.equal(kde_mode(c.repeat(1, 1, 8), 0.1), m.repeat(1, 8))
+
+
+def test_mode_of_several_draws_lands_on_a_mode_more_often_than_one_draw(fitted, tmp_path):
+    policy, _, _ = fitted
+    policy.save(tmp_path / "ckpt")
+    x = torch.linspace(-1, 1, 400)[:, None]
+    one = policy.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    moded = load_policy(tmp_path / "ckpt", overrides={"samples": 16})
+    assert moded.config.samples == 16 and policy.config.samples == 1
+    a = moded.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+
+    def hit(v):
+        return float((((v - 0.7).abs() < 0.1) | ((v + 0.7).abs() < 0.1)).float().mean())
+
+    assert hit(a) >= max(hit(one), 0.97), (hit(a), hit(one))
+    assert 0.1 <= float((a > 0).float().mean()) <= 0.9  # still both modes across inputs, not one collapsed
+    # the same weights: with samples=1 the loaded policy predicts exactly as the saved one
+    same = load_policy(tmp_path / "ckpt", overrides={"samples": 1})
+    assert torch.equal(same.predict(x, generator=torch.Generator().manual_seed(1))[:, 0], one)
+
+
+def test_overrides_name_fields_and_refuse_unknown_ones(fitted, tmp_path):
+    policy, _, _ = fitted
+    policy.save(tmp_path / "ckpt")
+    assert parse_overrides(["samples=16", "mode_bandwidth=0.2", "beta_schedule=linear", "hidden=[8, 8]"]) == {
+        "samples": 16, "mode_bandwidth": 0.2, "beta_schedule": "linear", "hidden": [8, 8]}
+    cfg = dataclasses.asdict(policy.config)
+    assert apply_overrides(cfg, {"encoder.feature_dim": 7}, DiffusionConfig)["encoder"]["feature_dim"] == 7
+    assert cfg["encoder"]["feature_dim"] != 7  # a copy
+    # a checkpoint saved before a field existed lacks its key: the field can still be set
+    old = {k: v for k, v in cfg.items() if k not in ("samples", "mode_bandwidth")}
+    assert apply_overrides(old, {"samples": 4}, DiffusionConfig)["samples"] == 4
+    with pytest.raises(OverrideError, match="not a nested config"):
+        apply_overrides(cfg, {"samples.x": 4}, DiffusionConfig)
+    with pytest.raises(OverrideError, match="key=value"):
+        parse_overrides(["samples"])
+    with pytest.raises(OverrideError, match="no field 'sampels'"):
+        load_policy(tmp_path / "ckpt", overrides={"sampels": 16})
+    with pytest.raises(OverrideError, match="nested config"):
+        load_policy(tmp_path / "ckpt", overrides={"encoder": 3})
+    with pytest.raises(OverrideError, match="samples ≥ 1"):
+        load_policy(tmp_path / "ckpt", overrides={"samples": 0})
+    with pytest.raises(CheckpointError, match="weights do not match"):
+        load_policy(tmp_path / "ckpt", overrides={"hidden": [8, 8]})
