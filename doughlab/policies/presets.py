@@ -13,11 +13,12 @@ import dataclasses
 from typing import Any
 
 from doughlab.errors import UnknownNameError
-from doughlab.policies.base import POLICY_REGISTRY, Normalizer, ObsSpec, Policy
+from doughlab.policies.base import POLICY_REGISTRY, ObsSpec, Policy
 from doughlab.policies.diffusion import DiffusionConfig
 from doughlab.policies.encoders import EncoderConfig
 from doughlab.policies.explicit import BCConfig
 from doughlab.policies.implicit import DFOPolicyConfig, EnergyConfig, LangevinPolicyConfig
+from doughlab.policies.normalizer import Normalizer
 from doughlab.policies.samplers import DFOConfig, LangevinConfig
 from doughlab.tasks.presets import PRESET_NAMES
 

@@ -10,7 +10,8 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from doughlab.policies.base import POINT_KEYS, Normalizer
+from doughlab.policies.base import POINT_KEYS
+from doughlab.policies.normalizer import Normalizer
 
 
 def subsample_indices(n_from: int, n_to: int) -> np.ndarray:

@@ -14,8 +14,9 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import Tensor
 
-from doughlab.policies.base import POINT_KEYS, Normalizer
+from doughlab.policies.base import POINT_KEYS
 from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder
+from doughlab.policies.normalizer import Normalizer
 
 
 class PointCloudFeatures(BaseFeaturesExtractor):
