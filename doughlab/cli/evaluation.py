@@ -132,3 +132,22 @@ def compare_cmd(
         md_out.parent.mkdir(parents=True, exist_ok=True)
         md_out.write_text(text)
     typer.echo(text)
+
+
+def publish_cmd(
+    run: Path = typer.Argument(..., help="a finished reproduce run directory"),
+    dest: Path = typer.Argument(..., help="where its small outputs go (e.g. docs/quick, to commit)"),
+    all_heatmaps: bool = typer.Option(False, "--all-heatmaps", help="also every method's own heatmap_<method>.png"),
+) -> None:
+    """Copy a finished study's small outputs (table, metadata, per-episode scores, training logs, figures) into
+    DEST with a manifest of their SHA-256 (DEST/published.json); demonstrations and checkpoints stay behind."""
+    from doughlab.evaluation.context import ReproduceError
+    from doughlab.evaluation.publish import MANIFEST, publish
+
+    try:
+        manifest = publish(run, dest, all_heatmaps)
+    except ReproduceError as e:
+        _fail(str(e))
+    typer.echo(f"copied {len(manifest['files'])} files from {run} to {dest} ({dest / MANIFEST})")
+    if manifest["kept"]:
+        typer.echo(f"kept from before (not in this run): {', '.join(manifest['kept'])}")

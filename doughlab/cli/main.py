@@ -24,6 +24,7 @@ rl.register(app)  # train sac (joins the train group)
 app.command("evaluate")(evaluation.evaluate_cmd)
 app.command("reproduce")(evaluation.reproduce_cmd)
 app.command("compare")(evaluation.compare_cmd)
+app.command("publish")(evaluation.publish_cmd)
 app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":

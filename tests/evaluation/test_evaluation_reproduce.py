@@ -183,3 +183,36 @@ def test_training_runs_record_the_steps_they_ran(run_dir):
         assert done["budget_steps"] == budget == 60, log_path  # train_steps=60, no plateau stop at tiny
         assert done["steps"] == (log.get("plateau_stop") or {}).get("step", budget)
     assert "60 of 60" in (out / "report.html").read_text()
+
+
+def test_publish_copies_the_small_outputs_with_their_hashes(run_dir, tmp_path):
+    import hashlib
+
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+    from doughlab.evaluation.publish import REQUIRED
+
+    out, dest = run_dir["out"], tmp_path / "docs"
+    dest.mkdir()
+    (dest / "budget.png").write_bytes(b"an older figure")  # made by another command: kept, not deleted
+    r = CliRunner().invoke(app, ["publish", str(out), str(dest)])
+    assert r.exit_code == 0, r.output
+    manifest = json.loads((dest / "published.json").read_text())
+    assert set(REQUIRED) <= set(manifest["files"]) and "heatmap.png" in manifest["files"]
+    own = [n for n in manifest["files"] if n.startswith("heatmap_") and n != "heatmap_all.png"]
+    assert own == [] and "heatmap_all.png" in manifest["files"] and not (dest / "train").exists()
+    for name, digest in manifest["files"].items():
+        assert (dest / name).read_bytes() == (out / name).read_bytes(), name
+        assert hashlib.sha256((dest / name).read_bytes()).hexdigest() == digest
+    assert manifest["kept"] == ["budget.png"] and (dest / "budget.png").read_bytes() == b"an older figure"
+    assert "kept from before" in r.output and manifest["study"]["seeds"] == 1
+    r = CliRunner().invoke(app, ["publish", str(out), str(tmp_path / "all"), "--all-heatmaps"])
+    assert r.exit_code == 0 and (tmp_path / "all" / f"heatmap_{METHODS[0]}.png").is_file()
+    # a directory that is not a finished run: one line, nothing written
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "settings.json").write_text("{}")
+    r = CliRunner().invoke(app, ["publish", str(tmp_path / "half"), str(tmp_path / "x")])
+    assert r.exit_code == 2 and "has not finished its report" in r.output and not (tmp_path / "x").exists()
+    r = CliRunner().invoke(app, ["publish", str(tmp_path), str(tmp_path / "x")])
+    assert r.exit_code == 2 and "not a reproduce run" in r.output
