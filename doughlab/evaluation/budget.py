@@ -7,13 +7,16 @@ steps, batch, held-out configurations) is the ``reproduce`` settings of the pres
 ``reproduce``'s own stages on a :class:`BudgetContext` whose methods are the variants ``<method>@n<n>``
 (:func:`doughlab.evaluation.methods.variant` with ``episodes=n``), so the layout under ``OUT/budget`` is
 reproduce's (``train/<method>@n<n>/seed<k>``, ``eval/<method>@n<n>/seed<k>/heldout``) and a rerun skips
-every finished (method, n, seed). Outputs: ``OUT/budget.json`` and ``OUT/budget.png``.
+every finished (method, n, seed). When ``OUT`` is a ``reproduce`` run and ``n`` is its whole store, the study's
+own finished training run of that learner and seed is the same training (same data, settings and split) and is
+reused instead of trained again (:func:`study_runs`; evaluated anew like the other counts). Outputs:
+``OUT/budget.json`` and ``OUT/budget.png``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +35,10 @@ RESULT_FIELDS = ("preset", "train_steps", "batch_size", "val_fraction", "encoder
                  "expert_iterations", "expert_lr")
 """Settings a budget run's results depend on: a rerun into the same directory must keep them."""
 
+STUDY_TRAIN_FIELDS = ("preset", "demo_episodes", "train_steps", "batch_size", "val_fraction", "train_epochs",
+                      "plateau_patience", "val_rollouts", "setting", "encoder", "expert_iterations", "expert_lr")
+"""Settings a study's training run depends on: a budget row reuses it only when they are the budget's own."""
+
 
 class BudgetError(DoughlabError, ValueError):
     """Bad ``--demos`` or ``--methods``, a store too small, or a directory holding another budget run."""
@@ -45,6 +52,11 @@ class BudgetContext(RunContext):
     store: Path = Path("demos")
     counts: tuple[int, ...] = ()
     learners: tuple[str, ...] = ()
+    reused: dict[tuple[str, int], Path] = field(default_factory=dict)
+    """(``<learner>@n<n>``, seed) → the study's finished training run that stands for it (:func:`study_runs`)."""
+
+    def train_dir(self, method: str, seed: int) -> Path:
+        return self.reused.get((method, seed)) or super().train_dir(method, seed)
 
     @property
     def demos(self) -> Path:
@@ -109,6 +121,27 @@ def _prepare_store(ctx: BudgetContext, given: bool) -> int:
     return _store_size(ctx.store)
 
 
+def study_runs(study: Path, ctx: BudgetContext, size: int) -> dict[tuple[str, int], Path]:
+    """The finished training runs of the ``reproduce`` run ``study`` that are the budget's runs at ``n = size``:
+    the study trained on this very store (``study/demos``, ``size`` episodes, all of them) with the budget's
+    :data:`STUDY_TRAIN_FIELDS`, so its ``train/<learner>/seed<k>`` is the training of ``<learner>@n<size>``
+    seed ``k`` (the first ``size`` episodes are the whole store, and the validation split is the same)."""
+    saved = (read_json(study / "settings.json") or {}).get("settings")
+    if (not saved or size not in ctx.counts or ctx.store.resolve() != (study / "demos").resolve()
+            or saved.get("demo_episodes") != size):
+        return {}
+    mine = json_roundtrip({k: getattr(ctx.settings, k) for k in STUDY_TRAIN_FIELDS})
+    if any(saved.get(k) != v for k, v in mine.items()):
+        return {}
+    runs = {}
+    for learner in ctx.learners:
+        for sd in ctx.seeds:
+            run = study / "train" / learner / f"seed{sd}"
+            if learner in saved.get("methods", []) and (run / "DONE.json").is_file():
+                runs[(budget_method(learner, size).name, sd)] = run
+    return runs
+
+
 def _check_run(ctx: BudgetContext) -> None:
     """Refuse a rerun into the same directory with other result settings or another store."""
     mine = json_roundtrip({"store": str(ctx.store.resolve()),
@@ -166,7 +199,8 @@ def collect(ctx: BudgetContext) -> dict[str, Any]:
                                            for r in floored(m)]}
         methods[learner] = {"label": REGISTRY[learner].label, "by_n": by_n}
     return {"preset": ctx.settings.preset, "demos": list(ctx.counts), "seeds": list(ctx.seeds),
-            "store": str(ctx.store), "heldout_configs": configs, "score": "normalized EMD (floored at -1 for mean, "
+            "store": str(ctx.store), "heldout_configs": configs,
+            "reused": {f"{name} seed{sd}": str(run) for (name, sd), run in sorted(ctx.reused.items())}, "score": "normalized EMD (floored at -1 for mean, "
             "std and ci95; per_config holds the raw scores, rows = seeds)", "settings": asdict(ctx.settings),
             "methods": methods}
 
@@ -202,6 +236,11 @@ def budget(out: str | Path, preset: str = "quick", demos: str | Sequence[int] = 
         size = _prepare_store(ctx, given=store is not None)
         ctx.progress.log(f"    store {ctx.store}: {size} demonstrations")
         _check_run(ctx)
+        # a budget run of its own (finished or partial) keeps precedence over the study's
+        ctx.reused = {key: run for key, run in study_runs(out, ctx, size).items()
+                      if not RunContext.train_dir(ctx, *key).exists()}
+        for (name, sd), run in ctx.reused.items():
+            ctx.progress.log(f"    {name} seed{sd}: the study's run {run.relative_to(out)} (same data and settings)")
         train.run(ctx)
         evaluate_heldout(ctx)
     finally:
