@@ -200,9 +200,9 @@ def collect(ctx: BudgetContext) -> dict[str, Any]:
         methods[learner] = {"label": REGISTRY[learner].label, "by_n": by_n}
     return {"preset": ctx.settings.preset, "demos": list(ctx.counts), "seeds": list(ctx.seeds),
             "store": str(ctx.store), "heldout_configs": configs,
-            "reused": {f"{name} seed{sd}": str(run) for (name, sd), run in sorted(ctx.reused.items())}, "score": "normalized EMD (floored at -1 for mean, "
-            "std and ci95; per_config holds the raw scores, rows = seeds)", "settings": asdict(ctx.settings),
-            "methods": methods}
+            "reused": {f"{name} seed{sd}": str(run) for (name, sd), run in sorted(ctx.reused.items())},
+            "score": "normalized EMD (floored at -1 for mean, std and ci95; per_config holds the raw scores, "
+            "rows = seeds)", "settings": asdict(ctx.settings), "methods": methods}
 
 
 def budget(out: str | Path, preset: str = "quick", demos: str | Sequence[int] = (25, 50, 125, 150),
