@@ -35,7 +35,8 @@ def _cmd(out: Path) -> list[str]:
     return args
 
 
-def _run(out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+def _run(out: Path, timeout: float = 1800) -> subprocess.CompletedProcess:
+    """The study at the test sizes (about 3 min on 2 idle cores; the timeout only guards against a hang)."""
     return subprocess.run(_cmd(out), capture_output=True, text=True, timeout=timeout)
 
 
