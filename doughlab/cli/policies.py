@@ -105,6 +105,8 @@ def toy_cmd(
                                                  "evaluations per sample as Langevin's 20 steps)"),
     diffusion_samples: int = typer.Option(1, help="diffusion: draws per input; N > 1 returns their kernel-density "
                                                    "mode instead of one draw"),
+    diffusion_modes: str = typer.Option("", help="diffusion: also predict with the same weights and the mode of N "
+                                                  "draws for each comma-separated N (rows diffusion@mode<N>)"),
     threads: int = typer.Option(1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
@@ -116,7 +118,7 @@ def toy_cmd(
     chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
     s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
                     langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
-                    diffusion_samples=diffusion_samples)
+                    diffusion_samples=diffusion_samples, diffusion_modes=_draw_counts(diffusion_modes))
     study = run_study(task.value, s)
     write_json(study, json_path)
     if plot is not None:
@@ -131,6 +133,17 @@ def toy_cmd(
         table.add_row(m, *[f"{r[k]:.4g}" if k in r else "-" for k in keys])
     Console().print(table)
     Console().print(f"wrote {json_path}" + (f" and {plot}" if plot else ""))
+
+
+def _draw_counts(text: str) -> tuple[int, ...]:
+    """``--diffusion-modes`` "16,64" → (16, 64); anything but positive integers is one clear error."""
+    try:
+        counts = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        counts = (0,)
+    if any(n < 1 for n in counts):
+        raise typer.BadParameter(f"--diffusion-modes needs comma-separated positive integers, got {text!r}")
+    return counts
 
 
 def register(app: typer.Typer) -> None:

@@ -364,6 +364,8 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
     t_rows = []
     for i, run in enumerate(meta["timings"]["runs"]):
         st = ", ".join(f"{k} {v / 60:.1f} min" for k, v in run["stages"].items())
+        if run.get("running") and run is not meta["timings"]["runs"][-1]:
+            st += f" (stopped during {run['running']})"
         t_rows.append((i + 1, run["started"], f"{run.get('total_s', 0) / 60:.1f} min", st))
     parts.append(_table_html(("invocation", "started", "total", "stages"), t_rows))
     parts.append("<p><small>A resumed run lists each invocation; the report stage of the current one is not "

@@ -23,6 +23,7 @@ the same ``OUT`` with other settings is refused (naming the fields), except the 
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
@@ -64,11 +65,44 @@ def _check_settings(out: Path, settings: ReproduceSettings) -> None:
         write_json(path, {"settings": asdict(settings)})
 
 
-def _stage_time(ctx: RunContext, name: str, seconds: float) -> None:
-    run = ctx.timings["runs"][-1]
-    run["stages"][name] = run["stages"].get(name, 0.0) + seconds
-    run["total_s"] = sum(run["stages"].values())
-    write_json(ctx.out / "timings.json", ctx.timings)
+class StageClock:
+    """Counts a stage's wall time into the current invocation's ``timings.json`` while the stage runs.
+
+    A daemon thread adds the elapsed seconds every ``every`` seconds, and the exit (normal or by an exception)
+    adds the rest, so an invocation killed mid-stage (a session's end) still records the time it ran, to within
+    ``every``. While the stage runs its invocation carries ``"running": <stage>``; a killed one keeps it.
+    """
+
+    def __init__(self, ctx: RunContext, name: str, every: float = 30.0):
+        self.ctx, self.name, self.every = ctx, name, every
+        self.run = ctx.timings["runs"][-1]
+        self.base = self.run["stages"].get(name, 0.0)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name=f"stage-clock-{name}")
+
+    def _write(self) -> None:
+        with self._lock:
+            self.run["stages"][self.name] = self.base + (time.perf_counter() - self.t0)
+            self.run["total_s"] = sum(self.run["stages"].values())
+            write_json(self.ctx.out / "timings.json", self.ctx.timings)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.every):
+            self._write()
+
+    def __enter__(self) -> StageClock:
+        self.t0 = time.perf_counter()
+        self.run["running"] = self.name
+        self._write()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        del self.run["running"]
+        self._write()
 
 
 def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides: dict[str, Any] | None = None,
@@ -103,9 +137,8 @@ def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides:
         for name in stages:
             if on_stage:
                 on_stage(name)
-            t0 = time.perf_counter()
-            outputs[name] = STAGES[name](ctx)
-            _stage_time(ctx, name, time.perf_counter() - t0)
+            with StageClock(ctx, name):
+                outputs[name] = STAGES[name](ctx)
     finally:
         prog.close_bar()
     prog.log(f"done in {fmt_s(time.perf_counter() - prog.t0)}: {out / 'report.html'}")

@@ -56,6 +56,9 @@ class ToySettings:
     diffusion_steps: int = 20
     # chunks drawn per test input; N > 1 returns their kernel-density mode (DiffusionConfig.samples)
     diffusion_samples: int = 1
+    # the same trained diffusion weights also predict with the mode of N draws for each N here (rows
+    # ``diffusion@mode<N>``): one training, several samplers
+    diffusion_modes: tuple[int, ...] = ()
     n_train: int | None = None
     n_test: int | None = None
     dim: int = 2
@@ -103,7 +106,8 @@ def run_study(task: str, settings: ToySettings | None = None, out_dir: str | Pat
 
     Returns ``{"task", "settings", "results": {method: metrics}, "predictions": {method: (n_test, A)}}``;
     metrics hold ``test_mse`` (error to the nearest valid action), ``near_discontinuity_mse`` (step,
-    particle), ``mode_hit_rate``, ``train_seconds``.
+    particle), ``mode_hit_rate``, ``train_seconds``, ``predict_seconds`` (all test inputs at once); with
+    ``settings.diffusion_modes`` also a ``diffusion@mode<N>`` entry per N (the same weights, the mode of N draws).
     """
     s = settings or ToySettings()
     data = make_task(task, s.n_train, s.n_test, s.seed, s.dim)
@@ -112,12 +116,20 @@ def run_study(task: str, settings: ToySettings | None = None, out_dir: str | Pat
         t0 = time.perf_counter()
         policy, log = fit_toy_policy(kind, data, s, None if out_dir is None else Path(out_dir) / kind)
         seconds = time.perf_counter() - t0
-        pred = policy.predict(data.test_obs, generator=torch.Generator().manual_seed(s.seed))
-        metrics = evaluate_predictions(data, pred)
-        metrics["train_seconds"] = seconds
-        metrics["final_loss"] = log["history"][-1]["loss"]
-        results[kind] = metrics
-        preds[kind] = pred
+        variants = [(kind, policy.config)]
+        if kind == "diffusion":
+            variants += [(f"diffusion@mode{n}", dataclasses.replace(policy.config, samples=n))
+                         for n in s.diffusion_modes]
+        for name, cfg in variants:
+            policy.config = cfg
+            t1 = time.perf_counter()
+            pred = policy.predict(data.test_obs, generator=torch.Generator().manual_seed(s.seed))
+            metrics = evaluate_predictions(data, pred)
+            metrics["train_seconds"] = seconds
+            metrics["predict_seconds"] = time.perf_counter() - t1
+            metrics["final_loss"] = log["history"][-1]["loss"]
+            results[name] = metrics
+            preds[name] = pred
     return {"task": task, "settings": dataclasses.asdict(s), "results": results, "predictions": preds,
             "data": data}
 

@@ -152,3 +152,32 @@ def test_paired_differences_pair_episodes_and_resolve_only_what_the_ci_excludes(
     assert math.isclose(bc_scripted["mean"], 0.5) and bc_scripted["seeds"] == 2
     table = comparisons_markdown(list(rows.values()), {"ibc-langevin": "IBC (Langevin)"})
     assert "IBC (Langevin) − ibc-dfo | heldout | +0.05" in table and "yes: A > B" in table
+
+
+def test_a_stage_killed_midway_keeps_the_time_it_ran(tmp_path):
+    """The stage clock writes the running stage's elapsed time while it runs, so an invocation killed mid-stage
+    (no exit) still counts it; on exit the stage's time is counted once, added to the earlier invocations'."""
+    import time
+
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.reproduce import StageClock
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.io import read_json
+
+    timings = {"runs": [{"stages": {"train": 100.0}, "total_s": 100.0}]}
+    ctx = RunContext(out=tmp_path, settings=reproduce_settings("tiny"), seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings=timings)
+    clock = StageClock(ctx, "train", every=0.05)
+    t0 = time.perf_counter()
+    with clock:
+        time.sleep(0.5)
+        midway = read_json(tmp_path / "timings.json")["runs"][-1]  # what a kill now would leave
+    elapsed = time.perf_counter() - t0
+    assert midway["running"] == "train"
+    assert 100.3 <= midway["stages"]["train"] <= 100.0 + elapsed
+    final = read_json(tmp_path / "timings.json")["runs"][-1]
+    assert "running" not in final
+    assert 100.5 <= final["stages"]["train"] <= 100.0 + elapsed + 1e-6
+    assert final["total_s"] == final["stages"]["train"]
+    assert not clock._thread.is_alive()

@@ -73,3 +73,20 @@ def test_toy_cli_writes_json_and_plot(tmp_path):
         assert {"test_mse", "near_discontinuity_mse"} <= set(doc[m])
     assert doc["_meta"]["task"] == "particle"
     assert png.stat().st_size > 10_000
+
+
+def test_diffusion_modes_reuse_one_training_and_change_only_the_sampler():
+    s = ToySettings(steps=60, hidden=(32, 32), n_test=300, methods=("diffusion",), diffusion_steps=4,
+                    diffusion_modes=(8,))
+    r = run_study("step", s)
+    one, mode = r["results"]["diffusion"], r["results"]["diffusion@mode8"]
+    assert one["final_loss"] == mode["final_loss"] and one["train_seconds"] == mode["train_seconds"]
+    assert not torch.equal(r["predictions"]["diffusion"], r["predictions"]["diffusion@mode8"])
+    assert mode["predict_seconds"] > 0
+
+
+def test_toy_cli_refuses_a_bad_draw_count(tmp_path):
+    res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
+                                   "--diffusion-modes", "16,x"])
+    assert res.exit_code == 2 and "--diffusion-modes needs comma-separated positive integers" in res.output
+    assert not (tmp_path / "s.json").exists()
