@@ -19,6 +19,10 @@ def print_table(title: str, result: dict) -> None:
     table.add_column("metric")
     table.add_column("value", justify="right")
     for k, v in result.items():
+        if k == "host" and isinstance(v, dict):  # the machine (bench.results.write_result): its CPU model
+            k, v = "cpu", v.get("cpu", "unknown")
+        elif isinstance(v, dict | list):
+            continue
         table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
     Console().print(table)
 
@@ -66,7 +70,7 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
 
     With --batch B: the batched expert, seconds per demo and scores, batched vs one at a time."""
     from doughlab.bench.expert import run_batch_bench, run_expert_bench
-    from doughlab.io import write_json
+    from doughlab.bench.results import write_result
 
     if batch is not None:
         if batch < 1:
@@ -77,9 +81,7 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
                                                        if not isinstance(v, list | dict)})
         return
 
-    result = run_expert_bench(preset.value, configs, iterations, score_every, lr)
-    if json_path:
-        write_json(json_path, result, indent=2)
+    result = write_result(run_expert_bench(preset.value, configs, iterations, score_every, lr), json_path)
     print_table("doughlab bench expert", {k: v for k, v in result.items() if k != "rows"})
     for row in result["rows"]:
         Console().print(f"{row['config']}: warm {row['scripted']['init_score']:.3f}→{row['scripted']['score']:.3f}, "

@@ -1,6 +1,7 @@
 """``doughlab bench env``: the JSON's arithmetic (no timing assertions) and the CLI wiring."""
 
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -30,5 +31,11 @@ def test_bench_env_cli_writes_json(tmp_path):
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())
     assert r["batch"] == 1 and "batch1" not in r and r["per_step_ms"]["simulation"] > 0
+    # the machine it ran on: hosts differ between sessions, so every bench JSON names its CPU
+    info = Path("/proc/cpuinfo")
+    lines = info.read_text().splitlines() if info.exists() else []
+    cpu = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), None)
+    assert r["host"]["cpu_count"] >= 1 and r["host"].get("cpu") == cpu
+    assert r["host"]["torch"].startswith("2.")
     bad = CliRunner().invoke(app, ["bench", "env", "--preset", "tiny", "--batch", "0"])
     assert bad.exit_code == 2 and "batch" in bad.output

@@ -5,8 +5,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
-import platform
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -17,6 +15,7 @@ from doughlab.evaluation.evaluate import load_evaluation
 from doughlab.evaluation.progress import num
 from doughlab.evaluation.stages.train import trained_steps
 from doughlab.io import json_dumps, read_json
+from doughlab.machine import machine_info
 
 REPORT_FILES = ("results.json", "results.md", "results.csv", "heatmap.png", "report.html", "run.json")
 
@@ -37,39 +36,6 @@ def collect(ctx: RunContext) -> dict[str, Any]:
                 recs["dirs"][split][sd] = d
         data[m.name] = recs
     return data
-
-
-def machine_info() -> dict[str, Any]:
-    """CPU model, core count, memory, OS and library versions (for the report)."""
-    info: dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version(),
-                            "cpu_count": os.cpu_count()}
-    try:
-        info["cores_available"] = len(os.sched_getaffinity(0))
-    except AttributeError:
-        pass
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                info["memory_gb"] = round(int(line.split()[1]) / 2**20, 1)
-                break
-    except OSError:
-        pass
-    for mod in ("torch", "warp", "numpy"):
-        try:
-            info[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001
-            pass
-    try:
-        import torch
-
-        info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except Exception:  # noqa: BLE001
-        info["cuda"] = None
-    return info
 
 
 def inputs_digest(ctx: RunContext, data: dict[str, Any]) -> str:
