@@ -68,7 +68,7 @@ def _write(path, result: dict) -> None:
 
 def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iterations: int | None = None,
                     score_every: int | None = None, lr: float | None = None, sequential: bool = True,
-                    json_path: str | Path | None = None) -> dict:
+                    json_path: str | Path | None = None, emd_weight: float | None = None) -> dict:
     """The batched expert against one configuration at a time, same warm start and iterations.
 
     ``configs`` training configurations (spread over the 125) are optimised ``batch`` at a time by
@@ -77,15 +77,17 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
     process per demonstration (optimisation and scoring, as ``demos generate`` spends them before the
     replay); ``cpu_seconds_per_demo``: the process's CPU seconds (less sensitive to a loaded machine).
     The JSON at ``json_path`` is rewritten after every scoring, so an interrupted run keeps its curve.
+    ``emd_weight``: the expert's EMD loss term (:class:`~doughlab.expert.ExpertSettings`).
     """
     if batch < 1 or configs < 1:
         raise ValueError(f"batch and configs must be ≥ 1, got batch={batch}, configs={configs}")
     torch.set_num_threads(1)
     p = get_preset(preset)
-    s = expert_settings(p, iterations=iterations, lr=lr, score_every=score_every)
+    s = expert_settings(p, iterations=iterations, lr=lr, score_every=score_every, emd_weight=emd_weight)
     chosen = spread_train_configs(configs)
     rows = [{"config": c.name, "batched": {"score_curve": []}} for c in chosen]
     result = {"preset": p.name, "iterations": s.iterations, "lr": s.lr, "score_every": s.score_every,
+              "emd_weight": s.emd_weight,
               "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,
               "complete": False}
     t_wall, t_cpu = time.perf_counter(), time.process_time()

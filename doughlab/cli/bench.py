@@ -65,6 +65,8 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
            batch: int = typer.Option(None, help="batched expert: B configurations per batched simulation"),
            sequential: bool = typer.Option(True, help="with --batch: also run one at a time and compare"),
+           emd_weight: float = typer.Option(None, help="with --batch: weight of the final state's EMD in the "
+                                                       "expert's loss (default 0: PlasticineLab's loss)"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
 
@@ -76,7 +78,12 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
         if batch < 1:
             typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
             raise typer.Exit(2)
-        result = run_batch_bench(preset.value, configs, batch, iterations, score_every, lr, sequential, json_path)
+        try:
+            result = run_batch_bench(preset.value, configs, batch, iterations, score_every, lr, sequential, json_path,
+                                     emd_weight)
+        except ValueError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
         print_table("doughlab bench expert --batch", {k: v for k, v in result.items()
                                                        if not isinstance(v, list | dict)})
         return

@@ -75,13 +75,19 @@ def generate(
     iterations: int = typer.Option(None, help="expert Adam iterations (default: the preset's)"),
     lr: float = typer.Option(None, help="expert learning rate (default: the preset's)"),
     init: str = typer.Option(None, help="expert warm start: scripted | zero"),
+    emd_weight: float = typer.Option(None, help="expert: weight of the final state's EMD added to PlasticineLab's "
+                                                "loss (default 0: PL's loss; README \"The EMD term\")"),
     batch: int = typer.Option(1, help="demonstrations optimised together in one batched simulation per task"),
 ) -> None:
     """Generate expert demonstrations by trajectory optimisation (resumable; skips finished episodes)."""
     from doughlab.data.demos import generate_demos
     from doughlab.expert import expert_settings
 
-    settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init)
+    try:
+        settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init, emd_weight=emd_weight)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     if batch < 1:
         typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
         raise typer.Exit(2)

@@ -40,8 +40,17 @@ def demo_jobs(preset: str, split: str = "train", episodes: int = 150, seed: int 
         cfg = configs[config_order(len(configs), i, seed)]
         spec = DemoSpec(preset=p.name, config=cfg.to_dict(), seed=seed * 100_003 + i, settings=settings)
         jobs.append(Job(key=f"ep_{i:05d}", args=spec,
-                        fingerprint=job_fingerprint({"preset": p.summary(), "spec": asdict(spec)})))
+                        fingerprint=job_fingerprint({"preset": p.summary(), "spec": _spec_dict(spec)})))
     return jobs
+
+
+def _spec_dict(spec: DemoSpec) -> dict:
+    """The spec as hashed into an episode's fingerprint: ``emd_weight`` only when set, so the stores made before
+    it existed keep their fingerprints."""
+    d = asdict(spec)
+    if not spec.settings.emd_weight:
+        del d["settings"]["emd_weight"]
+    return d
 
 
 def config_order(n_configs: int, episode: int, seed: int = 0) -> int:

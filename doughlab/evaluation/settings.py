@@ -27,7 +27,7 @@ class ReproduceSettings:
     """Sizes of one reproduction run.
 
     demo_episodes: expert demonstrations (uniform over the 125 training configurations);
-    expert_iterations / expert_lr: trajectory-optimisation overrides (None: the preset's
+    expert_iterations / expert_lr / expert_emd_weight: trajectory-optimisation overrides (None: the preset's
     :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: imitation training
     (gradient steps; ``val_fraction`` of the demonstrated *configurations* is held out of training);
     train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
@@ -60,6 +60,7 @@ class ReproduceSettings:
     setting: str = DEFAULT_SETTING
     expert_iterations: int | None = None
     expert_lr: float | None = None
+    expert_emd_weight: float | None = None
     demo_batch: int = 1
     sac_steps: int | None = None
     heldout_configs: int = 10
@@ -102,7 +103,8 @@ class ReproduceSettings:
         """The expert's :class:`doughlab.expert.ExpertSettings` at this preset with the overrides."""
         from doughlab.expert import expert_settings
 
-        return expert_settings(self.preset, iterations=self.expert_iterations, lr=self.expert_lr)
+        return expert_settings(self.preset, iterations=self.expert_iterations, lr=self.expert_lr,
+                               emd_weight=self.expert_emd_weight)
 
     def sac_budget(self) -> int:
         """SAC environment steps: ``sac_steps`` or the preset's :func:`doughlab.rl.sac_budget`."""

@@ -21,6 +21,7 @@ import torch
 from doughlab.expert.optimize import ExpertResult, ExpertSettings, env_score, expert_settings, initial_actions
 from doughlab.tasks import Preset, TaskConfig, TorchTarget, get_preset, load_config, roller_spec, state_loss
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS
+from doughlab.tasks.losses import final_emd_loss
 from doughlab.tasks.metric import emd
 from doughlab.tasks.rollout import initial_tool_pose
 from doughlab.tasks.scene import dough_particles
@@ -72,6 +73,7 @@ class BatchRollout(_BatchScenes):
         p = get_preset(preset)
         super().__init__(configs, p, p.opt_softness, device, dtype)
         self.targets = [TorchTarget.build(c, p, self.dtype, self.device) for c in self.configs]
+        self._emd_rng = np.random.default_rng(0)  # subsamples of the optional final-EMD loss term
 
     def losses(self, actions: torch.Tensor, timings: dict[str, float] | None = None) -> torch.Tensor:
         """Per-scene episode loss Σ_{t=1..T} L_task (B,) of actions (B,T,3) (differentiable).
@@ -88,6 +90,10 @@ class BatchRollout(_BatchScenes):
         tp, tq = pos[::S], quat[::S]
         out = [state_loss(xs[:, b], tp[:, b], tq[:, b], self.targets[b], self.preset)["loss"][1:].sum()
                for b in range(self.B)]
+        w_emd = self.preset.weights.emd
+        if w_emd > 0:  # the final state's EMD to the target (not PL's; LossWeights.emd)
+            out = [o + w_emd * final_emd_loss(xs[-1, b], self.targets[b], self.preset.emd_samples, self._emd_rng)
+                   for b, o in enumerate(out)]
         if timings is not None:
             timings["forward"] = timings.get("forward", 0.0) + t1 - t0
             timings["loss"] = timings.get("loss", 0.0) + time.perf_counter() - t1
@@ -152,7 +158,7 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
     if s.select not in ("loss", "score"):
         raise ValueError(f"select must be 'loss' or 'score', got {s.select!r}")
     t0 = time.perf_counter()
-    rollout = BatchRollout(configs, p, device=device)
+    rollout = BatchRollout(configs, s.loss_preset(p), device=device)
     cfgs, B = rollout.configs, rollout.B
     a0 = np.stack([initial_actions(c, p, s.init) for c in cfgs])  # (B,T,3)
     scorer = BatchScorer(cfgs, p, device=device)

@@ -29,7 +29,9 @@ class ExpertSettings:
     start or ``zero``; score_every: score in the env the plan every this many iterations (0: only at
     the end) for the score curve; select: keep the best iterate by ``loss`` (PlasticineLab) or by env
     ``score`` among the scored iterates (the soft-contact loss and the hard-contact score disagree
-    in places; see README "Expert"); grad_clip: max gradient norm (0 = off).
+    in places; see README "Expert"); grad_clip: max gradient norm (0 = off); emd_weight: weight of the final
+    state's EMD to the target added to PlasticineLab's loss (``LossWeights.emd``; 0, the default, is PL's loss;
+    README "Expert", "The EMD term").
     """
 
     iterations: int = 1000
@@ -38,6 +40,17 @@ class ExpertSettings:
     score_every: int = 0
     select: Literal["loss", "score"] = "loss"
     grad_clip: float = 0.0
+    emd_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.emd_weight >= 0 and np.isfinite(self.emd_weight)):
+            raise ValueError(f"emd_weight must be a finite number ≥ 0, got {self.emd_weight}")
+
+    def loss_preset(self, preset: Preset) -> Preset:
+        """``preset`` with this expert's loss weights (the EMD term's weight set; the rest is the preset's)."""
+        if self.emd_weight == preset.weights.emd:
+            return preset
+        return replace(preset, weights=replace(preset.weights, emd=float(self.emd_weight)))
 
 
 # The paper's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
@@ -108,7 +121,7 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
     cfg, p = load_config(config), get_preset(preset)
     s = settings or expert_settings(p)
     t0 = time.perf_counter()
-    rollout = get_rollout(cfg, p, device=device)
+    rollout = get_rollout(cfg, s.loss_preset(p), device=device)
     a0 = initial_actions(cfg, p, s.init)
     actions = torch.tensor(a0, dtype=rollout.dtype, requires_grad=True)
     opt = torch.optim.Adam([actions], lr=s.lr)

@@ -7,12 +7,16 @@ for the target particles; SDF* is the distance (PL units) of each node to the ta
 support (0 on it; PL's definition, :func:`doughlab.tasks.scene.support_sdf`), so the target particles
 themselves have zero loss apart from contact. contact = (min over particles of max(roller SDF, 0))²:
 zero once the roller touches the dough, pulling the roller towards it before.
+
+Optionally (``LossWeights.emd`` > 0, not PL's) the episode loss adds the final state's EMD to the target,
+:func:`final_emd_loss`: the score's own distance, whose gradient the grid terms only approximate.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from doughlab.tasks.configs import ROLLER_HALF_LENGTH, ROLLER_RADIUS, TaskConfig
@@ -68,3 +72,24 @@ def state_loss(x: torch.Tensor, tool_pos: torch.Tensor, tool_quat: torch.Tensor,
     contact = d.min(dim=1).values ** 2
     total = w.density * density + w.sdf * sdf + w.contact * contact
     return {"loss": total, "density_loss": density, "sdf_loss": sdf, "contact_loss": contact}
+
+
+def final_emd_loss(x: torch.Tensor, target: TorchTarget, n_samples: int,
+                   generator: np.random.Generator) -> torch.Tensor:
+    """EMD (Euclidean cost, PL units) between a random subsample of ``n_samples`` particles of ``x (N,3)`` and as
+    many target particles: a scalar, differentiable in ``x``.
+
+    The exact optimal plan P of the subsample (POT ``ot.emd``, as the metric) is held fixed and the loss is
+    Σ P_ij ‖x_i − y_j‖: by the envelope theorem its gradient is the EMD's (almost everywhere). A fresh subsample per
+    call (from ``generator``) keeps the optimiser from fitting the metric's own seeded subsample.
+    """
+    import ot
+
+    y = target.particles
+    k = min(int(n_samples), x.shape[0], y.shape[0])
+    ix = torch.from_numpy(generator.choice(x.shape[0], size=k, replace=False)).to(x.device)
+    iy = torch.from_numpy(generator.choice(y.shape[0], size=k, replace=False)).to(x.device)
+    cost = torch.cdist(x[ix], y[iy].to(x.dtype))
+    w = np.full(k, 1.0 / k)
+    plan = ot.emd(w, w, cost.detach().double().cpu().numpy(), numItermax=1_000_000)
+    return (torch.as_tensor(plan, dtype=x.dtype, device=x.device) * cost).sum()

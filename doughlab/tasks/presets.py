@@ -26,11 +26,19 @@ from doughlab.tasks.configs import (
 
 @dataclass(frozen=True)
 class LossWeights:
-    """PlasticineLab's loss weights: 10·Σ|m−m*| + 10·Σ SDF*·m + 1·contact."""
+    """PlasticineLab's loss weights: 10·Σ|m−m*| + 10·Σ SDF*·m + 1·contact, per env step; ``emd``: weight of the
+    final state's EMD to the target (:func:`doughlab.tasks.losses.final_emd_loss`, PL length units), added once per
+    episode — not PL's (0, the default, keeps PL's loss)."""
 
     density: float = 10.0
     sdf: float = 10.0
     contact: float = 1.0
+    emd: float = 0.0
+
+    def __post_init__(self) -> None:
+        bad = {k: v for k, v in vars(self).items() if not (isinstance(v, int | float) and v >= 0)}
+        if bad:
+            raise ValueError(f"loss weights must be numbers ≥ 0, got {bad}")
 
 
 SUPPORT_THRESHOLD = 1e-6

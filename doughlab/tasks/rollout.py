@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, load_config
-from doughlab.tasks.losses import LOSS_TERMS, TorchTarget, roller_spec, state_loss
+from doughlab.tasks.losses import LOSS_TERMS, TorchTarget, final_emd_loss, roller_spec, state_loss
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.scene import dough_particles
 
@@ -85,6 +85,7 @@ class Rollout:
         self.yaw0 = torch.tensor([self.config.roller_yaw], dtype=self.dtype, device=self.device)
         self.quat0 = torch.tensor(q0, dtype=self.dtype, device=self.device)[None]
         self.horizon = p.horizon
+        self._emd_rng = np.random.default_rng(0)  # subsamples of the optional final-EMD loss term
 
     def poses(self, actions: torch.Tensor):
         """Roller kinematics of actions (T,3): pos (T·S+1,3), quat (T·S+1,4), centers (T+1,3), yaws (T+1,)."""
@@ -107,8 +108,11 @@ class Rollout:
         S = self.preset.substeps
         tp, tq = pos[::S], quat[::S]
         terms = state_loss(xs, tp, tq, self.target, self.preset)
-        return RolloutResult(x=xs, terms=terms, loss=terms["loss"][1:].sum(), centers=centers, yaws=yaws,
-                             tool_pos=tp, tool_quat=tq)
+        loss = terms["loss"][1:].sum()
+        if self.preset.weights.emd > 0:
+            loss = loss + self.preset.weights.emd * final_emd_loss(xs[-1], self.target, self.preset.emd_samples,
+                                                                   self._emd_rng)
+        return RolloutResult(x=xs, terms=terms, loss=loss, centers=centers, yaws=yaws, tool_pos=tp, tool_quat=tq)
 
     def loss(self, actions: torch.Tensor) -> torch.Tensor:
         """Σ_{t=1..T} task loss of the episode driven by actions (T,3): a scalar tensor."""

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from doughlab.expert import ExpertSettings, env_score, make_demo, optimize_actions
 from doughlab.expert.demo import DemoSpec
@@ -55,3 +56,38 @@ def test_select_by_loss_keeps_the_lowest_loss():
     r = optimize_actions(CFG, "tiny", ExpertSettings(iterations=4, lr=0.1))
     assert r.best_loss == min(r.loss_curve) and r.loss_curve[r.best_iteration] == r.best_loss
     assert r.score == pytest.approx(env_score(CFG, r.actions, "tiny"), abs=1e-6)
+
+
+def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint():
+    from dataclasses import asdict
+
+    from doughlab.data.demos import demo_jobs
+    from doughlab.data.generate import job_fingerprint
+    from doughlab.tasks.metric import emd
+    from doughlab.tasks.rollout import get_rollout
+
+    s = ExpertSettings(iterations=1, lr=0.1)
+    with pytest.raises(ValueError, match="emd_weight"):
+        ExpertSettings(emd_weight=-1.0)
+    p = get_preset("tiny")
+    assert s.loss_preset(p) is p
+    assert ExpertSettings(emd_weight=50.0).loss_preset(p).weights.emd == 50.0
+    a = optimize_actions(CFG, "tiny", s, final_score=False)
+    b = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1, emd_weight=300.0), final_score=False)
+    assert a.loss_curve[0] < b.loss_curve[0]  # the loss adds 300 × the final EMD (> 0)
+    start = get_rollout(CFG, p).run(torch.as_tensor(scripted_actions(CFG, "tiny")))
+    d_final = emd(start.x[-1], get_rollout(CFG, p).target.particles, p.emd_samples)
+    assert b.loss_curve[0] - a.loss_curve[0] == pytest.approx(300 * d_final, rel=0.15)
+    grads = []
+    for w in (0.0, 300.0):
+        plan = torch.as_tensor(scripted_actions(CFG, "tiny"), dtype=torch.float32).requires_grad_(True)
+        get_rollout(CFG, ExpertSettings(emd_weight=w).loss_preset(p)).loss(plan).backward()
+        grads.append(plan.grad)
+    assert (grads[1] - grads[0]).norm() > 0.05 * grads[0].norm()  # the EMD term steers the plan
+    # stores made before the field existed keep their fingerprints; a set weight makes another store
+    old_style = demo_jobs("tiny", episodes=1, settings=s)[0]
+    spec = asdict(old_style.args)
+    del spec["settings"]["emd_weight"]
+    assert old_style.fingerprint == job_fingerprint({"preset": p.summary(), "spec": spec})
+    assert demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1, emd_weight=1.0))[0].fingerprint \
+        != old_style.fingerprint

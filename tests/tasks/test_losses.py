@@ -85,3 +85,40 @@ def test_bad_actions_are_rejected(cfg):
         r.loss(torch.full((10, 3), float("nan")))
     with pytest.raises(ValueError, match=r"\(10, 3\)"):
         r.loss(torch.zeros(4, 3))
+
+
+def test_final_emd_loss_is_the_emd_and_its_gradient_points_the_cloud_at_the_target(r64):
+    from doughlab.tasks.losses import final_emd_loss
+    from doughlab.tasks.metric import emd
+
+    tgt = r64.target
+    d = torch.tensor([0.3, 0.0, 0.4], dtype=torch.float64)  # far beyond the cloud's size (0.1)
+    x = (tgt.particles + d).requires_grad_(True)
+    n = min(256, len(x))
+    loss = final_emd_loss(x, tgt, n, np.random.default_rng(0))
+    # W1 of a translated cloud is |d|, up to the two independent subsamples' mismatch
+    assert loss.item() == pytest.approx(0.5, abs=0.02)
+    assert loss.item() == pytest.approx(emd(x.detach(), tgt.particles, n), abs=0.02)
+    loss.backward()
+    g = x.grad.sum(0)
+    assert torch.allclose(g, d / d.norm(), atol=0.02)  # descending it moves every particle towards the target
+    assert int((x.grad.abs().sum(1) > 0).sum()) == n  # only the subsample carries gradient
+
+
+def test_the_emd_weight_adds_the_final_states_emd_to_the_episode_loss(cfg):
+    import dataclasses
+
+    from doughlab.tasks import get_preset
+    from doughlab.tasks.metric import emd
+    from doughlab.tasks.presets import LossWeights
+
+    p = get_preset("tiny")
+    with_emd = dataclasses.replace(p, weights=dataclasses.replace(p.weights, emd=100.0))
+    a = torch.as_tensor(scripted_actions(cfg, "tiny"), dtype=torch.float64)
+    r_emd = Rollout(cfg, with_emd, dtype="float64")
+    base, extra = Rollout(cfg, p, dtype="float64").run(a), r_emd.run(a)
+    assert torch.equal(base.terms["loss"], extra.terms["loss"])  # the per-step terms are PL's
+    added = float(extra.loss - base.loss) / 100.0
+    assert added == pytest.approx(emd(base.x[-1], r_emd.target.particles, p.emd_samples), rel=0.15)
+    with pytest.raises(ValueError, match="≥ 0"):
+        LossWeights(emd=-1.0)
