@@ -78,14 +78,13 @@ class StageClock:
         self.run = ctx.timings["runs"][-1]
         self.base = self.run["stages"].get(name, 0.0)
         self._stop = threading.Event()
-        self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._beat, daemon=True, name=f"stage-clock-{name}")
 
     def _write(self) -> None:
-        with self._lock:
-            self.run["stages"][self.name] = self.base + (time.perf_counter() - self.t0)
-            self.run["total_s"] = sum(self.run["stages"].values())
-            write_json(self.ctx.out / "timings.json", self.ctx.timings)
+        # never concurrent: the thread starts after the first write and is joined before the last
+        self.run["stages"][self.name] = self.base + (time.perf_counter() - self.t0)
+        self.run["total_s"] = sum(self.run["stages"].values())
+        write_json(self.ctx.out / "timings.json", self.ctx.timings)
 
     def _beat(self) -> None:
         while not self._stop.wait(self.every):

@@ -21,7 +21,7 @@ import torch
 from doughlab.expert.optimize import ExpertResult, ExpertSettings, env_score, expert_settings, initial_actions
 from doughlab.tasks import Preset, TaskConfig, TorchTarget, get_preset, load_config, roller_spec, state_loss
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS
-from doughlab.tasks.losses import final_emd_loss
+from doughlab.tasks.losses import final_emd_term
 from doughlab.tasks.metric import emd
 from doughlab.tasks.rollout import initial_tool_pose
 from doughlab.tasks.scene import dough_particles
@@ -89,11 +89,7 @@ class BatchRollout(_BatchScenes):
         S = self.preset.substeps
         tp, tq = pos[::S], quat[::S]
         out = [state_loss(xs[:, b], tp[:, b], tq[:, b], self.targets[b], self.preset)["loss"][1:].sum()
-               for b in range(self.B)]
-        w_emd = self.preset.weights.emd
-        if w_emd > 0:  # the final state's EMD to the target (not PL's; LossWeights.emd)
-            out = [o + w_emd * final_emd_loss(xs[-1, b], self.targets[b], self.preset.emd_samples, self._emd_rng)
-                   for b, o in enumerate(out)]
+               + final_emd_term(xs[-1, b], self.targets[b], self.preset, self._emd_rng) for b in range(self.B)]
         if timings is not None:
             timings["forward"] = timings.get("forward", 0.0) + t1 - t0
             timings["loss"] = timings.get("loss", 0.0) + time.perf_counter() - t1

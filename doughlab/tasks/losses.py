@@ -93,3 +93,13 @@ def final_emd_loss(x: torch.Tensor, target: TorchTarget, n_samples: int,
     w = np.full(k, 1.0 / k)
     plan = ot.emd(w, w, cost.detach().double().cpu().numpy(), numItermax=1_000_000)
     return (torch.as_tensor(plan, dtype=x.dtype, device=x.device) * cost).sum()
+
+
+def final_emd_term(x: torch.Tensor, target: TorchTarget, preset: str | Preset,
+                   generator: np.random.Generator) -> torch.Tensor | float:
+    """The episode loss's optional EMD term of the final state ``x (N,3)``: ``LossWeights.emd`` ×
+    :func:`final_emd_loss` (a scalar tensor), or 0.0 when that weight is 0 (PL's loss)."""
+    p = get_preset(preset)
+    if p.weights.emd <= 0:
+        return 0.0
+    return p.weights.emd * final_emd_loss(x, target, p.emd_samples, generator)

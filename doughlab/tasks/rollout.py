@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, load_config
-from doughlab.tasks.losses import LOSS_TERMS, TorchTarget, final_emd_loss, roller_spec, state_loss
+from doughlab.tasks.losses import LOSS_TERMS, TorchTarget, final_emd_term, roller_spec, state_loss
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.scene import dough_particles
 
@@ -108,10 +108,7 @@ class Rollout:
         S = self.preset.substeps
         tp, tq = pos[::S], quat[::S]
         terms = state_loss(xs, tp, tq, self.target, self.preset)
-        loss = terms["loss"][1:].sum()
-        if self.preset.weights.emd > 0:
-            loss = loss + self.preset.weights.emd * final_emd_loss(xs[-1], self.target, self.preset.emd_samples,
-                                                                   self._emd_rng)
+        loss = terms["loss"][1:].sum() + final_emd_term(xs[-1], self.target, self.preset, self._emd_rng)
         return RolloutResult(x=xs, terms=terms, loss=loss, centers=centers, yaws=yaws, tool_pos=tp, tool_quat=tq)
 
     def loss(self, actions: torch.Tensor) -> torch.Tensor:
