@@ -92,6 +92,8 @@ class ReproduceSettings:
                   ("workers", self.workers >= 1, "must be ≥ 1"),
                   ("eval_batch", self.eval_batch >= 1, "must be ≥ 1"),
                   ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
+                  ("expert_emd_weight", self.expert_emd_weight is None or self.expert_emd_weight >= 0,
+                   "must be ≥ 0"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
         for name, ok, why in checks:
@@ -137,13 +139,25 @@ def convert(key: str, value: Any, current: Any) -> Any:
     try:
         if isinstance(current, bool):
             return text.lower() in ("1", "true", "yes")
-        if isinstance(current, int) or key.endswith(("_steps", "_iterations", "_configs", "_episodes")):
-            return int(text)
-        if isinstance(current, float) or key in ("expert_lr", "val_fraction", "train_epochs"):
-            return float(text)
+        kind = _number_type(key, current)
+        if kind is not None:
+            return kind(text)
     except ValueError:
         raise SettingsError(f"reproduce setting {key}: cannot read {value!r} as a number") from None
     return text
+
+
+def _number_type(key: str, current: Any) -> type | None:
+    """``int`` or ``float`` for a numeric setting: from its annotation (also where the value is None, e.g.
+    ``expert_lr: float | None``), else from its current value; None for the others."""
+    hint = _HINTS.get(key, "")
+    if hint.startswith(("int", "float")):
+        return int if hint.startswith("int") else float
+    return type(current) if isinstance(current, int | float) else None
+
+
+_HINTS = {f.name: str(f.type) for f in fields(ReproduceSettings)}
+"""Each setting's annotation as written (``from __future__ import annotations`` keeps them as strings)."""
 
 
 REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {

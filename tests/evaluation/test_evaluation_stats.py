@@ -78,6 +78,14 @@ def test_reproduce_settings_overrides_are_typed_and_checked():
         reproduce_settings("tiny", {"demo_episodes": "many"})
     with pytest.raises(ValueError, match="unknown preset"):
         reproduce_settings("huge")
+    # a setting whose default is None takes its number type from its annotation
+    e = reproduce_settings("tiny", {"expert_emd_weight": "300", "expert_lr": "0.1", "expert_iterations": "20"})
+    assert (e.expert_emd_weight, e.expert_lr, e.expert_iterations) == (300.0, 0.1, 20)
+    assert type(e.expert_iterations) is int and e.expert_settings().emd_weight == 300.0
+    with pytest.raises(ValueError, match="expert_emd_weight.*≥ 0"):
+        reproduce_settings("tiny", {"expert_emd_weight": "-1"})
+    with pytest.raises(ValueError, match="expert_emd_weight.*number"):
+        reproduce_settings("tiny", {"expert_emd_weight": "abc"})
 
 
 def test_write_json_is_atomic(tmp_path):

@@ -40,3 +40,10 @@ def test_generate_info_view_and_resume(tmp_path):
 def test_view_of_a_missing_store_fails_clearly(tmp_path):
     res = CliRunner().invoke(app, ["demos", "view", str(tmp_path / "nope"), "--out", str(tmp_path / "v.gif")])
     assert res.exit_code == 2 and "error" in res.output
+
+
+def test_a_negative_emd_weight_is_one_error_line(tmp_path):
+    res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
+                                   str(tmp_path / "d"), "--emd-weight", "-1"])
+    assert res.exit_code == 2 and "emd_weight must be a finite number ≥ 0" in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "d").exists()
