@@ -7,6 +7,10 @@ and d = score(B) − score(A) is summarised with the study's bootstrap CI
 (:func:`doughlab.evaluation.comparisons.paired_difference`: scores floored at −1, seeds then configurations
 resampled). The settings that differ between the two runs' ``settings.json`` are listed beside the numbers, so
 the result says what was changed. Reading a run directory never writes to it.
+
+Either side may also be a *published* study (``doughlab publish``'s directory, e.g. ``docs/quick``): its
+``per_config_scores.json`` holds every episode's score, so a new run can be paired with the committed study
+after the original run directory is gone.
 """
 
 from __future__ import annotations
@@ -31,8 +35,11 @@ def load_run(run: str | Path, methods: list[str] | None = None) -> dict[str, dic
     """``{method: {split: {seed: records}}}`` of the finished evaluations under ``run/eval/`` (an evaluation
     without its ``summary.json`` is unfinished and left out); ``methods``: only these."""
     root = Path(run)
+    if not (root / "eval").is_dir() and (root / "per_config_scores.json").is_file():
+        return _load_published(root, methods)
     if not (root / "settings.json").is_file() or not (root / "eval").is_dir():
-        raise ReproduceError(f"{root} is not a reproduce run directory (settings.json and eval/ expected)")
+        raise ReproduceError(f"{root} is neither a reproduce run directory (settings.json and eval/ expected) "
+                             f"nor a published study (per_config_scores.json)")
     data: dict[str, dict[str, dict[int, list[dict]]]] = {}
     for mdir in sorted(p for p in (root / "eval").iterdir() if p.is_dir()):
         if methods is not None and mdir.name not in methods:
@@ -51,10 +58,27 @@ def load_run(run: str | Path, methods: list[str] | None = None) -> dict[str, dic
     return data
 
 
-def settings_diff(a: str | Path, b: str | Path) -> dict[str, list[Any]]:
-    """``{field: [value in a, value in b]}`` for every reproduce setting that differs between the two runs."""
-    sa = (read_json(Path(a) / "settings.json", default={}) or {}).get("settings", {})
-    sb = (read_json(Path(b) / "settings.json", default={}) or {}).get("settings", {})
+def _load_published(root: Path, methods: list[str] | None) -> dict[str, dict[str, dict[int, list[dict]]]]:
+    """:func:`load_run`'s form from a published study's ``per_config_scores.json``
+    (``{method: {split: {seed: {config: score}}}}``)."""
+    scores = read_json(root / "per_config_scores.json")
+    if not isinstance(scores, dict):
+        raise ReproduceError(f"{root / 'per_config_scores.json'}: not a mapping of method → split → seed → scores")
+    try:
+        return {m: {split: {int(sd): [{"config": c, "score": v} for c, v in per_config.items()]
+                            for sd, per_config in scores[m].get(split, {}).items()} for split in SPLITS}
+                for m in scores if methods is None or m in methods}
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ReproduceError(f"{root / 'per_config_scores.json'}: malformed ({err})") from None
+
+
+def settings_diff(a: str | Path, b: str | Path) -> dict[str, list[Any]] | None:
+    """``{field: [value in a, value in b]}`` for every reproduce setting that differs between the two runs; None
+    when a side has no ``settings.json`` (a study published before it was kept): the difference is unknown."""
+    sa = (read_json(Path(a) / "settings.json", default={}) or {}).get("settings")
+    sb = (read_json(Path(b) / "settings.json", default={}) or {}).get("settings")
+    if not sa or not sb:
+        return None
     return {k: [sa.get(k), sb.get(k)] for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)}
 
 
@@ -99,8 +123,11 @@ def compare_markdown(result: dict[str, Any]) -> str:
     """The comparison as a markdown table, with the settings that differ above it."""
     lines = [f"A = `{result['a']}`, B = `{result['b']}`.", ""]
     diff = result["settings_differ"]
-    lines.append("Settings that differ: " + ("; ".join(f"`{k}` {va!r} → {vb!r}" for k, (va, vb) in diff.items())
-                                             if diff else "none") + ".")
+    if diff is None:
+        lines.append("Settings that differ: unknown (a side has no settings.json).")
+    else:
+        lines.append("Settings that differ: " + ("; ".join(f"`{k}` {va!r} → {vb!r}" for k, (va, vb) in diff.items())
+                                                 if diff else "none") + ".")
     lines += ["", "| method | split | A | B | B − A [95 % CI] | pairs | CI excludes 0 |",
               "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:

@@ -37,6 +37,7 @@ from doughlab.policies.temporal_unet import MLPDenoiser, TemporalUNet
 DENOISERS = ("auto", "mlp", "unet")
 PREDICTIONS = ("epsilon", "sample")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear", "scaled_linear")
+SPACINGS = ("trailing", "leading", "linspace")
 
 
 @dataclass
@@ -65,6 +66,7 @@ class DiffusionConfig:
     time_dim: int = 64
     train_timesteps: int = 100
     inference_steps: int = 10
+    timestep_spacing: str = "trailing"
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction: str = "epsilon"
@@ -79,6 +81,8 @@ class DiffusionConfig:
             raise ValueError(f"prediction must be one of {list(PREDICTIONS)}, got {self.prediction!r}")
         if self.beta_schedule not in BETA_SCHEDULES:
             raise ValueError(f"beta_schedule must be one of {list(BETA_SCHEDULES)}, got {self.beta_schedule!r}")
+        if self.timestep_spacing not in SPACINGS:
+            raise ValueError(f"timestep_spacing must be one of {list(SPACINGS)}, got {self.timestep_spacing!r}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}; choose one of {sorted(ACTIVATIONS)}")
         if not self.hidden or min(self.hidden) < 1:
@@ -110,7 +114,7 @@ def _schedulers(cfg: DiffusionConfig):
     kw = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
               clip_sample=cfg.clip_sample, prediction_type=cfg.prediction)
     ddpm = DDPMScheduler(**kw)
-    ddim = DDIMScheduler(**kw, set_alpha_to_one=True, timestep_spacing="trailing")
+    ddim = DDIMScheduler(**kw, set_alpha_to_one=True, timestep_spacing=cfg.timestep_spacing)
     ddim.set_timesteps(cfg.inference_steps)
     return ddpm, ddim
 

@@ -56,6 +56,8 @@ class ToySettings:
     diffusion_steps: int = 20
     # chunks drawn per test input; N > 1 returns their kernel-density mode (DiffusionConfig.samples)
     diffusion_samples: int = 1
+    # DDIM timestep spacing (DiffusionConfig.timestep_spacing; "leading" and "linspace" end at t = 0)
+    diffusion_spacing: str = "trailing"
     # the same trained diffusion weights also predict with the mode of N draws for each N here (rows
     # ``diffusion@mode<N>``): one training, several samplers
     diffusion_modes: tuple[int, ...] = ()
@@ -78,7 +80,7 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
                                   dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
     elif kind == "diffusion":
         cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps,
-                                  samples=s.diffusion_samples)
+                                  samples=s.diffusion_samples, timestep_spacing=s.diffusion_spacing)
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from doughlab.cli.main import app
-from doughlab.evaluation.compare import compare_runs
+from doughlab.evaluation.compare import compare_markdown, compare_runs
 from doughlab.evaluation.context import ReproduceError
 from doughlab.io import write_json
 
@@ -45,10 +45,32 @@ def test_paired_difference_per_method_and_split_with_the_settings_that_differ(tm
     assert rows["bc", "train"]["mean"] == 0 and not rows["bc", "train"]["resolved"]
 
 
+def test_a_published_study_pairs_with_a_run(tmp_path):
+    """``doughlab publish``'s per_config_scores.json stands in for the run directory that is gone."""
+    a = _run(tmp_path / "a", {"expert_iterations": None},
+             {"bc": {0: {"heldout": [0.1, 0.2], "train": [0.5, 0.5]}, 1: {"heldout": [0.3, 0.3]}}})
+    pub = tmp_path / "published"
+    write_json(pub / "settings.json", {"settings": {"expert_iterations": 20}})
+    write_json(pub / "per_config_scores.json", {"bc": {"heldout": {"0": {"c0": 0.4, "c1": 0.1},
+                                                                   "1": {"c0": 0.5, "c1": None}}, "train": {}}})
+    res = compare_runs(a, pub)
+    assert res["settings_differ"] == {"expert_iterations": [None, 20]}
+    (row,) = res["rows"]  # no training split in the published one
+    assert (row["method"], row["split"], row["seeds"]) == ("bc", "heldout", 2)
+    assert row["a_mean"] == pytest.approx(0.225) and row["b_mean"] == pytest.approx(1.0 / 3)
+    (pub / "settings.json").unlink()  # published before settings.json was kept: the difference is unknown
+    res = compare_runs(a, pub)
+    assert res["settings_differ"] is None and len(res["rows"]) == 1
+    assert "Settings that differ: unknown" in compare_markdown(res)
+    write_json(pub / "per_config_scores.json", {"bc": {"heldout": {"zero": {"c0": 0.4}}}})
+    with pytest.raises(ReproduceError, match="per_config_scores.json: malformed"):
+        compare_runs(a, pub)
+
+
 def test_refusals_name_the_problem(tmp_path):
     a = _run(tmp_path / "a", {}, {"bc": {0: {"heldout": [0.1]}}})
     b = _run(tmp_path / "b", {}, {"sac": {0: {"heldout": [0.1]}}})
-    with pytest.raises(ReproduceError, match="not a reproduce run directory"):
+    with pytest.raises(ReproduceError, match="neither a reproduce run directory"):
         compare_runs(tmp_path / "missing", a)
     with pytest.raises(ReproduceError, match="no finished evaluation of a common method"):
         compare_runs(a, b)

@@ -148,10 +148,31 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
 @pytest.mark.parametrize("bad", [dict(denoiser="transformer"), dict(inference_steps=0), dict(inference_steps=200),
                                  dict(ema_decay=1.0), dict(unet_channels=(12,)), dict(unet_kernel=4),
                                  dict(beta_schedule="cosine"), dict(prediction="v"), dict(samples=0),
-                                 dict(mode_bandwidth=0.0)])
+                                 dict(mode_bandwidth=0.0), dict(timestep_spacing="uniform")])
 def test_bad_configs_fail_clearly(bad):
     with pytest.raises(ValueError):
         DiffusionConfig(**bad)
+
+
+@pytest.mark.parametrize("spacing, first, last", [("trailing", 99, 9), ("leading", 90, 0), ("linspace", 99, 0)])
+def test_timestep_spacing_sets_where_ddim_starts_and_ends(spacing, first, last):
+    from doughlab.policies.diffusion import _schedulers
+
+    _, ddim = _schedulers(DiffusionConfig(inference_steps=10, timestep_spacing=spacing))
+    steps = ddim.timesteps.tolist()
+    assert (steps[0], steps[-1], len(steps)) == (first, last, 10)
+
+
+def test_spacing_is_an_inference_override_of_a_trained_checkpoint(fitted, tmp_path):
+    policy, _, _ = fitted
+    policy.save(tmp_path / "ckpt")
+    x = torch.linspace(-1, 1, 400)[:, None]
+    loaded = load_policy(tmp_path / "ckpt", overrides={"timestep_spacing": "leading"})
+    assert loaded.sampler.timesteps[-1] == 0 and policy.sampler.timesteps[-1] > 0
+    a = loaded.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    b = policy.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    assert not torch.equal(a, b)  # another sampler on the same weights
+    assert float((((a - 0.7).abs() < 0.1) | ((a + 0.7).abs() < 0.1)).float().mean()) >= 0.85
 
 
 @pytest.mark.parametrize("horizon", [1, 5, 8])

@@ -90,3 +90,7 @@ def test_toy_cli_refuses_a_bad_draw_count(tmp_path):
                                    "--diffusion-modes", "16,x"])
     assert res.exit_code == 2 and "--diffusion-modes needs comma-separated positive integers" in res.output
     assert not (tmp_path / "s.json").exists()
+    res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
+                                   "--diffusion-spacing", "uniform"])
+    assert res.exit_code == 2 and "--diffusion-spacing 'uniform': not trailing|leading|linspace" in res.output
+    assert not (tmp_path / "s.json").exists()
