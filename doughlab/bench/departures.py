@@ -27,6 +27,7 @@ import numpy as np
 from doughlab.bench.expert import spread_train_configs
 from doughlab.evaluation.stats import bootstrap_ci
 from doughlab.io import write_json
+from doughlab.machine import machine_info
 from doughlab.tasks import Preset, get_preset, heldout_configs
 
 PL_SUPPORT_SHARE = 1.7e-4
@@ -133,10 +134,10 @@ def run_departures_bench(preset: str = "quick", variants: tuple[str, ...] = tupl
     done = {(r["variant"], r["config"]) for r in rows}
     items = [(preset, v, c, tuple(sigmas), draws, seed) for v in variants for c in _configs(train, heldout)
              if (v, c.name) not in done]
-    t0 = time.perf_counter()
+    t0, host = time.perf_counter(), machine_info()
 
     def result() -> dict:
-        return {"settings": settings, "machine": f"{platform.machine()}, {workers} worker(s)",
+        return {"settings": settings, "machine": f"{platform.machine()}, {workers} worker(s)", "host": host,
                 "wall_seconds_this_run": time.perf_counter() - t0, "variants": summarize(rows), "rows": rows}
 
     with make_executor("local", workers=workers) as ex:

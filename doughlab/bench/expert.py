@@ -20,6 +20,7 @@ import torch
 
 from doughlab.expert.batch import optimize_batch
 from doughlab.expert.optimize import expert_settings, optimize_actions
+from doughlab.machine import machine_info
 from doughlab.tasks import get_preset, train_configs
 
 
@@ -89,7 +90,7 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
     result = {"preset": p.name, "iterations": s.iterations, "lr": s.lr, "score_every": s.score_every,
               "emd_weight": s.emd_weight,
               "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,
-              "complete": False}
+              "complete": False, "host": machine_info()}
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     for start in range(0, len(chosen), batch):

@@ -25,7 +25,7 @@ def test_departures_rows_summary_and_resume(tmp_path):
     base = {r["variant"]: r for r in rows}
     assert half["expert_score_vs_base"]["mean"] == (base["vertical-half"]["score"] - base["base"]["score"])
     assert out["variants"]["base"]["expert_score_vs_base"] is None
-    assert json.loads(path.read_text())["rows"] == rows
+    assert json.loads(path.read_text())["rows"] == rows and out["host"]["cpu_count"] >= 1
     again = run_departures_bench("tiny", ("base", "vertical-half"), train=1, heldout=0, sigmas=(0.3,), draws=1,
                                  json_path=path)
     assert again["rows"] == rows  # nothing re-run: every item was in the file

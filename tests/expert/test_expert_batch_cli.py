@@ -41,6 +41,7 @@ def test_bench_expert_batched_against_one_at_a_time(tmp_path):
     d = json.loads(out.read_text())
     assert d["complete"] and d["batch"] == 2 and d["configs"] == 2 and d["iterations"] == 1
     assert d["seconds_per_demo"] > 0 and d["seconds_per_demo_one_at_a_time"] > 0
+    assert d["host"]["cpu_count"] >= 1  # the machine it ran on
     assert d["score_max_abs_diff"] < 2e-3
     assert abs(d["score_mean"] - d["score_mean_one_at_a_time"]) < 2e-3
     for row in d["rows"]:
