@@ -18,7 +18,8 @@ place, so an interrupted run never leaves a partial artifact where a finished on
 The sizes of each preset are one :class:`ReproduceSettings` (:data:`REPRODUCE_PRESETS`); any field can be
 overridden (``reproduce(..., overrides={"demo_episodes": 4})``, CLI ``--set demo_episodes=4``). A rerun into
 the same ``OUT`` with other settings is refused (naming the fields), except the execution-only ones
-(workers, executor) and the number of seeds (more seeds add runs; finished seeds are reused).
+(workers, executor), the number of seeds (more seeds add runs; finished seeds are reused) and added methods
+(new methods are trained and evaluated; the others are reused).
 """
 
 from __future__ import annotations
@@ -49,20 +50,28 @@ __all__ = ["BASELINES", "LABELS", "LEARNED", "METHODS", "PAPER_RESULTS", "REGIST
 
 
 def _check_settings(out: Path, settings: ReproduceSettings) -> None:
-    """Refuse a rerun into ``out`` with other settings (naming them); the first run records its settings."""
+    """Refuse a rerun into ``out`` with other settings (naming them); the first run records its settings.
+
+    ``methods`` may grow: a rerun that keeps every recorded method (in any order) and adds others trains and
+    evaluates the new ones, reuses the rest, and records the longer list.
+    """
     path = out / "settings.json"
     mine = {k: v for k, v in asdict(settings).items() if k not in EXECUTION_FIELDS}
     old = read_json(path)
-    if old is not None:
-        prev = {k: v for k, v in old.get("settings", {}).items() if k not in EXECUTION_FIELDS}
-        mine_j = json_roundtrip(mine)
-        diff = sorted(k for k in set(prev) | set(mine_j) if prev.get(k) != mine_j.get(k))
-        if diff:
-            what = ", ".join(f"{k}: {prev.get(k)!r} → {mine_j.get(k)!r}" for k in diff)
-            raise ReproduceError(f"{out} holds a run with other settings ({what}); use another --out or the same "
-                                 "settings")
-    else:
+    if old is None:
         write_json(path, {"settings": asdict(settings)})
+        return
+    prev = {k: v for k, v in old.get("settings", {}).items() if k not in EXECUTION_FIELDS}
+    mine_j = json_roundtrip(mine)
+    grows = set(prev.get("methods") or ()) <= set(mine_j.get("methods") or ())
+    diff = sorted(k for k in set(prev) | set(mine_j)
+                  if prev.get(k) != mine_j.get(k) and not (k == "methods" and grows))
+    if diff:
+        what = ", ".join(f"{k}: {prev.get(k)!r} → {mine_j.get(k)!r}" for k in diff)
+        raise ReproduceError(f"{out} holds a run with other settings ({what}); use another --out or the same "
+                             "settings (methods may only be added)")
+    if grows and prev.get("methods") != mine_j["methods"]:
+        write_json(path, {"settings": {**old["settings"], "methods": mine_j["methods"]}})
 
 
 class StageClock:

@@ -51,3 +51,18 @@ def test_reproduce_refuses_a_directory_of_other_settings(tmp_path):
     assert r.exit_code == 2 and "other settings" in r.output
     r = runner.invoke(app, ["reproduce", "--preset", "tiny", "--out", str(tmp_path / "x"), "--set", "bogus=1"])
     assert r.exit_code == 2 and "unknown reproduce setting 'bogus'" in r.output
+
+
+def test_reproduce_rerun_may_add_methods_not_drop_them(tmp_path):
+    run = tmp_path / "run"
+    base = {"demo_episodes": 4, "methods": "bc,expert"}
+    reproduce(run, preset="tiny", overrides=base, stages=(), progress=False)
+    reproduce(run, preset="tiny", overrides={**base, "methods": "expert,bc,ibc-dfo"}, stages=(), progress=False)
+    recorded = json.loads((run / "settings.json").read_text())["settings"]
+    assert recorded["methods"] == ["expert", "bc", "ibc-dfo"] and recorded["demo_episodes"] == 4
+    with pytest.raises(ReproduceError, match=r"other settings \(methods: \['expert', 'bc', 'ibc-dfo'\] → \['bc'\]\)"):
+        reproduce(run, preset="tiny", overrides={**base, "methods": "bc"}, stages=(), progress=False)
+    with pytest.raises(ReproduceError, match=r"other settings \(demo_episodes: 4 → 5\)"):  # growth excuses only methods
+        reproduce(run, preset="tiny", overrides={"demo_episodes": 5, "methods": "expert,bc,ibc-dfo,sac"}, stages=(),
+                  progress=False)
+    assert json.loads((run / "settings.json").read_text())["settings"]["methods"] == ["expert", "bc", "ibc-dfo"]
