@@ -151,3 +151,18 @@ def publish_cmd(
     typer.echo(f"copied {len(manifest['files'])} files from {run} to {dest} ({dest / MANIFEST})")
     if manifest["kept"]:
         typer.echo(f"kept from before (not in this run): {', '.join(manifest['kept'])}")
+
+
+def convergence_cmd(
+    study: Path = typer.Argument(..., help="a reproduce run directory or a published study (e.g. docs/quick)"),
+    json_out: Path = typer.Option(None, "--json", help="write the per-run classification here as JSON"),
+) -> None:
+    """Did the imitation budget suffice? Per learner: runs stopped by the plateau, runs budget-bound (their whole
+    budget used, the best checkpoint within its last validation interval), runs whose best was the first validation."""
+    from doughlab.evaluation.convergence import convergence_markdown, study_convergence
+    from doughlab.io import write_json
+
+    conv, labels = study_convergence(study)
+    if json_out is not None:
+        write_json(json_out, conv)
+    typer.echo(convergence_markdown(conv, labels) or f"{study}: no validated training run")

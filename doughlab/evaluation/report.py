@@ -1,9 +1,11 @@
-"""Artifacts of a reproduction: the results table (md/json/csv), heatmaps, contact sheet, rollouts, HTML.
+"""Artifacts of a reproduction: the results table (md/json/csv; made by :mod:`doughlab.evaluation.tables`),
+heatmaps, contact sheet, rollouts, HTML.
 
 ``results.json`` maps each method (``expert``, ``bc``, ``bc-gaussian``, ``ibc-dfo``, ``ibc-langevin``,
 ``sac``) to ``heldout_mean``, ``heldout_std``, ``heldout_ci95``, ``heldout_n``, ``train_mean``,
 ``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` per split, ``inference_ms_per_step``,
-``paper_mean``/``paper_std`` (null where the paper reports nothing) and ``per_seed`` means.
+``paper_mean``/``paper_std`` (null where the paper reports nothing), ``per_seed`` means and, for an imitation
+learner, ``training`` (did the budget suffice: :mod:`doughlab.evaluation.convergence`).
 ``_comparisons`` lists paired differences between rows (:mod:`doughlab.evaluation.comparisons`).
 The run's settings, machine and timings go to ``run.json``. Means and stds are over all (configuration,
 seed) scores (:mod:`doughlab.evaluation.stats`).
@@ -11,188 +13,27 @@ seed) scores (:mod:`doughlab.evaluation.stats`).
 
 from __future__ import annotations
 
-import csv
 import html
-import io
-import math
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.comparisons import comparisons, comparisons_markdown, verdict
+from doughlab.evaluation.comparisons import verdict
+from doughlab.evaluation.convergence import convergence
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
-from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
+from doughlab.evaluation.tables import (
+    TABLE_HEADER,
+    build_results,
+    fmt_ms,
+    per_config_scores,
+    results_csv,
+    results_markdown,
+    table_rows,
+)
 from doughlab.io import copy_file, write_json, write_text
 
-
-def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """Aggregate ``data`` into per-method numbers.
-
-    data: per method, ``{"heldout": {seed: [records]}, "train": ..., "dirs": ...}``
-    (:func:`doughlab.evaluation.stages.report.collect`); methods: per method (in row order), its
-    ``label``, ``paper`` ([mean, std] or None), ``baseline`` (an extra row outside ``results.json``) and
-    ``rank`` (table position) — :meth:`doughlab.evaluation.methods.Method.describe`. Returns ``{"methods":
-    {name: row}, "table_order": [names], "baselines": [names]}``.
-    """
-    out: dict[str, Any] = {}
-    for m in [m for m in methods if m in data]:
-        row: dict[str, Any] = {"label": methods[m]["label"]}
-        ms: list[float] = []
-        for split in ("heldout", "train"):
-            per_seed = data[m][split]
-            configs: list[str] = []
-            for recs in per_seed.values():
-                for r in recs:
-                    if r["config"] not in configs:
-                        configs.append(r["config"])
-            agg = aggregate(score_matrix(per_seed, configs))
-            row.update({f"{split}_mean": agg["mean"], f"{split}_std": agg["std"], f"{split}_ci95": agg["ci95"],
-                        f"{split}_mean_raw": agg["mean_raw"], f"{split}_n": agg["n"],
-                        f"{split}_floored": agg["n_floored"], f"{split}_failed": agg["n_failed"],
-                        f"{split}_seed_std": agg["seed_std"], f"{split}_configs": len(configs)})
-            # the expert's cost: configurations it optimised (a replayed demonstration plan costs nothing)
-            ms += [r["inference_ms_per_step"] for recs in per_seed.values() for r in recs
-                   if r.get("inference_ms_per_step") is not None
-                   and (m != "expert" or (r.get("agent_info") or {}).get("plan_source") == "optimized")]
-            row.setdefault("per_seed", {})
-            for sd, recs in per_seed.items():
-                sc = [max(r["score"], SCORE_FLOOR) for r in recs
-                      if r.get("score") is not None and math.isfinite(r["score"])]
-                row["per_seed"].setdefault(str(sd), {})[f"{split}_mean"] = float(np.mean(sc)) if sc else math.nan
-        row["seeds"] = sorted(int(s) for s in data[m]["heldout"])
-        row["inference_ms_per_step"] = float(np.mean(ms)) if ms else math.nan
-        paper = methods[m].get("paper")
-        row["paper_mean"], row["paper_std"] = tuple(paper) if paper else (None, None)
-        out[m] = row
-    order = sorted(out, key=lambda m: methods[m].get("rank", 50))  # stable: ties keep the row order
-    return {"methods": out, "table_order": order, "baselines": [m for m in out if methods[m].get("baseline")],
-            "comparisons": comparisons({m: data[m] for m in out})}
-
-
-def _budget(s: dict) -> str:
-    """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps."""
-    if s.get("train_epochs"):
-        from doughlab.policies.train import TrainConfig  # the study trains with its plateau_after
-
-        rule = (f", stopped after {s['plateau_patience']} validations without improvement once "
-                f"{TrainConfig.plateau_after:.0%} of it has run" if s.get("plateau_patience") else "")
-        return f"{s['train_epochs']:g} epochs{rule}"
-    return f"{s['train_steps']} steps"
-
-
-def _pm(mean: Any, std: Any, digits: int = 2) -> str:
-    if mean is None or std is None or not (math.isfinite(mean) and math.isfinite(std)):
-        return "–"
-    return f"{mean:.{digits}f} ± {std:.{digits}f}"
-
-
-def _ci(ci: Any, digits: int = 2) -> str:
-    if not ci or ci[0] is None or not all(isinstance(c, float) and math.isfinite(c) for c in ci):
-        return "–"
-    return f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
-
-
-def _ms(x: Any) -> str:
-    if x is None or not math.isfinite(x):
-        return "–"
-    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
-
-
-TABLE_HEADER = ("Method", "Held-out (ours)", "95 % CI", "Paper (held-out)", "Training configs (ours)",
-                "95 % CI", "Inference ms/step")
-
-
-def table_rows(results: dict[str, Any]) -> list[tuple[str, ...]]:
-    """Rows of the results table in ``results["table_order"]`` (the paper's: explicit BC, SAC, IBC DFO, IBC
-    Langevin, expert; Gaussian BC after explicit BC and the scripted warm start last)."""
-    rows = []
-    for m in results["table_order"]:
-        r = results["methods"][m]
-        paper = _pm(r["paper_mean"], r["paper_std"]) if r["paper_mean"] is not None else "not reported"
-        rows.append((r["label"], _pm(r["heldout_mean"], r["heldout_std"]), _ci(r["heldout_ci95"]), paper,
-                     _pm(r["train_mean"], r["train_std"]), _ci(r["train_ci95"]), _ms(r["inference_ms_per_step"])))
-    return rows
-
-
-def expert_train_note(results: dict[str, Any], settings: dict[str, Any]) -> str:
-    r = results["methods"].get("expert")
-    if r is None or settings.get("expert_train") != "demonstrated":
-        return ""
-    return (f"The expert's training-configuration score is over the {r['train_n']} demonstrated ones of them "
-            "(their demonstrations' plans replayed). ")
-
-
-def floored_note(results: dict[str, Any]) -> str:
-    """Which methods had floored episodes, e.g. ``"floored: IBC (DFO) 1 of 35"``."""
-    parts = []
-    for r in results["methods"].values():
-        k = r.get("heldout_floored", 0) + r.get("train_floored", 0)
-        if k:
-            parts.append(f"{r['label']} {k} of {r['heldout_n'] + r['train_n']}")
-    return ("floored episodes: " + ", ".join(parts)) if parts else "no episode was floored"
-
-
-def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
-    rows = table_rows(results)
-    lines = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    s = meta["settings"]
-    cfg = meta["eval_configs"]
-    seeds = meta["seeds"]
-    total = sum(run.get("total_s", 0.0) for run in meta["timings"]["runs"])
-    mach = meta["machine"]
-    notes = [
-        "",
-        f"Normalized EMD (1 = target reached, 0 = dough left alone), preset **{s['preset']}**, "
-        f"{len(seeds)} training seed(s). Held-out: {len(cfg['heldout'])} of the 10 held-out configurations; "
-        f"training: {len(cfg['train'])} of the 125 training configurations (a spread over dough size × target "
-        f"distance, {len(cfg.get('train_demonstrated', []))} of them demonstrated). Mean ± std over all "
-        "(configuration, seed) pairs, each score floored at −1 (dough ending more than twice as far from the "
-        f"target as it started; {floored_note(results)}); 95 % CI of the mean by a bootstrap over seeds and "
-        "configurations. "
-        f"{expert_train_note(results, s)}"
-        "Expert and scripted warm start do not depend on a training seed (evaluated once). The expert's "
-        "inference time is its trajectory optimisation spread over the episode's steps (configurations it "
-        "optimised; a demonstrated configuration replays the demonstration's plan). Paper: its Figure 3 "
-        "table (Gaussian BC and the scripted warm start are not in it).",
-        "",
-        f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
-        f"{_pm(meta['demos'].get('expert_score_mean'), meta['demos'].get('expert_score_std'))}); BC/IBC "
-        f"training: {_budget(s)}, batch {s['batch_size']}; SAC: "
-        f"{meta.get('sac_steps', '–')} environment steps. Machine: {mach.get('cpu', '?')}, "
-        f"{mach.get('cores_available', mach.get('cpu_count'))} cores, {s['workers']} workers; wall time "
-        f"{total / 60:.1f} min over {len(meta['timings']['runs'])} invocation(s).",
-    ]
-    paired = comparisons_markdown(results.get("comparisons", []),
-                                  {m: r["label"] for m, r in results["methods"].items()})
-    if paired:
-        notes += ["", "Paired differences (the same configurations and seeds; 95 % CI by the same bootstrap):", "",
-                  paired.rstrip("\n")]
-    return "\n".join(lines + notes) + "\n"
-
-
-CSV_FIELDS = ("method", "label", "heldout_mean", "heldout_std", "heldout_ci95_low", "heldout_ci95_high", "heldout_n",
-              "train_mean", "train_std", "train_ci95_low", "train_ci95_high", "train_n", "inference_ms_per_step",
-              "paper_mean", "paper_std")
-
-
-def results_csv(results: dict[str, Any]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(CSV_FIELDS)
-    for m, r in results["methods"].items():
-        w.writerow([m, r["label"], r["heldout_mean"], r["heldout_std"], *r["heldout_ci95"], r["heldout_n"],
-                    r["train_mean"], r["train_std"], *r["train_ci95"], r["train_n"], r["inference_ms_per_step"],
-                    r["paper_mean"], r["paper_std"]])
-    return buf.getvalue()
-
-
-def per_config_scores(data: dict[str, Any], methods: list[str]) -> dict[str, Any]:
-    """``{method: {split: {seed: {config: raw score}}}}``: every episode of the table, unfloored."""
-    return {m: {split: {str(sd): {r["config"]: r.get("score") for r in recs} for sd, recs in data[m][split].items()}
-                for split in ("heldout", "train")} for m in methods}
+__all__ = ["build_results", "report_html", "table_rows", "write_all", "write_figures"]
 
 
 def _all_records(data: dict[str, Any], m: str) -> list[dict]:
@@ -252,6 +93,9 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     s = meta["settings"]
     arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
     curves = meta.get("learning_curves") or {}
+    for m, c in convergence(curves).items():
+        if m in results["methods"]:
+            results["methods"][m]["training"] = c
     if curves:
         write_json(out / "training_logs.json", curves)
         learning_curves(curves, out / "learning_curves.png",
@@ -281,7 +125,7 @@ th{background:#f3f3f3}img{max-width:100%}.videos{display:flex;flex-wrap:wrap;gap
 
 def _notes(results: dict[str, Any], meta: dict[str, Any]) -> str:
     notes = results_markdown(results, meta).split("\n\n", 1)[-1]
-    return notes.split("\n\nPaired differences", 1)[0].replace("**", "")
+    return notes.split("\n\nDid the budget suffice", 1)[0].split("\n\nPaired differences", 1)[0].replace("**", "")
 
 
 def _comparisons_html(results: dict[str, Any]) -> list[str]:
@@ -325,6 +169,14 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
                   "validation configurations) against the gradient step; the kept checkpoint is the best "
                   "validation score (<a href='training_logs.json'>training_logs.json</a>).</p>",
                   f"<img src='{arts['learning_curves']}' alt='learning curves'>"]
+    conv = [(r["label"], c["runs"], c["plateau"], c["budget_bound"], c["best_at_first"],
+             ", ".join(f"{x['best_step']}/{x['steps']}" for _, x in sorted(c["per_seed"].items())))
+            for r in results["methods"].values() if (c := r.get("training"))]
+    if conv:
+        parts += ["<h3>Did the budget suffice?</h3>", "<p>Budget-bound: the run used its whole budget and its best "
+                  "checkpoint is within its last validation interval (still improving).</p>",
+                  _table_html(("method", "runs", "stopped by the plateau", "budget-bound",
+                               "best at the first validation", "best step / steps"), conv)]
     if arts.get("contact_sheet"):
         parts += ["<h2>Final dough shapes vs targets (held-out)</h2>",
                   f"<img src='{arts['contact_sheet']}' alt='contact sheet'>"]
@@ -382,7 +234,7 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
                     sc = r.get("score")
                     rows.append((split, sd, r["config"], f"{r['radius']:.3f}", f"{r['target_distance']:.3f}",
                                  f"{sc:.3f}" if isinstance(sc, float) else "failed",
-                                 _ms(r.get("inference_ms_per_step"))))
+                                 fmt_ms(r.get("inference_ms_per_step"))))
         parts.append(f"<details><summary>{html.escape(LABELS[m])}</summary>"
                      + _table_html(("split", "seed", "config", "radius", "distance", "score", "ms/step"), rows)
                      + "</details>")

@@ -184,6 +184,18 @@ def test_training_runs_record_the_steps_they_ran(run_dir):
         assert done["budget_steps"] == budget == 60, log_path  # train_steps=60, no plateau stop at tiny
         assert done["steps"] == (log.get("plateau_stop") or {}).get("step", budget)
     assert "60 of 60" in (out / "report.html").read_text()
+    # the convergence summary of every imitation learner, from the same logs
+    res = json.loads((out / "results.json").read_text())
+    for m in imitation:
+        log = json.loads((out / "train" / m / "seed0" / "train_log.json").read_text())
+        t = res[m]["training"]
+        assert t["runs"] == 1 and t["plateau"] == 0, m  # no plateau stop at tiny
+        steps, best = log["val"][-1]["step"], log["best"]["step"]  # tiny ends with a validation at its budget
+        at_end = best > steps - (log["val"][1]["step"] - log["val"][0]["step"])
+        assert t["per_seed"]["0"]["best_at_end"] == at_end and t["budget_bound"] == int(at_end), m
+    assert "training" not in res["expert"]
+    assert "Did the budget suffice" in (out / "results.md").read_text()
+    assert "Did the budget suffice?" in (out / "report.html").read_text()
 
 
 def test_publish_copies_the_small_outputs_with_their_hashes(run_dir, tmp_path):

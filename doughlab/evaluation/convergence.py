@@ -1,0 +1,90 @@
+"""Did the imitation budget suffice? Each training run read from its learning curve.
+
+A run (``training_logs.json``'s ``{"val": [[step, score]], "best": {"step": …}, "steps": n, "budget_steps": N}``)
+is classified by
+
+- ``stopped_by``: ``"plateau"`` when it ended before its budget (the plateau rule), else ``"budget"``;
+- ``best_at_end``: its kept checkpoint is within one validation interval of the run's end (the last validation,
+  or the one before a short final interval) — on a run that used its whole budget, the score was still rising
+  when the budget ran out (*budget-bound*: more training might have helped);
+- ``best_at_first``: its kept checkpoint is its first validation (the score never beat the barely trained
+  model: the choice rests on the validation configurations' noise);
+- ``best_fraction``: the kept checkpoint's step over the run's steps.
+
+:func:`convergence` sums them per method; :func:`convergence_markdown` is the table of ``results.md``;
+:func:`study_convergence` reads a study directory (a ``reproduce`` run or a published one; ``doughlab
+convergence``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from doughlab.errors import FileFormatError
+from doughlab.io import read_json
+
+
+def run_convergence(curve: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The classification of one run's curve (above), or None without validations or a kept checkpoint."""
+    val = [v for v in curve.get("val") or [] if v and v[1] is not None]
+    best = (curve.get("best") or {}).get("step")
+    steps = curve.get("steps")
+    if not val or best is None or not steps:
+        return None
+    budget = curve.get("budget_steps") or steps
+    interval = val[1][0] - val[0][0] if len(val) > 1 else steps
+    return {"stopped_by": "plateau" if steps < budget else "budget", "best_step": int(best), "steps": int(steps),
+            "budget_steps": int(budget), "best_fraction": round(best / steps, 3),
+            "best_at_end": best > steps - interval, "best_at_first": best == val[0][0]}
+
+
+def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per method ``{"runs", "plateau", "budget_bound", "best_at_first", "per_seed": {seed: run}}``, where
+    ``budget_bound`` counts runs that used their whole budget with the best checkpoint at its end (``best_at_end``)."""
+    out: dict[str, dict[str, Any]] = {}
+    for method, seeds in curves.items():
+        per_seed = {sd: r for sd, c in seeds.items() if (r := run_convergence(c)) is not None}
+        if not per_seed:
+            continue
+        runs = per_seed.values()
+        out[method] = {"runs": len(per_seed),
+                       "plateau": sum(r["stopped_by"] == "plateau" for r in runs),
+                       "budget_bound": sum(r["stopped_by"] == "budget" and r["best_at_end"] for r in runs),
+                       "best_at_first": sum(r["best_at_first"] for r in runs),
+                       "per_seed": per_seed}
+    return out
+
+
+def convergence_markdown(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]) -> str:
+    """The table "did the budget suffice" (one row per method), or "" without runs."""
+    if not conv:
+        return ""
+    lines = ["| Method | runs | stopped by the plateau | budget-bound (best within the last validation interval) | "
+             "best at the first validation | best step / steps, per seed |", "|---|---|---|---|---|---|"]
+    for m, c in conv.items():
+        seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for _, r in sorted(c["per_seed"].items()))
+        lines.append(f"| {labels.get(m, m)} | {c['runs']} | {c['plateau']} | {c['budget_bound']} | "
+                     f"{c['best_at_first']} | {seeds} |")
+    return "\n".join(lines) + "\n"
+
+
+def study_convergence(study: str | Path) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """:func:`convergence` of ``study/training_logs.json`` and the methods' labels (from ``results.json`` when
+    there is one); a missing or malformed file raises :class:`FileFormatError` naming it."""
+    path = Path(study) / "training_logs.json"
+    curves = read_json(path)
+    if curves is None:
+        raise FileFormatError(f"{path} does not exist: not a study directory (reproduce's OUT or a published study)")
+    ok = isinstance(curves, dict) and all(isinstance(v, dict) and all(isinstance(c, dict) for c in v.values())
+                                          for v in curves.values())
+    if not ok:
+        raise FileFormatError(f"{path} is not {{method: {{seed: learning curve}}}}")
+    try:
+        conv = convergence(curves)
+    except (TypeError, IndexError, KeyError, ValueError) as e:
+        raise FileFormatError(f"{path} holds a malformed learning curve ({e})") from e
+    results = read_json(Path(study) / "results.json", default={}) or {}
+    labels = {m: r["label"] for m, r in results.items() if isinstance(r, dict) and "label" in r}
+    return conv, labels
