@@ -18,6 +18,9 @@ EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
 :mod:`doughlab.evaluation.episodes`)."""
 
 
+EVAL_CHECKPOINTS = ("best", "last")
+
+
 class SettingsError(DoughlabError, ValueError):
     """A reproduce setting has a bad value or an unknown name."""
 
@@ -46,7 +49,9 @@ class ReproduceSettings:
     videos: held-out configurations recorded per method (seed 0); contact_configs: columns of the contact
     sheet; workers: parallel processes for demos, training and evaluation; eval_batch: a trained policy's
     evaluation episodes stepped together in one batched simulator (1: one at a time); methods: what to run
-    (names of :data:`doughlab.evaluation.methods.REGISTRY`).
+    (names of :data:`doughlab.evaluation.methods.REGISTRY`); eval_checkpoint: which checkpoint of an imitation
+    learner is evaluated, ``best`` (chosen by the validation score) or ``last`` (the weights at the end of
+    training: the budget's end or the plateau stop), the ablation that asks what the checkpoint choice is worth.
     """
 
     preset: str
@@ -72,6 +77,7 @@ class ReproduceSettings:
     eval_batch: int = 5
     encoder: str = "pointnet2"
     methods: tuple[str, ...] = tuple(REGISTRY)
+    eval_checkpoint: str = "best"
 
     def validate(self) -> ReproduceSettings:
         get_preset(self.preset)
@@ -94,6 +100,7 @@ class ReproduceSettings:
                   ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
                   ("expert_emd_weight", self.expert_emd_weight is None or self.expert_emd_weight >= 0,
                    "must be ≥ 0"),
+                  ("eval_checkpoint", self.eval_checkpoint in EVAL_CHECKPOINTS, f"must be one of {EVAL_CHECKPOINTS}"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
         for name, ok, why in checks:

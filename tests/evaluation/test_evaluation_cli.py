@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from doughlab.cli.main import app
 from doughlab.evaluation import ReproduceError, reproduce
+from doughlab.evaluation.settings import SettingsError
 
 runner = CliRunner()
 
@@ -66,3 +67,41 @@ def test_reproduce_rerun_may_add_methods_not_drop_them(tmp_path):
         reproduce(run, preset="tiny", overrides={"demo_episodes": 5, "methods": "expert,bc,ibc-dfo,sac"}, stages=(),
                   progress=False)
     assert json.loads((run / "settings.json").read_text())["settings"]["methods"] == ["expert", "bc", "ibc-dfo"]
+
+
+def test_eval_checkpoint_last_evaluates_the_final_weights_and_old_runs_resume(tmp_path):
+    from doughlab.bench.policies import synthetic_clouds
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.evaluate import eval_specs
+    from doughlab.io import write_json
+    from doughlab.policies import build_policy
+
+    policy = build_policy("bc", synthetic_clouds(8), preset="tiny")
+    for choice in ("best", "last"):
+        out = tmp_path / choice
+        settings = reproduce_settings("tiny", {"methods": "bc,scripted", "eval_checkpoint": choice})
+        ctx = RunContext(out=out, settings=settings, seeds=[0], executor="local", address=None,
+                         progress=Progress(out, 1, enabled=False), timings={})
+        (out / "eval_configs.json").parent.mkdir(parents=True)
+        write_json(out / "eval_configs.json", {"heldout": ["heldout-00"], "train": ["train-000"],
+                                               "train_demonstrated": []})
+        write_json(ctx.done_marker("bc", 0), {"checkpoint": "best"})
+        for sub in ("best", "last"):
+            policy.save(ctx.train_dir("bc", 0) / sub)
+        specs = [sp for sp in eval_specs(ctx) if sp.meta["method"] == "bc"]
+        assert len(specs) == 2 and all(sp.agent.path.endswith(f"bc/seed0/{choice}") for sp in specs)
+        assert all(sp.agent.kind == "scripted" for sp in eval_specs(ctx) if sp.meta["method"] == "scripted")
+    with pytest.raises(SettingsError, match="eval_checkpoint = 'final'"):
+        reproduce_settings("tiny", {"eval_checkpoint": "final"})
+    # a run recorded before eval_checkpoint existed ran with its default, so it resumes
+    run = tmp_path / "old"
+    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
+    rec = json.loads((run / "settings.json").read_text())
+    del rec["settings"]["eval_checkpoint"]
+    (run / "settings.json").write_text(json.dumps(rec))
+    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
+    with pytest.raises(ReproduceError, match=r"eval_checkpoint: 'best' → 'last'"):
+        reproduce(run, preset="tiny", overrides={"demo_episodes": 4, "eval_checkpoint": "last"}, stages=(),
+                  progress=False)
