@@ -9,7 +9,9 @@ is classified by
   when the budget ran out (*budget-bound*: more training might have helped);
 - ``best_at_first``: its kept checkpoint is its first validation (the score never beat the barely trained
   model: the choice rests on the validation configurations' noise);
-- ``best_fraction``: the kept checkpoint's step over the run's steps.
+- ``best_fraction``: the kept checkpoint's step over the run's steps;
+- ``val_score``: the validation score it was kept for, and (:func:`add_evaluated_scores`) its evaluated
+  ``heldout_mean`` / ``train_mean``: the best of ~10 noisy validations overstates the model (``val_optimism``).
 
 :func:`convergence` sums them per method; :func:`convergence_markdown` is the table of ``results.md``;
 :func:`study_convergence` reads a study directory (a ``reproduce`` run or a published one; ``doughlab
@@ -18,11 +20,13 @@ convergence``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from doughlab.errors import FileFormatError
+from doughlab.evaluation.stats import SCORE_FLOOR
 from doughlab.io import read_json
 
 
@@ -34,10 +38,12 @@ def run_convergence(curve: Mapping[str, Any]) -> dict[str, Any] | None:
     if not val or best is None or not steps:
         return None
     budget = curve.get("budget_steps") or steps
+    score = (curve.get("best") or {}).get("score")
     interval = val[1][0] - val[0][0] if len(val) > 1 else steps
     return {"stopped_by": "plateau" if steps < budget else "budget", "best_step": int(best), "steps": int(steps),
             "budget_steps": int(budget), "best_fraction": round(best / steps, 3),
-            "best_at_end": best > steps - interval, "best_at_first": best == val[0][0]}
+            "best_at_end": best > steps - interval, "best_at_first": best == val[0][0],
+            "val_score": float(score) if isinstance(score, int | float) else None}
 
 
 def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, dict[str, Any]]:
@@ -58,16 +64,38 @@ def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[s
 
 
 def convergence_markdown(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]) -> str:
-    """The table "did the budget suffice" (one row per method), or "" without runs."""
+    """The table "did the budget suffice" (one row per method), or "" without runs; with evaluated scores
+    (:func:`add_evaluated_scores`) a column of the validation score's optimism."""
     if not conv:
         return ""
-    lines = ["| Method | runs | stopped by the plateau | budget-bound (best within the last validation interval) | "
-             "best at the first validation | best step / steps, per seed |", "|---|---|---|---|---|---|"]
+    opt = any(c.get("val_optimism") is not None for c in conv.values())
+    head = ["Method", "runs", "stopped by the plateau", "budget-bound (best within the last validation interval)",
+            "best at the first validation", "best step / steps, per seed"]
+    head += ["validation − held-out score (mean)"] if opt else []
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, c in conv.items():
         seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for _, r in sorted(c["per_seed"].items()))
-        lines.append(f"| {labels.get(m, m)} | {c['runs']} | {c['plateau']} | {c['budget_bound']} | "
-                     f"{c['best_at_first']} | {seeds} |")
+        row = [labels.get(m, m), c["runs"], c["plateau"], c["budget_bound"], c["best_at_first"], seeds]
+        if opt:
+            row.append("–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}")
+        lines.append("| " + " | ".join(str(x) for x in row) + " |")
     return "\n".join(lines) + "\n"
+
+
+def add_evaluated_scores(conv: dict[str, dict[str, Any]], scores: Mapping[str, Any]) -> None:
+    """Put each run's evaluated means (floored at −1, as in the table) beside its ``val_score``, and per method
+    ``val_optimism`` (mean validation score of the kept checkpoints − their mean held-out score); ``scores``:
+    ``per_config_scores.json``'s ``{method: {split: {seed: {config: score}}}}``."""
+    for m, c in conv.items():
+        gaps = []
+        for sd, r in c["per_seed"].items():
+            for split in ("heldout", "train"):
+                got = [max(float(x), SCORE_FLOOR) for x in ((scores.get(m) or {}).get(split) or {}).get(sd, {}).values()
+                       if isinstance(x, int | float) and math.isfinite(x)]
+                r[f"{split}_mean"] = sum(got) / len(got) if got else None
+            if r["val_score"] is not None and r["heldout_mean"] is not None:
+                gaps.append(r["val_score"] - r["heldout_mean"])
+        c["val_optimism"] = sum(gaps) / len(gaps) if gaps else None
 
 
 def study_convergence(study: str | Path) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
@@ -85,6 +113,9 @@ def study_convergence(study: str | Path) -> tuple[dict[str, dict[str, Any]], dic
         conv = convergence(curves)
     except (TypeError, IndexError, KeyError, ValueError) as e:
         raise FileFormatError(f"{path} holds a malformed learning curve ({e})") from e
+    scores = read_json(Path(study) / "per_config_scores.json", default=None)
+    if isinstance(scores, dict):
+        add_evaluated_scores(conv, scores)
     results = read_json(Path(study) / "results.json", default={}) or {}
     labels = {m: r["label"] for m, r in results.items() if isinstance(r, dict) and "label" in r}
     return conv, labels

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from doughlab.evaluation.comparisons import verdict
-from doughlab.evaluation.convergence import convergence
+from doughlab.evaluation.convergence import add_evaluated_scores, convergence
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.tables import (
     TABLE_HEADER,
@@ -93,7 +93,10 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     s = meta["settings"]
     arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
     curves = meta.get("learning_curves") or {}
-    for m, c in convergence(curves).items():
+    scores = per_config_scores(data, list(results["methods"]))
+    conv = convergence(curves)
+    add_evaluated_scores(conv, scores)
+    for m, c in conv.items():
         if m in results["methods"]:
             results["methods"][m]["training"] = c
     if curves:
@@ -106,7 +109,7 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     write_json(out / "results.json", {**table, "_meta": meta.get("study", {}),
                                       "_comparisons": results.get("comparisons", [])})
     write_text(out / "results.csv", results_csv(results))
-    write_json(out / "per_config_scores.json", per_config_scores(data, list(results["methods"])))
+    write_json(out / "per_config_scores.json", scores)
     write_text(out / "results.md", results_markdown(results, meta))
     run = {k: v for k, v in meta.items() if k != "learning_curves"}
     write_json(out / "run.json", {**run, "baselines": {m: r for m, r in results["methods"].items() if m in baselines},
@@ -170,13 +173,15 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
                   "validation score (<a href='training_logs.json'>training_logs.json</a>).</p>",
                   f"<img src='{arts['learning_curves']}' alt='learning curves'>"]
     conv = [(r["label"], c["runs"], c["plateau"], c["budget_bound"], c["best_at_first"],
-             ", ".join(f"{x['best_step']}/{x['steps']}" for _, x in sorted(c["per_seed"].items())))
+             ", ".join(f"{x['best_step']}/{x['steps']}" for _, x in sorted(c["per_seed"].items())),
+             "–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}")
             for r in results["methods"].values() if (c := r.get("training"))]
     if conv:
         parts += ["<h3>Did the budget suffice?</h3>", "<p>Budget-bound: the run used its whole budget and its best "
                   "checkpoint is within its last validation interval (still improving).</p>",
                   _table_html(("method", "runs", "stopped by the plateau", "budget-bound",
-                               "best at the first validation", "best step / steps"), conv)]
+                               "best at the first validation", "best step / steps",
+                               "validation − held-out"), conv)]
     if arts.get("contact_sheet"):
         parts += ["<h2>Final dough shapes vs targets (held-out)</h2>",
                   f"<img src='{arts['contact_sheet']}' alt='contact sheet'>"]

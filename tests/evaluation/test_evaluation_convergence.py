@@ -7,7 +7,7 @@ import json
 from typer.testing import CliRunner
 
 from doughlab.cli.main import app
-from doughlab.evaluation.convergence import convergence, convergence_markdown, run_convergence
+from doughlab.evaluation.convergence import add_evaluated_scores, convergence, convergence_markdown, run_convergence
 
 
 def _curve(val, best, steps, budget):
@@ -20,7 +20,7 @@ def test_a_run_is_budget_bound_plateau_stopped_or_picked_at_its_first_validation
     past = _curve([(100, 0.1), (200, 0.6), (300, 0.5)], best=200, steps=300, budget=300)
     r = run_convergence(rising)
     assert r == {"stopped_by": "budget", "best_step": 300, "steps": 300, "budget_steps": 300, "best_fraction": 1.0,
-                 "best_at_end": True, "best_at_first": False}
+                 "best_at_end": True, "best_at_first": False, "val_score": None}
     e = run_convergence(early)
     assert e["stopped_by"] == "plateau" and e["best_at_first"] and not e["best_at_end"]
     assert abs(e["best_fraction"] - 1 / 3) < 1e-3
@@ -44,6 +44,23 @@ def test_a_run_is_budget_bound_plateau_stopped_or_picked_at_its_first_validation
     md = convergence_markdown(conv, {"bc": "Explicit BC"})
     assert "| Explicit BC | 3 | 1 | 1 | 1 | 300/300, 100/300, 200/300 |" in md
     assert convergence_markdown({}, {}) == ""
+
+
+def test_the_kept_checkpoints_validation_score_beside_its_evaluated_scores():
+    curve = _curve([(100, 0.2), (200, 0.6)], best=200, steps=200, budget=200)
+    curve["best"]["score"] = 0.6
+    other = _curve([(100, 0.5), (200, 0.1)], best=100, steps=200, budget=400)
+    other["best"]["score"] = 0.5
+    conv = convergence({"bc": {"0": curve, "1": other}})
+    scores = {"bc": {"heldout": {"0": {"h0": 0.4, "h1": -3.0, "h2": None}, "1": {"h0": 0.3}},
+                     "train": {"0": {"t0": 0.5}}}}
+    add_evaluated_scores(conv, scores)
+    r0, r1 = conv["bc"]["per_seed"]["0"], conv["bc"]["per_seed"]["1"]
+    assert r0["val_score"] == 0.6 and abs(r0["heldout_mean"] - (0.4 - 1.0) / 2) < 1e-12  # floored at −1, failed out
+    assert r0["train_mean"] == 0.5 and r1["train_mean"] is None
+    assert abs(conv["bc"]["val_optimism"] - ((0.6 + 0.3) + (0.5 - 0.3)) / 2) < 1e-12
+    assert "| validation − held-out score (mean) |" in convergence_markdown(conv, {})
+    assert "+0.55 |" in convergence_markdown(conv, {})
 
 
 def test_convergence_cli_reads_a_study_and_names_a_bad_one(tmp_path):
