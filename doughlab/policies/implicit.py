@@ -152,7 +152,7 @@ class LangevinPolicyConfig:
     ``paper`` preset uses these). Seed: a replay buffer of past chain states initialises new chains.
     Defaults here were picked with the toy studies (``doughlab toy``): on the step function 8 negatives
     or the gradient penalty leave the jumps blurred as much as MSE BC's, 32 negatives without penalty
-    place them between the two bracketing training samples (see docs/readme/policies.md).
+    place them between the two bracketing training samples (README, "Toy studies").
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)

@@ -29,7 +29,7 @@ BUDGETS = {"tiny": 500, "quick": 5000, "paper": 1_000_000}
 def sac_budget(preset: str) -> int:
     """Default number of environment steps of SAC training at ``preset``.
 
-    ``tiny``: seconds (CI); ``quick``: ≤ 20 minutes on 2 CPU cores (measured, docs/readme/rl.md);
+    ``tiny``: seconds (CI); ``quick``: ≤ 20 minutes on 2 CPU cores (measured: README, "SAC baseline");
     ``paper``: the paper's 1M steps.
     """
     _check_preset(preset)
