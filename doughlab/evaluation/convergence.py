@@ -104,7 +104,8 @@ def study_convergence(study: str | Path) -> tuple[dict[str, dict[str, Any]], dic
     path = Path(study) / "training_logs.json"
     curves = read_json(path)
     if curves is None:
-        raise FileFormatError(f"{path} does not exist: not a study directory (reproduce's OUT or a published study)")
+        raise FileFormatError(f"{path} does not exist: not a study directory (reproduce's OUT after its report "
+                              "stage, or a published study)")
     ok = isinstance(curves, dict) and all(isinstance(v, dict) and all(isinstance(c, dict) for c in v.values())
                                           for v in curves.values())
     if not ok:
