@@ -25,6 +25,7 @@ import numpy as np
 from doughlab.evaluation.comparisons import paired_difference
 from doughlab.evaluation.context import SPLITS, ReproduceError
 from doughlab.evaluation.evaluate import load_evaluation, record_scores
+from doughlab.evaluation.settings import with_defaults
 from doughlab.evaluation.stats import floored
 from doughlab.io import read_json
 
@@ -79,6 +80,7 @@ def settings_diff(a: str | Path, b: str | Path) -> dict[str, list[Any]] | None:
     sb = (read_json(Path(b) / "settings.json", default={}) or {}).get("settings")
     if not sa or not sb:
         return None
+    sa, sb = with_defaults(sa), with_defaults(sb)  # a setting a run predates: its default
     return {k: [sa.get(k), sb.get(k)] for k in sorted(set(sa) | set(sb)) if sa.get(k) != sb.get(k)}
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import MISSING, asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ from doughlab.evaluation.settings import (
     ReproduceSettings,
     SettingsError,
     reproduce_settings,
+    with_defaults,
 )
 from doughlab.evaluation.stages import STAGES
 from doughlab.io import json_roundtrip, read_json, write_json
@@ -61,10 +62,7 @@ def _check_settings(out: Path, settings: ReproduceSettings) -> None:
     if old is None:
         write_json(path, {"settings": asdict(settings)})
         return
-    # a field the recorded run predates took its default there
-    defaults = {f.name: f.default for f in fields(ReproduceSettings) if f.default is not MISSING}
-    prev = {k: v for k, v in {**json_roundtrip(defaults), **old.get("settings", {})}.items()
-            if k not in EXECUTION_FIELDS}
+    prev = {k: v for k, v in with_defaults(old.get("settings", {})).items() if k not in EXECUTION_FIELDS}
     mine_j = json_roundtrip(mine)
     grows = set(prev.get("methods") or ()) <= set(mine_j.get("methods") or ())
     diff = sorted(k for k in set(prev) | set(mine_j)

@@ -9,6 +9,7 @@ from typing import Any
 
 from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
+from doughlab.io import json_roundtrip
 from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
@@ -185,6 +186,13 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
 """The run sizes of each task preset (:data:`doughlab.tasks.presets.PRESETS`: the same names)."""
 if tuple(REPRODUCE_PRESETS) != PRESET_NAMES:
     raise RuntimeError(f"REPRODUCE_PRESETS {list(REPRODUCE_PRESETS)} must cover the task presets {PRESET_NAMES}")
+
+
+def with_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
+    """A run's recorded ``settings.json`` settings with every field it predates at its default (as JSON values):
+    a run made before a setting existed ran with that setting's default."""
+    defaults = {f.name: f.default for f in fields(ReproduceSettings) if f.default is not dataclasses.MISSING}
+    return {**json_roundtrip(defaults), **recorded}
 
 
 def reproduce_settings(preset: str, overrides: dict[str, Any] | None = None) -> ReproduceSettings:

@@ -55,6 +55,10 @@ def test_a_published_study_pairs_with_a_run(tmp_path):
                                                                    "1": {"c0": 0.5, "c1": None}}, "train": {}}})
     res = compare_runs(a, pub)
     assert res["settings_differ"] == {"expert_iterations": [None, 20]}
+    # a setting one side predates is read at its default, not as None
+    write_json(pub / "settings.json", {"settings": {"expert_iterations": None, "eval_checkpoint": "last"}})
+    assert compare_runs(a, pub)["settings_differ"] == {"eval_checkpoint": ["best", "last"]}
+    write_json(pub / "settings.json", {"settings": {"expert_iterations": 20}})
     (row,) = res["rows"]  # no training split in the published one
     assert (row["method"], row["split"], row["seeds"]) == ("bc", "heldout", 2)
     assert row["a_mean"] == pytest.approx(0.225) and row["b_mean"] == pytest.approx(1.0 / 3)
