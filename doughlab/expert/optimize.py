@@ -56,7 +56,8 @@ class ExpertSettings:
 # The paper's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").
 EXPERT_SETTINGS: dict[str, ExpertSettings] = {
     "paper": ExpertSettings(iterations=1000, lr=0.005),
-    "quick": ExpertSettings(iterations=6, lr=0.05, score_every=3, select="score"),
+    # 20: where the held-out score curve flattens (0.75–0.79 from 20 to 60 iterations; README "Expert")
+    "quick": ExpertSettings(iterations=20, lr=0.05, score_every=3, select="score"),
     "tiny": ExpertSettings(iterations=12, lr=0.1, score_every=3, select="score"),
 }
 
