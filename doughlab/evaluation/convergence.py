@@ -20,13 +20,14 @@ convergence``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from doughlab.errors import FileFormatError
-from doughlab.evaluation.stats import SCORE_FLOOR
+from doughlab.evaluation.stats import floored
 from doughlab.io import read_json
 
 
@@ -63,6 +64,18 @@ def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[s
     return out
 
 
+def convergence_rows(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]) -> list[list[str]]:
+    """One row per method: label, runs, plateau stops, budget-bound runs, first-validation picks, "best step /
+    steps" per seed, and the validation score's optimism ("–" without evaluated scores)."""
+    rows = []
+    for m, c in conv.items():
+        seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for _, r in sorted(c["per_seed"].items()))
+        opt = "–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}"
+        rows.append([labels.get(m, m), str(c["runs"]), str(c["plateau"]), str(c["budget_bound"]),
+                     str(c["best_at_first"]), seeds, opt])
+    return rows
+
+
 def convergence_markdown(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]) -> str:
     """The table "did the budget suffice" (one row per method), or "" without runs; with evaluated scores
     (:func:`add_evaluated_scores`) a column of the validation score's optimism."""
@@ -73,12 +86,7 @@ def convergence_markdown(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[
             "best at the first validation", "best step / steps, per seed"]
     head += ["validation − held-out score (mean)"] if opt else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m, c in conv.items():
-        seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for _, r in sorted(c["per_seed"].items()))
-        row = [labels.get(m, m), c["runs"], c["plateau"], c["budget_bound"], c["best_at_first"], seeds]
-        if opt:
-            row.append("–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}")
-        lines.append("| " + " | ".join(str(x) for x in row) + " |")
+    lines += ["| " + " | ".join(row[:len(head)]) + " |" for row in convergence_rows(conv, labels)]
     return "\n".join(lines) + "\n"
 
 
@@ -90,9 +98,10 @@ def add_evaluated_scores(conv: dict[str, dict[str, Any]], scores: Mapping[str, A
         gaps = []
         for sd, r in c["per_seed"].items():
             for split in ("heldout", "train"):
-                got = [max(float(x), SCORE_FLOOR) for x in ((scores.get(m) or {}).get(split) or {}).get(sd, {}).values()
-                       if isinstance(x, int | float) and math.isfinite(x)]
-                r[f"{split}_mean"] = sum(got) / len(got) if got else None
+                got = floored([x for x in ((scores.get(m) or {}).get(split) or {}).get(sd, {}).values()
+                               if isinstance(x, int | float)])
+                got = got[np.isfinite(got)]
+                r[f"{split}_mean"] = float(got.mean()) if got.size else None
             if r["val_score"] is not None and r["heldout_mean"] is not None:
                 gaps.append(r["val_score"] - r["heldout_mean"])
         c["val_optimism"] = sum(gaps) / len(gaps) if gaps else None

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from doughlab.evaluation.comparisons import verdict
-from doughlab.evaluation.convergence import add_evaluated_scores, convergence
+from doughlab.evaluation.convergence import add_evaluated_scores, convergence, convergence_rows
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.tables import (
     TABLE_HEADER,
@@ -172,10 +172,8 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
                   "validation configurations) against the gradient step; the kept checkpoint is the best "
                   "validation score (<a href='training_logs.json'>training_logs.json</a>).</p>",
                   f"<img src='{arts['learning_curves']}' alt='learning curves'>"]
-    conv = [(r["label"], c["runs"], c["plateau"], c["budget_bound"], c["best_at_first"],
-             ", ".join(f"{x['best_step']}/{x['steps']}" for _, x in sorted(c["per_seed"].items())),
-             "–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}")
-            for r in results["methods"].values() if (c := r.get("training"))]
+    conv = convergence_rows({m: r["training"] for m, r in results["methods"].items() if r.get("training")},
+                            {m: r["label"] for m, r in results["methods"].items()})
     if conv:
         parts += ["<h3>Did the budget suffice?</h3>", "<p>Budget-bound: the run used its whole budget and its best "
                   "checkpoint is within its last validation interval (still improving).</p>",
