@@ -114,17 +114,17 @@ def toy_cmd(
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
     import torch
 
-    from doughlab.policies.diffusion import SPACINGS
     from doughlab.toy.study import ToySettings, plot_study, run_study, write_json
 
-    if diffusion_spacing not in SPACINGS:
-        raise typer.BadParameter(f"--diffusion-spacing {diffusion_spacing!r}: not {'|'.join(SPACINGS)}")
     torch.set_num_threads(threads)
     chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
-    s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
-                    langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
-                    diffusion_samples=diffusion_samples, diffusion_spacing=diffusion_spacing,
-                    diffusion_modes=_draw_counts(diffusion_modes))
+    try:
+        s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
+                        langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
+                        diffusion_samples=diffusion_samples, diffusion_spacing=diffusion_spacing,
+                        diffusion_modes=_draw_counts(diffusion_modes))
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
     study = run_study(task.value, s)
     write_json(study, json_path)
     if plot is not None:

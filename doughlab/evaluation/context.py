@@ -56,11 +56,15 @@ class RunContext:
         return self.train_dir(method, seed) / "DONE.json"
 
     def checkpoint_of(self, method: str, seed: int) -> Path | None:
-        """The finished checkpoint of a training run (None while unfinished)."""
+        """The checkpoint evaluation uses of a finished training run (None while unfinished): the one the run
+        chose, or an imitation learner's last weights where the settings' ``eval_checkpoint`` is ``last``."""
         done = read_json(self.done_marker(method, seed))
         if done is None:
             return None
-        return self.train_dir(method, seed) / done["checkpoint"]
+        name = done["checkpoint"]
+        if self.settings.eval_checkpoint == "last" and REGISTRY[method].train == "imitation":
+            name = "last"
+        return self.train_dir(method, seed) / name
 
     def eval_configs(self) -> dict[str, list[str]]:
         """The configurations evaluated per split (fixed at first use in ``OUT/eval_configs.json``)."""

@@ -29,6 +29,7 @@ from doughlab.policies import (
     default_config,
     train,
 )
+from doughlab.policies.diffusion import DiffusionConfig
 from doughlab.policies.samplers import DFOConfig
 from doughlab.toy.tasks import ToyData, evaluate_predictions, make_task
 
@@ -67,6 +68,15 @@ class ToySettings:
     seed: int = 0
     methods: tuple[str, ...] = KINDS
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)  # kind → config field overrides
+
+    def __post_init__(self) -> None:
+        # refused on construction, not after the methods before diffusion have trained; the diffusion sampler's
+        # settings are checked by DiffusionConfig itself (ValueError naming the field)
+        unknown = [m for m in self.methods if m not in KINDS]
+        if unknown:
+            raise ValueError(f"unknown toy method(s) {unknown}; choose from {list(KINDS)}")
+        DiffusionConfig(inference_steps=self.diffusion_steps, samples=self.diffusion_samples,
+                        timestep_spacing=self.diffusion_spacing)
 
 
 def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:

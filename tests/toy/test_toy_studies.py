@@ -92,5 +92,16 @@ def test_toy_cli_refuses_a_bad_draw_count(tmp_path):
     assert not (tmp_path / "s.json").exists()
     res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
                                    "--diffusion-spacing", "uniform"])
-    assert res.exit_code == 2 and "--diffusion-spacing 'uniform': not trailing|leading|linspace" in res.output
+    assert res.exit_code == 2 and "timestep_spacing must be one of" in res.output and "'uniform'" in res.output
     assert not (tmp_path / "s.json").exists()
+    res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
+                                   "--methods", "bc,ibc-mcmc"])
+    assert res.exit_code == 2 and "unknown toy method(s) ['ibc-mcmc']" in res.output
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_toy_settings_are_checked_on_construction():
+    with pytest.raises(ValueError, match="inference_steps"):
+        ToySettings(diffusion_steps=0)
+    with pytest.raises(ValueError, match="samples"):
+        ToySettings(diffusion_samples=0)

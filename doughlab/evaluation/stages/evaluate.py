@@ -27,8 +27,6 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
                 ckpt = ctx.checkpoint_of(m.name, sd)
                 if ckpt is None:
                     raise ReproduceError(f"{m.name} seed {sd} is not trained (no {ctx.done_marker(m.name, sd)})")
-                if m.train == "imitation" and s.eval_checkpoint == "last":
-                    ckpt = ctx.train_dir(m.name, sd) / "last"
                 agent = agent_spec(ckpt, label=m.name)
             for split in SPLITS:
                 names = list(cfgs[split])
