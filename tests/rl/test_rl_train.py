@@ -117,3 +117,14 @@ def test_cli(tmp_path):
     res = CliRunner().invoke(app, ["train", "sac", "--preset", "tiny", "--steps", str(10**10), "--buffer-size",
                                    str(10**10), "--out", str(tmp_path / "big"), "--no-progress"])
     assert res.exit_code == 2 and "at most" in res.output and "--buffer-size" in res.output
+
+
+def test_same_seed_same_host_same_weights(tmp_path):
+    # the study's SAC rows differ between CPUs (float rounding, amplified by RL); on one host a rerun with the
+    # same seed must give the same weights bit for bit, past the random warm-up into learning
+    kw = {**SHORT, "steps": 220, "learning_starts": 200}
+    a = load_sac_policy(train_sac("tiny", out=tmp_path / "a", progress=False, **kw)).state_dict()
+    b = load_sac_policy(train_sac("tiny", out=tmp_path / "b", progress=False, **kw)).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    c = load_sac_policy(train_sac("tiny", out=tmp_path / "c", progress=False, **{**kw, "seed": 2})).state_dict()
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # the seed matters
