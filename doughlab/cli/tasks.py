@@ -86,6 +86,37 @@ def presets(as_json: bool = typer.Option(False, "--json")) -> None:
     Console(width=max(Console().width, 150)).print(table)
 
 
+@configs_app.command("ceiling")
+def ceiling(split: str = typer.Option("heldout", help="train | heldout"),
+            preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
+            draws: int = typer.Option(4, help="perfect final states drawn per configuration"),
+            seed: int = typer.Option(0, help="seed of the draws"),
+            json_path: Path = typer.Option(None, "--json", help="also write the result here")) -> None:
+    """The score of a perfect episode: normalized EMD of the target disc filled by other particles, per
+    configuration (the metric's ceiling; the target's own particles would score 1)."""
+    from doughlab.tasks.ceiling import score_ceiling
+    from doughlab.tasks.configs import configs_for_split
+
+    try:
+        cfgs = configs_for_split(split)  # type: ignore[arg-type]
+        result = score_ceiling(cfgs, preset.value, draws, seed)
+    except ValueError as e:
+        _fail(str(e))
+    result = {"split": split, "preset": preset.value, "seed": seed, **result}
+    table = Table(title=f"perfect final state, {split} at {preset.value} ({draws} draws per configuration)")
+    table.add_column("configuration")
+    table.add_column("normalized EMD", justify="right")
+    for name, v in result["per_config"].items():
+        table.add_row(name, f"{v:.3f}")
+    table.add_row("mean [min, max]", f"{result['mean']:.3f} [{result['min']:.3f}, {result['max']:.3f}]")
+    Console().print(table)
+    if json_path is not None:
+        from doughlab.io import write_json
+
+        write_json(json_path, result)
+        typer.echo(f"wrote {json_path}")
+
+
 @configs_app.command("bench")
 def bench(presets: str = typer.Option("quick,paper", help="comma-separated presets"),
           config: str = typer.Option("train-062", help="configuration to time"),
