@@ -152,7 +152,8 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         "Expert and scripted warm start do not depend on a training seed (evaluated once). The expert's "
         "inference time is its trajectory optimisation spread over the episode's steps (configurations it "
         "optimised; a demonstrated configuration replays the demonstration's plan). Paper: its Figure 3 "
-        "table (Gaussian BC and the scripted warm start are not in it).",
+        "table (Gaussian BC and the scripted warm start are not in it)."
+        f"{_ceiling_note(meta.get('study', {}).get('score_ceiling'))}",
         "",
         f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
         f"{_pm(meta['demos'].get('expert_score_mean'), meta['demos'].get('expert_score_std'))}); BC/IBC "
@@ -171,6 +172,14 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         notes += ["", "Paired differences (the same configurations and seeds; 95 % CI by the same bootstrap):", "",
                   paired.rstrip("\n")]
     return "\n".join(lines + notes) + "\n"
+
+
+def _ceiling_note(ceiling: dict[str, Any] | None) -> str:
+    if not ceiling or "heldout" not in ceiling:
+        return ""
+    train = f" and {ceiling['train']:.2f} on the training ones" if "train" in ceiling else ""
+    return (f" A perfect episode (the target disc filled by other particles, `doughlab configs ceiling`) scores "
+            f"{ceiling['heldout']:.2f} on these held-out configurations{train}: the metric's ceiling, not 1.")
 
 
 CSV_FIELDS = ("method", "label", "heldout_mean", "heldout_std", "heldout_ci95_low", "heldout_ci95_high", "heldout_n",

@@ -121,6 +121,14 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert meta["wall_time_s"] > 0 and set(meta["stage_times_s"]) >= {"demos", "train", "evaluate"}
     assert {"bc@single-frame", "ibc-langevin@single-frame", "diffusion"} <= set(METHODS)
     run = json.loads((out / "run.json").read_text())
+    from doughlab.tasks.ceiling import score_ceiling
+    from doughlab.tasks.configs import load_config
+
+    held = [load_config(n) for n in run["eval_configs"]["heldout"]]
+    ceiling = meta["score_ceiling"]
+    assert 0.5 < ceiling["heldout"] < 1 and 0.5 < ceiling["train"] < 1 and ceiling["draws"] == 4
+    assert ceiling["heldout"] == pytest.approx(score_ceiling(held, "tiny", 4)["mean"], abs=1e-4)
+    assert f"scores {ceiling['heldout']:.2f} on these held-out configurations" in md
     assert run["machine"]["cpu_count"] >= 1 and run["settings"]["demo_episodes"] == 4
     pairs = {(c["a"], c["b"], c["split"]): c for c in res["_comparisons"]}
     lang_bc = pairs[("ibc-langevin", "bc", "heldout")]

@@ -108,7 +108,24 @@ def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
             "train_epochs": s.train_epochs or None, "batch_size": s.batch_size,
             "setting": SETTINGS[s.setting].to_dict(), "paper_setting": "single-frame",
             "wall_time_s": round(sum(stages.values()), 1), "stage_times_s": stages,
-            "invocations": len(ctx.timings["runs"])}
+            "invocations": len(ctx.timings["runs"]), "score_ceiling": _score_ceiling(ctx)}
+
+
+def _score_ceiling(ctx: RunContext) -> dict[str, Any]:
+    """What a perfect episode scores on each split's evaluated configurations (:mod:`doughlab.tasks.ceiling`)."""
+    from doughlab.tasks.ceiling import score_ceiling
+    from doughlab.tasks.configs import load_config
+
+    out: dict[str, Any] = {"draws": CEILING_DRAWS}
+    for split, names in ctx.eval_configs().items():
+        if split in SPLITS and names:
+            out[split] = round(score_ceiling([load_config(n) for n in names], ctx.settings.preset,
+                                             CEILING_DRAWS)["mean"], 4)
+    return out
+
+
+CEILING_DRAWS = 4
+"""Perfect final states drawn per configuration for ``_meta.score_ceiling``."""
 
 
 def run(ctx: RunContext) -> dict[str, Any]:
