@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from doughlab.tasks.configs import DISC_THICKNESS, TaskConfig
-from doughlab.tasks.metric import emd
+from doughlab.tasks.metric import emd, normalized_emd
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.scene import dough_particles, sample_disc, target_particles
 
@@ -35,7 +35,7 @@ def perfect_disc_scores(config: TaskConfig, preset: str | Preset = "quick", draw
     scores = []
     for _ in range(draws):
         disc = sample_disc(centre, config.disc_radius, DISC_THICKNESS, p.n_particles, rng)
-        scores.append((d0 - emd(disc, target, k, config.seed)) / d0)
+        scores.append(normalized_emd(x0, disc, target, k, config.seed, d0=d0))
     return np.asarray(scores)
 
 
