@@ -90,7 +90,7 @@ class _PeakRSS:
 
 
 def _scene(n: int, grid: tuple[int, int, int], batch: int, device: str | None, dtype: str, segment: int,
-           svd: str = "jacobi", adjoint: str = "hand"):
+           svd: str = "jacobi-warm", adjoint: str = "hand"):
     nx, ny, nz = grid
     dx = 1.0 / max(grid)
     wave = 74.5  # PL material
@@ -116,7 +116,7 @@ def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = 
 
 def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
                   segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                  repeats: int = 2, svd: str = "jacobi", adjoint: str = "hand") -> SimBenchResult:
+                  repeats: int = 2, svd: str = "jacobi-warm", adjoint: str = "hand") -> SimBenchResult:
     """Measure the engine; see the module docstring. Pins torch to one thread (one core)."""
     torch.set_num_threads(1)
     steps = max(1, substeps // segment)
@@ -173,7 +173,7 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         f"{os.cpu_count()} cores")
 
 
-COMPARISONS = {"svd": ("warp", "jacobi"), "adjoint": ("auto", "hand")}
+COMPARISONS = {"svd": ("warp", "jacobi"), "warm": ("jacobi", "jacobi-warm"), "adjoint": ("auto", "hand")}
 """What ``bench sim --compare`` can set side by side: option → (baseline, candidate)."""
 
 
@@ -192,7 +192,8 @@ def compare_variants(option: str, particles: int = 5000, grid: tuple[int, int, i
     best_grad_cpu: dict[str, float] = {}
     for _ in range(rounds):
         for value in (baseline, candidate):
-            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, **{option: value})
+            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1,
+                              **{"svd" if option == "warm" else option: value})
             if value not in best or r.forward_episode_s < best[value].forward_episode_s:
                 best[value] = r
             best_grad[value] = min(best_grad.get(value, float("inf")), r.grad_episode_s)

@@ -35,15 +35,16 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         batch: int = typer.Option(1, help="batched scenes B"),
         device: str = typer.Option("cpu", help="cpu | cuda"),
         dtype: str = typer.Option("float32", help="float32 | float64"),
-        svd: str = typer.Option("jacobi", help="3×3 SVD of the return mapping: jacobi | warp"),
+        svd: str = typer.Option("jacobi-warm", help="3×3 SVD of the return mapping: jacobi-warm | jacobi | warp"),
         adjoint: str = typer.Option("hand", help="P2G/G2P adjoints of the gradient: hand | auto (Warp's)"),
-        both: bool = typer.Option(False, "--compare-svd", help="run both SVD methods, interleaved"),
+        both: bool = typer.Option(False, "--compare-svd", help="run warp's SVD and jacobi, interleaved"),
+        both_warm: bool = typer.Option(False, "--compare-warm", help="run jacobi and jacobi-warm, interleaved"),
         both_adjoints: bool = typer.Option(False, "--compare-adjoint", help="run both adjoints, interleaved"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Forward substeps/s, per-phase ms per substep (forward and adjoint), gradient/forward time ratio, peak memory."""
     from doughlab.bench.sim import COMPARISONS, compare_variants, run_sim_bench, write_result
 
-    option = "svd" if both else "adjoint" if both_adjoints else None
+    option = "svd" if both else "warm" if both_warm else "adjoint" if both_adjoints else None
     if option:
         result = write_result(compare_variants(option, particles, tuple(grid), substeps, segment, batch, device, dtype),
                               json_path)

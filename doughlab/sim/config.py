@@ -10,6 +10,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+SVD_METHODS = ("jacobi-warm", "jacobi", "warp")
+"""3×3 SVDs of the return mapping (:mod:`doughlab.sim.svd`)."""
+
 
 class SimConfigError(ValueError):
     """An invalid simulator parameter (the message names the field)."""
@@ -97,7 +100,8 @@ class SimConfig:
     and floor act. floor_friction: Coulomb coefficient of the floor. dtype: ``float32`` or
     ``float64``. device: ``cpu``, ``cuda``/``cuda:N`` or None (CUDA when available, else CPU).
     cfl: the largest accepted dt·c/dx, c the material's wave speed. svd: the 3×3 SVD of the return
-    mapping, ``jacobi`` (the fast default) or ``warp`` (Warp's builtin ``wp.svd3``); see
+    mapping, ``jacobi-warm`` (the fast default: Jacobi warm-started from the previous substep's V),
+    ``jacobi`` (Jacobi from the identity every substep) or ``warp`` (Warp's builtin ``wp.svd3``); see
     :mod:`doughlab.sim.svd`. adjoint: the gradient's P2G/G2P adjoints, ``hand`` (written out, the fast
     default) or ``auto`` (Warp's generated ones); see :mod:`doughlab.sim.adjoints`.
     """
@@ -114,7 +118,7 @@ class SimConfig:
     dtype: Literal["float32", "float64"] = "float32"
     device: str | None = None
     cfl: float = 0.5
-    svd: Literal["jacobi", "warp"] = "jacobi"
+    svd: Literal["jacobi-warm", "jacobi", "warp"] = "jacobi-warm"
     adjoint: Literal["hand", "auto"] = "hand"
 
     @property
@@ -159,7 +163,7 @@ class SimConfig:
             raise SimConfigError(f"floor_friction must be ≥ 0, got {self.floor_friction}")
         if self.dtype not in ("float32", "float64"):
             raise SimConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
-        if self.svd not in ("jacobi", "warp"):
-            raise SimConfigError(f"svd must be 'jacobi' or 'warp', got {self.svd!r}")
+        if self.svd not in SVD_METHODS:
+            raise SimConfigError(f"svd must be one of {', '.join(SVD_METHODS)}, got {self.svd!r}")
         if self.adjoint not in ("hand", "auto"):
             raise SimConfigError(f"adjoint must be 'hand' or 'auto', got {self.adjoint!r}")

@@ -15,7 +15,7 @@ import functools
 
 import warp as wp
 
-from doughlab.sim.svd import build_svd3
+from doughlab.sim.svd import build_svd3, build_svd3_warm
 
 SIGMA_MIN = 0.05
 """Lower clamp of the singular values in the return mapping (PlasticineLab's), shared with its adjoint."""
@@ -25,7 +25,7 @@ SIGMA_MIN = 0.05
 def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     """Return a namespace of the substep kernels and their parameter structs.
 
-    dtype_name: ``float32``/``float64``; n_tools: tools per scene; svd: ``warp``/``jacobi`` (see
+    dtype_name: ``float32``/``float64``; n_tools: tools per scene; svd: ``warp``/``jacobi``/``jacobi-warm`` (see
     :mod:`doughlab.sim.svd`).
     """
     dtype = wp.float32 if dtype_name == "float32" else wp.float64
@@ -34,6 +34,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     quat = wp.types.quaternion(dtype)
     K = n_tools
     svd3 = build_svd3(dtype_name, svd)
+    warm = svd == "jacobi-warm"
+    svd3_warm = build_svd3_warm(dtype_name)
 
     @wp.struct
     class GridParams:
@@ -120,9 +122,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         return g / (wp.length(g) + dtype(1e-12))
 
     @wp.func
-    def return_mapping(F_tr: mat33, mu: dtype, yield_stress: dtype):
-        # von Mises return mapping in log strain (PlasticineLab): projected F, its U, σ, V; and F_tr's σ
-        U, sig_tr, V = svd3(F_tr)
+    def return_mapping(U: mat33, sig_tr: vec3, V: mat33, mu: dtype, yield_stress: dtype):
+        # von Mises return mapping in log strain (PlasticineLab) of F_tr = U·diag(σ_tr)·Vᵀ: projected F and σ
         sig = sig_tr
         lo = dtype(SIGMA_MIN)
         sig = vec3(wp.max(sig[0], lo), wp.max(sig[1], lo), wp.max(sig[2], lo))
@@ -133,7 +134,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         if delta_gamma > dtype(0.0):
             eps = eps - (delta_gamma / eps_hat_norm) * eps_hat
             sig = vec3(wp.exp(eps[0]), wp.exp(eps[1]), wp.exp(eps[2]))
-        return U * wp.diag(sig) * wp.transpose(V), U, sig, V, sig_tr
+        return U * wp.diag(sig) * wp.transpose(V), sig
 
     @wp.func
     def tool_contact(vel: vec3, xpos: vec3, p0: vec3, q0: quat, p1: vec3, q1: quat, shape: int, size: vec3,
@@ -183,12 +184,24 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
                    F: wp.array2d(dtype=mat33), affine: wp.array2d(dtype=mat33), svd_U: wp.array2d(dtype=mat33),
                    svd_sigma: wp.array2d(dtype=vec3), svd_V: wp.array2d(dtype=mat33)):
         # the particle half of P2G: return mapping F[s+1] and the MLS-MPM affine momentum term; the trial
-        # F's SVD is kept for the hand-written adjoint
+        # F's SVD is kept for the hand-written adjoint. jacobi-warm starts the SVD from the previous substep's
+        # V, except on a segment's first substep (no earlier slot), so a replayed segment decomposes alike
         p = wp.tid()
         dt = grid.dt
         inv_dx = dtype(1.0) / grid.dx
         I = wp.identity(n=3, dtype=dtype)
-        F_new, U, sig, V, sig_tr = return_mapping((I + dt * C[s, p]) * F[s, p], mat.mu, mat.yield_stress)
+        F_tr = (I + dt * C[s, p]) * F[s, p]
+        U = mat33()
+        sig_tr = vec3()
+        V = mat33()
+        if wp.static(warm):
+            if s > 0:
+                U, sig_tr, V = svd3_warm(F_tr, svd_V[s - 1, p])
+            else:
+                U, sig_tr, V = svd3(F_tr)
+        else:
+            U, sig_tr, V = svd3(F_tr)
+        F_new, sig = return_mapping(U, sig_tr, V, mat.mu, mat.yield_stress)
         F[s + 1, p] = F_new
         svd_U[s, p] = U
         svd_sigma[s, p] = sig_tr

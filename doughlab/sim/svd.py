@@ -1,6 +1,6 @@
 """3×3 singular value decompositions for the plasticity return mapping, as Warp functions.
 
-Both return ``U, sigma, V`` with ``A = U·diag(sigma)·Vᵀ``, U and V rotations (det +1), sigma sorted
+All return ``U, sigma, V`` with ``A = U·diag(sigma)·Vᵀ``, U and V rotations (det +1), sigma sorted
 descending and ``sigma[2] < 0`` when det A < 0 (Warp's convention):
 
 - ``warp``: Warp's builtin ``wp.svd3`` (McAdams et al. 2011: approximate-Givens Jacobi on AᵀA, 4 sweeps
@@ -11,25 +11,43 @@ descending and ``sigma[2] < 0`` when det A < 0 (Warp's convention):
   negligible (≤ 1e-10 / 1e-20 of the diagonal) are
   skipped. Its adjoint is a custom one: the analytic SVD derivative (the same formula, and the same guard
   of near-equal singular values, as Warp's ``adj_svd3``), evaluated on a recomputed decomposition.
+- ``jacobi-warm`` (the default): the same Jacobi, warm-started: ``svd3_warm(A, V0)`` diagonalises V0ᵀ·AᵀA·V0
+  with V0 the previous substep's V of the same particle (re-orthonormalised), and sweeps only while the
+  off-diagonal is not negligible (``WARM_CONVERGED``), at most the cold count — F changes by (I + dt·C) per
+  substep, so V0ᵀ·AᵀA·V0 is nearly diagonal and one sweep mostly suffices. The substep kernel uses ``svd3``
+  (cold) on the first substep of every segment and ``svd3_warm`` on the others, so a replayed segment
+  decomposes exactly as it ran (``doughlab.sim.kernels``); the adjoint is the same analytic one.
 
 Sweep counts, by measurement: 3 in float32 — on the 71,430 trial deformation gradients of the sim bench's
 rolling episode, 3, 4 and 5 sweeps reconstruct F equally well (9.3e-7, float32 rounding) and 2 do not
 (7.6e-4); FᵀF stays near I because the yield surface caps the elastic strain near 1 %, and 3 sweeps take
 ~7 % less time than 4. 6 in float64, where 4 already reproduce ``numpy.linalg.svd`` to 1e-15 on
 I + 0.3·N(0,1), with margin for the finite-difference gradient tests.
+
+Warm-start tolerance, by measurement (scripted ``quick`` episodes of train-003, train-062 and heldout-00,
+float32): at 1e-6 every stored SVD reconstructs its trial F to 3.4e-6 (cold Jacobi 1.1e-6, float32 rounding)
+and the particles end within 7e-6 of cold Jacobi's (Warp's builtin SVD: 1.5e-5); at 1e-7 the stress kernel
+is barely faster than cold (float32 rounding rarely passes the test), at 1e-5 no faster than at 1e-6 with
+10× the error. The sim bench's forward pass is 1.14–1.22× cold Jacobi's, its gradient 1.07×
+(``bench/results/sim_cpu_5k_32_warm_amd.json``).
 """
 
 import functools
 
 import warp as wp
 
-SVD_METHODS = ("warp", "jacobi")
+from doughlab.sim.config import SVD_METHODS
+
 JACOBI_SWEEPS = {"float32": 3, "float64": 6}
+WARM_CONVERGED = {"float32": 1e-6, "float64": 1e-15}
+"""``jacobi-warm`` sweeps (up to ``JACOBI_SWEEPS``) only while Σ|off-diagonal| of V0ᵀ·AᵀA·V0 exceeds this fraction
+of Σ|diagonal|."""
 
 
 @functools.cache
 def build_svd3(dtype_name: str, method: str):
-    """The ``svd3(A) -> (U, sigma, V)`` Warp function of ``method`` for ``float32``/``float64``."""
+    """The ``svd3(A) -> (U, sigma, V)`` Warp function of ``method`` for ``float32``/``float64``
+    (``jacobi-warm``'s cold start, the ``jacobi`` one; its warm start is :func:`build_svd3_warm`)."""
     dtype = wp.float32 if dtype_name == "float32" else wp.float64
     vec3 = wp.types.vector(3, dtype)
     mat33 = wp.types.matrix((3, 3), dtype)
@@ -44,11 +62,26 @@ def build_svd3(dtype_name: str, method: str):
             return U, sigma, V
 
         return svd3_warp
-    if method != "jacobi":
+    if method not in ("jacobi", "jacobi-warm"):
         raise ValueError(f"svd method must be one of {SVD_METHODS}, got {method!r}")
+    return _jacobi_functions(dtype_name)[0]
 
+
+@functools.cache
+def build_svd3_warm(dtype_name: str):
+    """``svd3_warm(A, V0) -> (U, sigma, V)``: Jacobi started from the rotation V0, sweeping until converged."""
+    return _jacobi_functions(dtype_name)[1]
+
+
+@functools.cache
+def _jacobi_functions(dtype_name: str):
+    # the cold and the warm-started cyclic Jacobi SVD, sharing one sweep and one finish
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    vec3 = wp.types.vector(3, dtype)
+    mat33 = wp.types.matrix((3, 3), dtype)
     sweeps = JACOBI_SWEEPS[dtype_name]
     skip = 1e-10 if dtype_name == "float32" else 1e-20  # negligible off-diagonal, relative to the diagonal
+    converged = WARM_CONVERGED[dtype_name]
 
     @wp.func
     def givens(app: dtype, aqq: dtype, apq: dtype):
@@ -61,51 +94,44 @@ def build_svd3(dtype_name: str, method: str):
         return t, c, t * c
 
     @wp.func
-    def svd3_jacobi(A: mat33):
-        S = wp.transpose(A) * A
-        a00 = S[0, 0]
-        a11 = S[1, 1]
-        a22 = S[2, 2]
-        a01 = S[0, 1]
-        a02 = S[0, 2]
-        a12 = S[1, 2]
-        v0 = vec3(dtype(1.0), dtype(0.0), dtype(0.0))
-        v1 = vec3(dtype(0.0), dtype(1.0), dtype(0.0))
-        v2 = vec3(dtype(0.0), dtype(0.0), dtype(1.0))
-        for _sweep in range(wp.static(sweeps)):
-            # plane (0, 1)
-            t, c, s = givens(a00, a11, a01)
-            a00 = a00 - t * a01
-            a11 = a11 + t * a01
-            a01 = dtype(0.0)
-            r = c * a02 - s * a12
-            a12 = s * a02 + c * a12
-            a02 = r
-            w = c * v0 - s * v1
-            v1 = s * v0 + c * v1
-            v0 = w
-            # plane (1, 2)
-            t, c, s = givens(a11, a22, a12)
-            a11 = a11 - t * a12
-            a22 = a22 + t * a12
-            a12 = dtype(0.0)
-            r = c * a01 - s * a02
-            a02 = s * a01 + c * a02
-            a01 = r
-            w = c * v1 - s * v2
-            v2 = s * v1 + c * v2
-            v1 = w
-            # plane (0, 2)
-            t, c, s = givens(a00, a22, a02)
-            a00 = a00 - t * a02
-            a22 = a22 + t * a02
-            a02 = dtype(0.0)
-            r = c * a01 - s * a12
-            a12 = s * a01 + c * a12
-            a01 = r
-            w = c * v0 - s * v2
-            v2 = s * v0 + c * v2
-            v0 = w
+    def jacobi_sweep(a00: dtype, a11: dtype, a22: dtype, a01: dtype, a02: dtype, a12: dtype,
+                     v0: vec3, v1: vec3, v2: vec3):
+        # one cyclic sweep over the planes (0,1), (1,2), (0,2) of the symmetric S = [[a00 a01 a02] …];
+        # the columns v of V turn with it
+        t, c, s = givens(a00, a11, a01)
+        a00 = a00 - t * a01
+        a11 = a11 + t * a01
+        a01 = dtype(0.0)
+        r = c * a02 - s * a12
+        a12 = s * a02 + c * a12
+        a02 = r
+        w = c * v0 - s * v1
+        v1 = s * v0 + c * v1
+        v0 = w
+        t, c, s = givens(a11, a22, a12)
+        a11 = a11 - t * a12
+        a22 = a22 + t * a12
+        a12 = dtype(0.0)
+        r = c * a01 - s * a02
+        a02 = s * a01 + c * a02
+        a01 = r
+        w = c * v1 - s * v2
+        v2 = s * v1 + c * v2
+        v1 = w
+        t, c, s = givens(a00, a22, a02)
+        a00 = a00 - t * a02
+        a22 = a22 + t * a02
+        a02 = dtype(0.0)
+        r = c * a01 - s * a12
+        a12 = s * a01 + c * a12
+        a01 = r
+        w = c * v0 - s * v2
+        v2 = s * v0 + c * v2
+        v0 = w
+        return a00, a11, a22, a01, a02, a12, v0, v1, v2
+
+    @wp.func
+    def jacobi_finish(A: mat33, a00: dtype, a11: dtype, a22: dtype, v0: vec3, v1: vec3, v2: vec3):
         # eigenvalues descending; each swap negates one column so that V stays a rotation
         if a00 < a11:
             tmp = a00
@@ -149,6 +175,34 @@ def build_svd3(dtype_name: str, method: str):
         s2 = wp.dot(u2, A * v2)
         return wp.matrix_from_cols(u0, u1, u2), vec3(s0, s1, s2), wp.matrix_from_cols(v0, v1, v2)
 
+    @wp.func
+    def svd3_jacobi(A: mat33):
+        S = wp.transpose(A) * A
+        a00, a11, a22, a01, a02, a12 = S[0, 0], S[1, 1], S[2, 2], S[0, 1], S[0, 2], S[1, 2]
+        v0 = vec3(dtype(1.0), dtype(0.0), dtype(0.0))
+        v1 = vec3(dtype(0.0), dtype(1.0), dtype(0.0))
+        v2 = vec3(dtype(0.0), dtype(0.0), dtype(1.0))
+        for _sweep in range(wp.static(sweeps)):
+            a00, a11, a22, a01, a02, a12, v0, v1, v2 = jacobi_sweep(a00, a11, a22, a01, a02, a12, v0, v1, v2)
+        return jacobi_finish(A, a00, a11, a22, v0, v1, v2)
+
+    @wp.func
+    def svd3_jacobi_warm(A: mat33, V0: mat33):
+        # V0's columns re-orthonormalised (Gram-Schmidt; v2 = v0 × v1 keeps det +1), so rounding in the
+        # rotations does not accumulate from substep to substep
+        v0 = wp.normalize(vec3(V0[0, 0], V0[1, 0], V0[2, 0]))
+        c1 = vec3(V0[0, 1], V0[1, 1], V0[2, 1])
+        v1 = wp.normalize(c1 - wp.dot(v0, c1) * v0)
+        v2 = wp.cross(v0, v1)
+        W = wp.matrix_from_cols(v0, v1, v2)
+        AW = A * W
+        S = wp.transpose(AW) * AW
+        a00, a11, a22, a01, a02, a12 = S[0, 0], S[1, 1], S[2, 2], S[0, 1], S[0, 2], S[1, 2]
+        for _sweep in range(wp.static(sweeps)):
+            if wp.abs(a01) + wp.abs(a02) + wp.abs(a12) > dtype(converged) * (wp.abs(a00) + wp.abs(a11) + wp.abs(a22)):
+                a00, a11, a22, a01, a02, a12, v0, v1, v2 = jacobi_sweep(a00, a11, a22, a01, a02, a12, v0, v1, v2)
+        return jacobi_finish(A, a00, a11, a22, v0, v1, v2)
+
     svd3_adjoint = build_svd3_adjoint(dtype_name)
 
     @wp.func_grad(svd3_jacobi)
@@ -156,7 +210,13 @@ def build_svd3(dtype_name: str, method: str):
         U, sigma, V = svd3_jacobi(A)
         wp.adjoint[A] += svd3_adjoint(U, sigma, V, adj_U, adj_sigma, adj_V)
 
-    return svd3_jacobi
+    @wp.func_grad(svd3_jacobi_warm)
+    def adj_svd3_jacobi_warm(A: mat33, V0: mat33, adj_U: mat33, adj_sigma: vec3, adj_V: mat33):
+        # the decomposition does not depend on where the iteration started: V0 gets no adjoint
+        U, sigma, V = svd3_jacobi_warm(A, V0)
+        wp.adjoint[A] += svd3_adjoint(U, sigma, V, adj_U, adj_sigma, adj_V)
+
+    return svd3_jacobi, svd3_jacobi_warm
 
 
 @functools.cache

@@ -23,7 +23,8 @@ def episode_loss(sim, actions, x0):
     return (xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()
 
 
-@pytest.mark.parametrize("svd,adjoint", [("jacobi", "hand"), ("warp", "hand"), ("jacobi", "auto")])
+@pytest.mark.parametrize("svd,adjoint", [("jacobi-warm", "hand"), ("jacobi", "hand"), ("warp", "hand"),
+                                         ("jacobi-warm", "auto"), ("jacobi", "auto")])
 def test_gradient_matches_finite_differences(svd, adjoint):
     sim = MPMSim(replace(CFG, svd=svd, adjoint=adjoint), [PIN], N)
     actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)

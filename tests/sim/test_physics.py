@@ -275,13 +275,43 @@ def _rolling_episode(svd, steps=8):
     return x0, sim.get_state()
 
 
-def test_jacobi_svd_episode_matches_warp_svd_in_float32():
-    """The fast SVD path reproduces the builtin one over a rolling episode to float32 rounding."""
+@pytest.mark.parametrize("svd", ["jacobi", "jacobi-warm"])
+def test_jacobi_svd_episode_matches_warp_svd_in_float32(svd):
+    """The fast SVD paths reproduce the builtin one over a rolling episode to float32 rounding."""
     x0, a = _rolling_episode("warp")
-    _, b = _rolling_episode("jacobi")
+    _, b = _rolling_episode(svd)
     assert (a.x - x0).abs().max() > 0.01  # the pin did press the dough
     assert (a.x - b.x).abs().max().item() < 1e-4
     assert (a.F - b.F).abs().max().item() < 1e-3
+
+
+def test_warm_started_svd_decomposes_every_substep_to_float32_rounding():
+    """jacobi-warm's stored SVD reconstructs every substep's trial F as well as cold Jacobi (≈1e-6), and the
+    episode stays within float32 rounding of cold Jacobi's."""
+    errors, states = {}, {}
+    for svd in ("jacobi", "jacobi-warm"):
+        cfg = SimConfig(grid=(20, 12, 20), dx=1 / 20, dt=3e-4, substeps=10, svd=svd)
+        floor = cfg.bound * cfg.dx
+        x0 = block((0.4, floor, 0.4), (0.6, floor + 0.1, 0.6), 800, seed=4)
+        sim = MPMSim(cfg, [ToolSpec("capsule", (0.03, 0.15, 0.0), softness=666.0)], 800)
+        sim.set_state(SimState.at_rest(x0))
+        actions = torch.tensor([[0.8, 0.2, -1.0]] * 8)[:, None]
+        pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, floor + 0.12, 0.45]]), torch.zeros(1), actions,
+                                          (0.01, 0.05, 0.01), cfg.substeps, 0.03)
+        S, worst = cfg.substeps, 0.0
+        for t in range(8):
+            sim.load_tool_poses(pos[t * S:(t + 1) * S + 1, :, None], quat[t * S:(t + 1) * S + 1, :, None])
+            sim.run_segment()
+            sim.check_segment(t)
+            w = sim.workspace  # the segment's slots, before roll_over moves its end state to slot 0
+            F_tr = (torch.eye(3) + cfg.dt * w.particles.C[:S]) @ w.particles.F[:S]
+            rec = w.stress.U @ torch.diag_embed(w.stress.sigma) @ w.stress.V.transpose(-1, -2)
+            worst = max(worst, ((rec - F_tr).abs().amax(dim=(-1, -2)) / F_tr.abs().amax(dim=(-1, -2))).max().item())
+            sim.roll_over()
+        errors[svd], states[svd] = worst, sim.get_state()
+    assert errors["jacobi"] < 3e-6
+    assert errors["jacobi-warm"] < 1e-5
+    assert (states["jacobi"].x - states["jacobi-warm"].x).abs().max().item() < 2e-5
 
 
 def test_segment_api_reproduces_step():

@@ -1,4 +1,4 @@
-"""The Jacobi 3×3 SVD against numpy and against Warp's builtin, values and adjoints."""
+"""The Jacobi 3×3 SVD (cold and warm-started) against numpy and against Warp's builtin, values and adjoints."""
 
 import functools
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from doughlab.sim.svd import build_svd3
+from doughlab.sim.svd import build_svd3, build_svd3_warm
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -44,10 +44,52 @@ def _run(dtype_name: str, method: str, A: np.ndarray):
     return u.numpy().astype(np.float64), s.numpy().astype(np.float64), v.numpy().astype(np.float64)
 
 
+def _run_warm(dtype_name: str, A: np.ndarray, V0: np.ndarray):
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    mat33 = wp.types.matrix((3, 3), dtype)
+    vec3 = wp.types.vector(3, dtype)
+    svd3_warm = build_svd3_warm(dtype_name)
+
+    @wp.kernel(module="unique")
+    def decompose(a: wp.array(dtype=mat33), v0: wp.array(dtype=mat33), u: wp.array(dtype=mat33),
+                  s: wp.array(dtype=vec3), v: wp.array(dtype=mat33)):
+        i = wp.tid()
+        U, sig, V = svd3_warm(a[i], v0[i])
+        u[i] = U
+        s[i] = sig
+        v[i] = V
+
+    n = len(A)
+    a, v0 = wp.array(A, dtype=mat33, device="cpu"), wp.array(V0, dtype=mat33, device="cpu")
+    u, s, v = (wp.zeros(n, dtype=mat33, device="cpu"), wp.zeros(n, dtype=vec3, device="cpu"),
+               wp.zeros(n, dtype=mat33, device="cpu"))
+    wp.launch(decompose, dim=n, inputs=[a, v0, u, s, v], device="cpu")
+    return u.numpy().astype(np.float64), s.numpy().astype(np.float64), v.numpy().astype(np.float64)
+
+
+def _rotations(n: int, seed: int) -> np.ndarray:
+    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((n, 3, 3)))
+    q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    q[np.linalg.det(q) < 0, :, 2] *= -1
+    return q
+
+
+def _decomposition(dtype_name: str, start: str, A: np.ndarray):
+    if start == "cold":
+        return _run(dtype_name, "jacobi", A)
+    if start == "near":  # the previous substep's V: that of A·(I + dt·C) for a small random C
+        noise = np.eye(3) + 2e-3 * np.random.default_rng(7).standard_normal(A.shape)
+        V0 = _run(dtype_name, "jacobi", np.einsum("nij,njk->nik", A, noise).astype(A.dtype))[2]
+    else:  # any rotation: the warm start still converges within the cold sweep count
+        V0 = _rotations(len(A), seed=11)
+    return _run_warm(dtype_name, A, V0.astype(A.dtype))
+
+
+@pytest.mark.parametrize("start", ["cold", "near", "far"])
 @pytest.mark.parametrize("dtype_name,tol", [("float32", 2e-5), ("float64", 1e-12)])
-def test_jacobi_svd_reconstructs_and_matches_numpy(dtype_name, tol):
+def test_jacobi_svd_reconstructs_and_matches_numpy(dtype_name, tol, start):
     A = _matrices(400)
-    U, s, V = _run(dtype_name, "jacobi", A.astype(np.float32 if dtype_name == "float32" else np.float64))
+    U, s, V = _decomposition(dtype_name, start, A.astype(np.float32 if dtype_name == "float32" else np.float64))
     scale = np.abs(A).max(axis=(1, 2))
     rec = np.einsum("nij,nj,nkj->nik", U, s, V)
     assert (np.abs(rec - A).max(axis=(1, 2)) <= tol * 10 * np.maximum(scale, 1)).all()
