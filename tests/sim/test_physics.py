@@ -364,3 +364,21 @@ def test_bench_sim_compares_the_hand_written_and_warps_adjoints(tmp_path):
     out = compare_variants("adjoint", particles=200, grid=(12, 12, 12), substeps=20, segment=10, rounds=1)
     assert out["hand"]["adjoint"] == "hand" and out["auto"]["adjoint"] == "auto"
     assert out["hand"]["adjoint_ms"] > 0 and out["cpu_speedup_grad"] > 0
+
+
+def test_bench_sim_cli_compares_cold_and_warm_jacobi(tmp_path):
+    """``bench sim --compare-warm`` runs both Jacobi starts and writes both, with their speed-up."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+
+    out = tmp_path / "warm.json"
+    res = CliRunner().invoke(app, ["bench", "sim", "--particles", "200", "--grid", "12", "12", "12", "--substeps",
+                                   "20", "--segment", "10", "--compare-warm", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["jacobi"]["svd"] == "jacobi" and data["jacobi-warm"]["svd"] == "jacobi-warm"
+    assert data["speedup_forward"] == pytest.approx(data["jacobi"]["forward_episode_s"]
+                                                    / data["jacobi-warm"]["forward_episode_s"])
