@@ -8,10 +8,12 @@ custom adjoint): ~3× the forward pass over a substep. Written out here instead:
   runs through the return mapping's σ → σ′ (clamp, log, deviatoric projection) and the analytic SVD
   derivative at the decomposition the forward pass stored — no decomposition in the backward pass.
 - P2G scatter: mvᵢ += wᵢ (m vₚ + Aₚ dᵢ), mᵢ += wᵢ m, dᵢ = (i − fx)·dx → a gather: v̄ₚ += m Σ wᵢ m̄vᵢ,
-  Āₚ += Σ wᵢ m̄vᵢ dᵢᵀ, x̄ₚ += (1/dx) Σ [∇wᵢ (m̄vᵢ·(m vₚ + Aₚ dᵢ) + m̄ᵢ m) − wᵢ dx Aₚᵀ m̄vᵢ].
+  Āₚ += Σ wᵢ m̄vᵢ dᵢᵀ, x̄ₚ += (1/dx) Σ [∇wᵢ (m̄vᵢ·(m vₚ + Aₚ dᵢ) + m̄ᵢ m) − wᵢ dx Aₚᵀ m̄vᵢ]; the last term is
+  summed once as −dx Aₚᵀ Σ wᵢ m̄vᵢ, and m vₚ + Aₚ dᵢ is built up over the loop levels (Aₚ dᵢ is affine in i).
 - G2P gather: v′ = Σ wᵢ vᵢ, C′ = (4/dx) Σ wᵢ vᵢ eᵢᵀ, x′ = x + dt v′, eᵢ = i − fx (cells) → a scatter: with
   v̄ = v̄′ + dt x̄′, v̄ᵢ += wᵢ v̄ + (4/dx) wᵢ C̄′ eᵢ and
-  x̄ += x̄′ + (1/dx) Σ [∇wᵢ (vᵢ·v̄ + (4/dx) vᵢ·C̄′eᵢ) − (4/dx) wᵢ C̄′ᵀ vᵢ].
+  x̄ += x̄′ + (1/dx) Σ [∇wᵢ (vᵢ·v̄ + (4/dx) vᵢ·C̄′eᵢ) − (4/dx) wᵢ C̄′ᵀ vᵢ]; likewise the last term is summed once
+  and v̄ + (4/dx) C̄′eᵢ built up over the loop levels. Both halve the stencil loop's arithmetic.
 
 The stencil base is piecewise constant in x (zero derivative), as in Warp's own adjoint of ``floor``.
 ``SimConfig(adjoint="auto")`` uses Warp's generated adjoints instead; the tests compare the two.
@@ -32,7 +34,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     k = build_kernels(dtype_name, n_tools, svd)
     dtype, vec3, mat33 = k.dtype, k.vec3, k.mat33
     GridParams, MaterialParams = k.GridParams, k.MaterialParams
-    node_weights, stencil_base, stencil_offset = k.node_weights, k.stencil_base, k.stencil_offset
+    node_weights, stencil_base = k.node_weights, k.stencil_base
     svd3_adjoint = build_svd3_adjoint(dtype_name)
 
     @wp.func
@@ -113,28 +115,37 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         fx = xg - vec3(dtype(base[0]), dtype(base[1]), dtype(base[2]))
         wx, wy, wz = node_weights(fx[0]), node_weights(fx[1]), node_weights(fx[2])
         sx, sy, sz = node_slopes(fx[0]), node_slopes(fx[1]), node_slopes(fx[2])
-        A = affine[s, p]
-        AT = wp.transpose(A)
-        mv = mat.p_mass * v[s, p]
+        A_dx = dx * affine[s, p]
+        # with the node offset oᵢ = (a, c, e), dᵢ = (oᵢ − fx)·dx: m vₚ + Aₚ dᵢ = u0 + A_dx·oᵢ, built up per loop level
+        u0 = mat.p_mass * v[s, p] - A_dx * fx
+        ax = vec3(A_dx[0, 0], A_dx[1, 0], A_dx[2, 0])
+        ay = vec3(A_dx[0, 1], A_dx[1, 1], A_dx[2, 1])
+        az = vec3(A_dx[0, 2], A_dx[1, 2], A_dx[2, 2])
         first = b * grid.nx * ny * nz
-        adj_mv = vec3()
+        G = vec3()  # Σ wᵢ m̄vᵢ
         adj_A = mat33()
         adj_fx = vec3()
         for a in range(3):
+            ua = u0 + dtype(a) * ax
+            px = (dtype(a) - fx[0]) * dx
             for c in range(3):
+                uac = ua + dtype(c) * ay
+                py = (dtype(c) - fx[1]) * dx
+                wac = wx[a] * wy[c]
                 for e in range(3):
-                    weight = wx[a] * wy[c] * wz[e]
+                    weight = wac * wz[e]
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
                     g_mv = adj_grid_mv[s, idx]
-                    dpos = stencil_offset(fx, a, c, e) * dx
-                    adj_mv = adj_mv + weight * g_mv
-                    adj_A = adj_A + weight * wp.outer(g_mv, dpos)
-                    along = wp.dot(g_mv, mv + A * dpos) + adj_grid_m[s, idx] * mat.p_mass
-                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wx[a] * wy[c] * sz[e])
-                    adj_fx = adj_fx + along * slope - (weight * dx) * (AT * g_mv)
-        adj_v[s, p] = adj_v[s, p] + mat.p_mass * adj_mv
+                    wg = weight * g_mv
+                    G = G + wg
+                    adj_A = adj_A + wp.outer(wg, vec3(px, py, (dtype(e) - fx[2]) * dx))
+                    along = wp.dot(g_mv, uac + dtype(e) * az) + adj_grid_m[s, idx] * mat.p_mass
+                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wac * sz[e])
+                    adj_fx = adj_fx + along * slope
+        adj_v[s, p] = adj_v[s, p] + mat.p_mass * G
         adj_affine[s, p] = adj_affine[s, p] + adj_A
-        adj_x[s, p] = adj_x[s, p] + adj_fx * (dtype(1.0) / dx)
+        # the −wᵢ dx Aₚᵀ m̄vᵢ terms sum to −dx Aₚᵀ G: once, outside the stencil loop
+        adj_x[s, p] = adj_x[s, p] + (adj_fx - wp.transpose(A_dx) * G) * (dtype(1.0) / dx)
 
     @wp.kernel(module="unique")
     def g2p_adjoint(s: int, grid: GridParams, x: wp.array2d(dtype=vec3), grid_v: wp.array2d(dtype=vec3),
@@ -150,25 +161,31 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         wx, wy, wz = node_weights(fx[0]), node_weights(fx[1]), node_weights(fx[2])
         sx, sy, sz = node_slopes(fx[0]), node_slopes(fx[1]), node_slopes(fx[2])
         adj_x_new = adj_x[s + 1, p]
-        adj_v_new = adj_v[s + 1, p] + grid.dt * adj_x_new
-        adj_C_new = adj_C[s + 1, p]
-        adj_C_T = wp.transpose(adj_C_new)
-        k4 = dtype(4.0) * inv_dx
+        kC = (dtype(4.0) * inv_dx) * adj_C[s + 1, p]
+        # qᵢ = v̄ + (4/dx) C̄′ eᵢ with eᵢ = oᵢ − fx: q0 + kC·oᵢ, built up per loop level
+        q0 = adj_v[s + 1, p] + grid.dt * adj_x_new - kC * fx
+        cx = vec3(kC[0, 0], kC[1, 0], kC[2, 0])
+        cy = vec3(kC[0, 1], kC[1, 1], kC[2, 1])
+        cz = vec3(kC[0, 2], kC[1, 2], kC[2, 2])
         first = b * grid.nx * ny * nz
+        Gv = vec3()  # Σ wᵢ vᵢ
         adj_fx = vec3()
         for a in range(3):
+            qa = q0 + dtype(a) * cx
             for c in range(3):
+                qac = qa + dtype(c) * cy
+                wac = wx[a] * wy[c]
                 for e in range(3):
-                    weight = wx[a] * wy[c] * wz[e]
+                    weight = wac * wz[e]
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
                     gv = grid_v[s, idx]
-                    dpos = stencil_offset(fx, a, c, e)
-                    C_dpos = adj_C_new * dpos
-                    wp.atomic_add(adj_grid_v, s, idx, weight * adj_v_new + (k4 * weight) * C_dpos)
-                    along = wp.dot(gv, adj_v_new) + k4 * wp.dot(gv, C_dpos)
-                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wx[a] * wy[c] * sz[e])
-                    adj_fx = adj_fx + along * slope - (k4 * weight) * (adj_C_T * gv)
-        adj_x[s, p] = adj_x[s, p] + adj_x_new + adj_fx * inv_dx
+                    q = qac + dtype(e) * cz
+                    wp.atomic_add(adj_grid_v, s, idx, weight * q)
+                    Gv = Gv + weight * gv
+                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wac * sz[e])
+                    adj_fx = adj_fx + wp.dot(gv, q) * slope
+        # the −(4/dx) wᵢ C̄′ᵀ vᵢ terms sum to −kCᵀ Gv: once, outside the stencil loop
+        adj_x[s, p] = adj_x[s, p] + adj_x_new + (adj_fx - wp.transpose(kC) * Gv) * inv_dx
 
     class AdjointKernels:
         pass

@@ -240,16 +240,23 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         wx = node_weights(fx[0])
         wy = node_weights(fx[1])
         wz = node_weights(fx[2])
-        A = affine[s, p]
-        mv = mat.p_mass * v[s, p]
+        # m·v + A·(x_i − x_p) with x_i − x_p = (o − fx)·dx for the node offset o = (a, c, e): affine in o,
+        # so built up per loop level (u0 + A_dx·o) instead of a 3×3 product per node
+        A_dx = dx * affine[s, p]
+        u0 = mat.p_mass * v[s, p] - A_dx * fx
+        ax = vec3(A_dx[0, 0], A_dx[1, 0], A_dx[2, 0])
+        ay = vec3(A_dx[0, 1], A_dx[1, 1], A_dx[2, 1])
+        az = vec3(A_dx[0, 2], A_dx[1, 2], A_dx[2, 2])
         first = b * nx * ny * nz
         for a in range(3):
+            ua = u0 + dtype(a) * ax
             for c in range(3):
+                uac = ua + dtype(c) * ay
+                wac = wx[a] * wy[c]
                 for e in range(3):
-                    weight = wx[a] * wy[c] * wz[e]
+                    weight = wac * wz[e]
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
-                    dpos = stencil_offset(fx, a, c, e) * dx
-                    wp.atomic_add(grid_mv, s, idx, weight * (mv + A * dpos))
+                    wp.atomic_add(grid_mv, s, idx, weight * (uac + dtype(e) * az))
                     wp.atomic_add(grid_m, s, idx, weight * mat.p_mass)
 
     @wp.kernel(module="unique")
