@@ -25,7 +25,7 @@ import functools
 import warp as wp
 
 from doughlab.sim.kernels import SIGMA_MIN, build_kernels
-from doughlab.sim.svd import build_svd3_adjoint
+from doughlab.sim.svd import build_svd3_adjoint_rotated
 
 
 @functools.cache
@@ -35,7 +35,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     dtype, vec3, mat33 = k.dtype, k.vec3, k.mat33
     GridParams, MaterialParams = k.GridParams, k.MaterialParams
     node_weights, stencil_base = k.node_weights, k.stencil_base
-    svd3_adjoint = build_svd3_adjoint(dtype_name)
+    svd3_adjoint_rotated = build_svd3_adjoint_rotated(dtype_name)
 
     @wp.func
     def node_slopes(f: dtype):
@@ -78,8 +78,10 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         UT = wp.transpose(U)
         M = UT * adj_tau * U
         G = UT * adj_Fn * V
-        adj_U = (adj_tau + wp.transpose(adj_tau)) * U * wp.diag(d) + adj_Fn * V * wp.diag(sig)
-        adj_V = wp.transpose(adj_Fn) * U * wp.diag(sig)
+        # Ū = (τ̄ + τ̄ᵀ)·U·diag(d) + F̄′·V·diag(σ′), V̄ = F̄′ᵀ·U·diag(σ′), taken straight to the SVD's frame:
+        # X = Uᵀ·Ū = (M + Mᵀ)·diag(d) + G·diag(σ′), Y = Vᵀ·V̄ = Gᵀ·diag(σ′) — no rotation of Ū, V̄ needed
+        X = (M + wp.transpose(M)) * wp.diag(d) + G * wp.diag(sig)
+        Y = wp.transpose(G) * wp.diag(sig)
         trace_d = M[0, 0] + M[1, 1] + M[2, 2]
         adj_sig = vec3()
         for i in range(3):
@@ -97,7 +99,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         for i in range(3):
             if sig_tr[i] > lo:
                 adj_sig_tr[i] = adj_sig_c[i]
-        adj_F_tr = svd3_adjoint(U, sig_tr, V, adj_U, adj_sig_tr, adj_V)
+        adj_F_tr = svd3_adjoint_rotated(U, sig_tr, V, X, adj_sig_tr, Y)
         adj_C[s, p] = adj_C[s, p] + mat.p_mass * adj_A + dt * adj_F_tr * wp.transpose(F[s, p])
         adj_F[s, p] = adj_F[s, p] + wp.transpose(I + dt * C[s, p]) * adj_F_tr
 

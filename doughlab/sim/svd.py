@@ -226,10 +226,27 @@ def build_svd3_adjoint(dtype_name: str):
     dtype = wp.float32 if dtype_name == "float32" else wp.float64
     vec3 = wp.types.vector(3, dtype)
     mat33 = wp.types.matrix((3, 3), dtype)
-    guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
+    svd3_adjoint_rotated = build_svd3_adjoint_rotated(dtype_name)
 
     @wp.func
     def svd3_adjoint(U: mat33, sigma: vec3, V: mat33, adj_U: mat33, adj_sigma: vec3, adj_V: mat33):
+        return svd3_adjoint_rotated(U, sigma, V, wp.transpose(U) * adj_U, adj_sigma, wp.transpose(V) * adj_V)
+
+    return svd3_adjoint
+
+
+@functools.cache
+def build_svd3_adjoint_rotated(dtype_name: str):
+    """``svd3_adjoint_rotated(U, sigma, V, X, adj_sigma, Y) -> adj_A``: :func:`build_svd3_adjoint`'s derivative given
+    X = Uᵀ·Ū and Y = Vᵀ·V̄ (a caller that has them in that frame saves the rotations):
+    Ā = U·[(F ∘ (X − Xᵀ))·Σ + Σ·(F ∘ (Y − Yᵀ)) + diag(σ̄)]·Vᵀ, Fᵢⱼ = 1/(σⱼ² − σᵢ²) (guarded), Σ = diag(σ)."""
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    vec3 = wp.types.vector(3, dtype)
+    mat33 = wp.types.matrix((3, 3), dtype)
+    guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
+
+    @wp.func
+    def svd3_adjoint_rotated(U: mat33, sigma: vec3, V: mat33, X: mat33, adj_sigma: vec3, Y: mat33):
         sx2 = sigma[0] * sigma[0]
         sy2 = sigma[1] * sigma[1]
         sz2 = sigma[2] * sigma[2]
@@ -238,13 +255,8 @@ def build_svd3_adjoint(dtype_name: str):
         f12 = dtype(1.0) / wp.min(sz2 - sy2, dtype(-guard))
         Fm = mat33(dtype(0.0), f01, f02, -f01, dtype(0.0), f12, -f02, -f12, dtype(0.0))
         s_mat = wp.diag(sigma)
-        UT = wp.transpose(U)
-        VT = wp.transpose(V)
-        sigma_term = U * wp.diag(adj_sigma) * VT
-        skew_u = wp.cw_mul(Fm, UT * adj_U - wp.transpose(adj_U) * U)
-        u_term = U * (skew_u * s_mat) * VT
-        skew_v = wp.cw_mul(Fm, VT * adj_V - wp.transpose(adj_V) * V)
-        v_term = U * (s_mat * (skew_v * VT))
-        return u_term + v_term + sigma_term
+        skew_u = wp.cw_mul(Fm, X - wp.transpose(X))
+        skew_v = wp.cw_mul(Fm, Y - wp.transpose(Y))
+        return U * (skew_u * s_mat + s_mat * skew_v + wp.diag(adj_sigma)) * wp.transpose(V)
 
-    return svd3_adjoint
+    return svd3_adjoint_rotated
