@@ -94,40 +94,23 @@ def _jacobi_functions(dtype_name: str):
         return t, c, t * c
 
     @wp.func
+    def jacobi_rotate(app: dtype, aqq: dtype, apq: dtype, apr: dtype, aqr: dtype, vp: vec3, vq: vec3):
+        # the Givens rotation in the (p, q) plane that zeroes apq of the symmetric S (r the third index):
+        # the new app, aqq, apr, aqr, and the columns vp, vq of V turned with it
+        t, c, s = givens(app, aqq, apq)
+        return (app - t * apq, aqq + t * apq, c * apr - s * aqr, s * apr + c * aqr,
+                c * vp - s * vq, s * vp + c * vq)
+
+    @wp.func
     def jacobi_sweep(a00: dtype, a11: dtype, a22: dtype, a01: dtype, a02: dtype, a12: dtype,
                      v0: vec3, v1: vec3, v2: vec3):
-        # one cyclic sweep over the planes (0,1), (1,2), (0,2) of the symmetric S = [[a00 a01 a02] …];
-        # the columns v of V turn with it
-        t, c, s = givens(a00, a11, a01)
-        a00 = a00 - t * a01
-        a11 = a11 + t * a01
+        # one cyclic sweep over the planes (0,1), (1,2), (0,2) of the symmetric S = [[a00 a01 a02] …]
+        a00, a11, a02, a12, v0, v1 = jacobi_rotate(a00, a11, a01, a02, a12, v0, v1)
         a01 = dtype(0.0)
-        r = c * a02 - s * a12
-        a12 = s * a02 + c * a12
-        a02 = r
-        w = c * v0 - s * v1
-        v1 = s * v0 + c * v1
-        v0 = w
-        t, c, s = givens(a11, a22, a12)
-        a11 = a11 - t * a12
-        a22 = a22 + t * a12
+        a11, a22, a01, a02, v1, v2 = jacobi_rotate(a11, a22, a12, a01, a02, v1, v2)
         a12 = dtype(0.0)
-        r = c * a01 - s * a02
-        a02 = s * a01 + c * a02
-        a01 = r
-        w = c * v1 - s * v2
-        v2 = s * v1 + c * v2
-        v1 = w
-        t, c, s = givens(a00, a22, a02)
-        a00 = a00 - t * a02
-        a22 = a22 + t * a02
+        a00, a22, a01, a12, v0, v2 = jacobi_rotate(a00, a22, a02, a01, a12, v0, v2)
         a02 = dtype(0.0)
-        r = c * a01 - s * a12
-        a12 = s * a01 + c * a12
-        a01 = r
-        w = c * v0 - s * v2
-        v2 = s * v0 + c * v2
-        v0 = w
         return a00, a11, a22, a01, a02, a12, v0, v1, v2
 
     @wp.func
