@@ -14,7 +14,7 @@ descending and ``sigma[2] < 0`` when det A < 0 (Warp's convention):
 - ``jacobi-warm`` (the default): the same Jacobi, warm-started: ``svd3_warm(A, V0)`` diagonalises V0ᵀ·AᵀA·V0
   with V0 the previous substep's V of the same particle (re-orthonormalised), and sweeps only while the
   off-diagonal is not negligible (``WARM_CONVERGED``), at most the cold count — F changes by (I + dt·C) per
-  substep, so V0ᵀ·AᵀA·V0 is nearly diagonal and one sweep mostly suffices. The substep kernel uses ``svd3``
+  substep, so V0ᵀ·AᵀA·V0 is nearly diagonal and fewer sweeps are needed. The substep kernel uses ``svd3``
   (cold) on the first substep of every segment and ``svd3_warm`` on the others, so a replayed segment
   decomposes exactly as it ran (``doughlab.sim.kernels``); the adjoint is the same analytic one.
 
@@ -28,7 +28,7 @@ Warm-start tolerance, by measurement (scripted ``quick`` episodes of train-003, 
 float32): at 1e-6 every stored SVD reconstructs its trial F to 3.4e-6 (cold Jacobi 1.1e-6, float32 rounding)
 and the particles end within 7e-6 of cold Jacobi's (Warp's builtin SVD: 1.5e-5); at 1e-7 the stress kernel
 is barely faster than cold (float32 rounding rarely passes the test), at 1e-5 no faster than at 1e-6 with
-10× the error. The sim bench's forward pass is 1.14–1.22× cold Jacobi's, its gradient 1.07×
+10× the error. The sim bench's forward pass is 1.14–1.22× cold Jacobi's, its gradient 1.07–1.12×
 (``bench/results/sim_cpu_5k_32_warm_amd.json``).
 """
 
