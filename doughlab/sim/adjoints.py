@@ -34,7 +34,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     k = build_kernels(dtype_name, n_tools, svd)
     dtype, vec3, mat33 = k.dtype, k.vec3, k.mat33
     GridParams, MaterialParams = k.GridParams, k.MaterialParams
-    node_weights, stencil_base = k.node_weights, k.stencil_base
+    node_weights, stencil_base, affine_in_offset = k.node_weights, k.stencil_base, k.affine_in_offset
     svd3_adjoint_rotated = build_svd3_adjoint_rotated(dtype_name)
 
     @wp.func
@@ -118,11 +118,8 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         wx, wy, wz = node_weights(fx[0]), node_weights(fx[1]), node_weights(fx[2])
         sx, sy, sz = node_slopes(fx[0]), node_slopes(fx[1]), node_slopes(fx[2])
         A_dx = dx * affine[s, p]
-        # with the node offset oᵢ = (a, c, e), dᵢ = (oᵢ − fx)·dx: m vₚ + Aₚ dᵢ = u0 + A_dx·oᵢ, built up per loop level
-        u0 = mat.p_mass * v[s, p] - A_dx * fx
-        ax = vec3(A_dx[0, 0], A_dx[1, 0], A_dx[2, 0])
-        ay = vec3(A_dx[0, 1], A_dx[1, 1], A_dx[2, 1])
-        az = vec3(A_dx[0, 2], A_dx[1, 2], A_dx[2, 2])
+        # m vₚ + Aₚ dᵢ with dᵢ = (oᵢ − fx)·dx for the node offset oᵢ = (a, c, e), built up per loop level
+        u0, ax, ay, az = affine_in_offset(mat.p_mass * v[s, p], A_dx, fx)
         first = b * grid.nx * ny * nz
         G = vec3()  # Σ wᵢ m̄vᵢ
         adj_A = mat33()
@@ -164,11 +161,8 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         sx, sy, sz = node_slopes(fx[0]), node_slopes(fx[1]), node_slopes(fx[2])
         adj_x_new = adj_x[s + 1, p]
         kC = (dtype(4.0) * inv_dx) * adj_C[s + 1, p]
-        # qᵢ = v̄ + (4/dx) C̄′ eᵢ with eᵢ = oᵢ − fx: q0 + kC·oᵢ, built up per loop level
-        q0 = adj_v[s + 1, p] + grid.dt * adj_x_new - kC * fx
-        cx = vec3(kC[0, 0], kC[1, 0], kC[2, 0])
-        cy = vec3(kC[0, 1], kC[1, 1], kC[2, 1])
-        cz = vec3(kC[0, 2], kC[1, 2], kC[2, 2])
+        # qᵢ = v̄ + (4/dx) C̄′ eᵢ with eᵢ = oᵢ − fx, built up per loop level
+        q0, cx, cy, cz = affine_in_offset(adj_v[s + 1, p] + grid.dt * adj_x_new, kC, fx)
         first = b * grid.nx * ny * nz
         Gv = vec3()  # Σ wᵢ vᵢ
         adj_fx = vec3()

@@ -91,6 +91,13 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         return vec3(dtype(a) - fx[0], dtype(c) - fx[1], dtype(e) - fx[2])
 
     @wp.func
+    def affine_in_offset(u: vec3, M: mat33, fx: vec3):
+        # u + M·(o − fx) as a function of the node offset o = (a, c, e): its value at o = 0 and M's columns, so
+        # a stencil loop builds it up per level (one vector step per node) instead of a 3×3 product per node
+        return (u - M * fx, vec3(M[0, 0], M[1, 0], M[2, 0]), vec3(M[0, 1], M[1, 1], M[2, 1]),
+                vec3(M[0, 2], M[1, 2], M[2, 2]))
+
+    @wp.func
     def sdf_local(shape: int, size: vec3, p: vec3):
         # signed distance of point p (tool frame) to the tool surface
         if shape == 0:  # capsule along x
@@ -240,13 +247,8 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         wx = node_weights(fx[0])
         wy = node_weights(fx[1])
         wz = node_weights(fx[2])
-        # m·v + A·(x_i − x_p) with x_i − x_p = (o − fx)·dx for the node offset o = (a, c, e): affine in o,
-        # so built up per loop level (u0 + A_dx·o) instead of a 3×3 product per node
-        A_dx = dx * affine[s, p]
-        u0 = mat.p_mass * v[s, p] - A_dx * fx
-        ax = vec3(A_dx[0, 0], A_dx[1, 0], A_dx[2, 0])
-        ay = vec3(A_dx[0, 1], A_dx[1, 1], A_dx[2, 1])
-        az = vec3(A_dx[0, 2], A_dx[1, 2], A_dx[2, 2])
+        # m·v + A·(x_i − x_p), x_i − x_p = (o − fx)·dx for the node offset o
+        u0, ax, ay, az = affine_in_offset(mat.p_mass * v[s, p], dx * affine[s, p], fx)
         first = b * nx * ny * nz
         for a in range(3):
             ua = u0 + dtype(a) * ax
@@ -319,6 +321,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     ns = Kernels()
     ns.p2g_stress, ns.p2g, ns.grid_update, ns.g2p = p2g_stress, p2g, grid_update, g2p
     ns.node_weights, ns.stencil_base, ns.stencil_offset = node_weights, stencil_base, stencil_offset
+    ns.affine_in_offset = affine_in_offset
     ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
                                                                           ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype
