@@ -17,8 +17,14 @@ from doughlab.sim.engine import MPMSim, SimState
 _STATE = ("x", "v", "C", "F")
 
 
-def _stack(states: list[SimState]) -> SimState:
-    return SimState(*(torch.stack([getattr(st, n) for st in states]) for n in _STATE))
+def _store(bounds: SimState | None, t: int, T: int, state: SimState) -> SimState:
+    """Write ``state`` into slot t of the (T+1, ...) boundary stack, allocating it on the first call (one copy of
+    the boundaries, not a list of them and then its stack)."""
+    if bounds is None:
+        bounds = SimState(*(getattr(state, n).new_empty((T + 1, *getattr(state, n).shape)) for n in _STATE))
+    for n in _STATE:
+        getattr(bounds, n)[t].copy_(getattr(state, n))
+    return bounds
 
 
 def _at(states: SimState, t: int) -> SimState:
@@ -31,17 +37,17 @@ class _Episode(torch.autograd.Function):
         S = sim.S
         T = (tool_pos.shape[0] - 1) // S
         sim.set_state(SimState(x0, v0, C0, F0))
-        bounds = [sim.get_state()]
+        bounds = _store(None, 0, T, sim.get_state())  # (T+1, B, N, ...)
         for t in range(T):
             if sim.K:
                 sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
             sim.run_segment()
             sim.check_segment(t)
-            bounds.append(sim.segment_end())
+            _store(bounds, t + 1, T, sim.segment_end())
             sim.roll_over()
         sim.steps_taken = T
         ctx.sim, ctx.T = sim, T
-        ctx.bounds = _stack(bounds)  # (T+1, B, N, ...)
+        ctx.bounds = bounds
         ctx.save_for_backward(tool_pos, tool_quat)
         return ctx.bounds.x.clone()
 

@@ -115,8 +115,11 @@ class MPMSim:
             GridSlots(mv=zeros(S, cells, 3), m=zeros(S, cells), v=zeros(S, cells, 3)),
             ToolSlots(pos=zeros(S + 1, BK, 3), quat=zeros(S + 1, BK, 4)))
         self.workspace.tools.quat[..., 3] = 1.0
-        #: adjoints of the same buffers, filled by :meth:`backward_segment`
-        self.adjoint = self.workspace.map(lambda _, t: torch.zeros_like(t))
+        #: adjoints of the same buffers, filled by :meth:`backward_segment`; the hand-written adjoints read the
+        #: stored SVD but never differentiate it, so with them its three adjoints are empty (0 slots)
+        self._no_adjoint = {"stress.U", "stress.sigma", "stress.V"} if self.config.adjoint == "hand" else set()
+        self.adjoint = self.workspace.map(
+            lambda name, t: t.new_zeros((0, *t.shape[1:])) if name in self._no_adjoint else torch.zeros_like(t))
         types = {"particles.x": k.vec3, "particles.v": k.vec3, "particles.C": k.mat33, "particles.F": k.mat33,
                  "stress.affine": k.mat33, "stress.U": k.mat33, "stress.sigma": k.vec3, "stress.V": k.mat33,
                  "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
@@ -125,8 +128,9 @@ class MPMSim:
 
         def view(name: str, t: torch.Tensor) -> wp.array:
             arr = wp.from_torch(t, dtype=types[name], requires_grad=False)
-            arr.requires_grad = True
-            arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
+            if name not in self._no_adjoint:
+                arr.requires_grad = True
+                arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
             return arr
 
         self._arrays = self.workspace.map(view)
@@ -353,7 +357,7 @@ class MPMSim:
 
     def memory_bytes(self) -> int:
         """Bytes held by the segment workspace and its gradient buffers."""
-        return sum(t.numel() * t.element_size() for _, t in self.workspace.buffers()) * 2
+        return sum(t.numel() * t.element_size() for ws in (self.workspace, self.adjoint) for _, t in ws.buffers())
 
     def grid_positions(self) -> np.ndarray:
         """World positions of the grid nodes (nx,ny,nz,3)."""

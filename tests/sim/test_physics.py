@@ -1,6 +1,7 @@
 """Physical behaviour of the engine: conservation, rest, plasticity, robustness, determinism."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -382,3 +383,30 @@ def test_bench_sim_cli_compares_cold_and_warm_jacobi(tmp_path):
     assert data["jacobi"]["svd"] == "jacobi" and data["jacobi-warm"]["svd"] == "jacobi-warm"
     assert data["speedup_forward"] == pytest.approx(data["jacobi"]["forward_episode_s"]
                                                     / data["jacobi-warm"]["forward_episode_s"])
+
+
+def test_hand_adjoints_keep_no_adjoint_buffers_for_the_stored_svd():
+    """With the hand-written adjoints the SVD's adjoints are empty (they are never read); Warp's need them."""
+    cfg = SimConfig(grid=(16, 12, 16), dx=1 / 16, dt=4e-4, substeps=5)
+    hand = MPMSim(cfg, [ToolSpec("sphere", (0.08, 0, 0))], 300)
+    auto = MPMSim(replace(cfg, adjoint="auto"), [ToolSpec("sphere", (0.08, 0, 0))], 300)
+    for name in ("U", "sigma", "V"):
+        assert getattr(hand.adjoint.stress, name).numel() == 0
+        assert getattr(auto.adjoint.stress, name).shape == getattr(auto.workspace.stress, name).shape
+    assert hand.adjoint.stress.affine.shape == hand.workspace.stress.affine.shape
+    svd_bytes = sum(getattr(auto.workspace.stress, n).numel() * 4 for n in ("U", "sigma", "V"))
+    assert auto.memory_bytes() - hand.memory_bytes() == svd_bytes
+
+
+def test_the_cli_and_the_task_presets_import_without_the_metric_or_the_env():
+    """``doughlab.tasks`` loads its submodules on first use: the CLI starts without POT, SciPy or torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys, doughlab.cli.main, doughlab.tasks.presets; "
+            "print(sorted(m for m in ('ot', 'scipy', 'torch', 'doughlab.tasks.env') if m in sys.modules)); "
+            "from doughlab.tasks import normalized_emd, ENV_ID; import gymnasium as gym; "
+            "print(ENV_ID in gym.registry, 'ot' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[0] == "[]"
+    assert out[1] == "True True"
