@@ -121,28 +121,35 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         # m vₚ + Aₚ dᵢ with dᵢ = (oᵢ − fx)·dx for the node offset oᵢ = (a, c, e), built up per loop level
         u0, ax, ay, az = affine_in_offset(mat.p_mass * v[s, p], A_dx, fx)
         first = b * grid.nx * ny * nz
-        G = vec3()  # Σ wᵢ m̄vᵢ
-        adj_A = mat33()
+        # G = Σ wᵢ m̄vᵢ and Ā = Σ wᵢ m̄vᵢ dᵢᵀ = dx ([Σ wᵢm̄vᵢaᵢ, Σ wᵢm̄vᵢcᵢ, Σ wᵢm̄vᵢeᵢ] − G fxᵀ), the columns from
+        # partial sums per loop level (as in the forward G2P)
+        G = vec3()
+        col_a = vec3()
+        col_c = vec3()
+        col_e = vec3()
         adj_fx = vec3()
         for a in range(3):
             ua = u0 + dtype(a) * ax
-            px = (dtype(a) - fx[0]) * dx
+            sum_a = vec3()
             for c in range(3):
                 uac = ua + dtype(c) * ay
-                py = (dtype(c) - fx[1]) * dx
                 wac = wx[a] * wy[c]
+                sum_ac = vec3()
                 for e in range(3):
-                    weight = wac * wz[e]
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
                     g_mv = adj_grid_mv[s, idx]
-                    wg = weight * g_mv
-                    G = G + wg
-                    adj_A = adj_A + wp.outer(wg, vec3(px, py, (dtype(e) - fx[2]) * dx))
+                    wg = (wac * wz[e]) * g_mv
+                    sum_ac = sum_ac + wg
+                    col_e = col_e + dtype(e) * wg
                     along = wp.dot(g_mv, uac + dtype(e) * az) + adj_grid_m[s, idx] * mat.p_mass
                     slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wac * sz[e])
                     adj_fx = adj_fx + along * slope
+                sum_a = sum_a + sum_ac
+                col_c = col_c + dtype(c) * sum_ac
+            G = G + sum_a
+            col_a = col_a + dtype(a) * sum_a
         adj_v[s, p] = adj_v[s, p] + mat.p_mass * G
-        adj_affine[s, p] = adj_affine[s, p] + adj_A
+        adj_affine[s, p] = adj_affine[s, p] + dx * (wp.matrix_from_cols(col_a, col_c, col_e) - wp.outer(G, fx))
         # the −wᵢ dx Aₚᵀ m̄vᵢ terms sum to −dx Aₚᵀ G: once, outside the stencil loop
         adj_x[s, p] = adj_x[s, p] + (adj_fx - wp.transpose(A_dx) * G) * (dtype(1.0) / dx)
 

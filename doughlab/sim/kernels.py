@@ -300,17 +300,27 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         wx = node_weights(fx[0])
         wy = node_weights(fx[1])
         wz = node_weights(fx[2])
+        # v′ = Σ wᵢ vᵢ, C′ = (4/dx) Σ wᵢ vᵢ (oᵢ − fx)ᵀ = (4/dx) ([Σ wᵢvᵢaᵢ, Σ wᵢvᵢcᵢ, Σ wᵢvᵢeᵢ] − v′ fxᵀ) for the node
+        # offset oᵢ = (a, c, e): the columns from partial sums per loop level, no outer product per node
         new_v = vec3()
-        new_C = mat33()
+        col_a = vec3()
+        col_c = vec3()
+        col_e = vec3()
         base = b * nx * ny * nz
         for a in range(3):
+            sum_a = vec3()
             for c in range(3):
+                sum_ac = vec3()
+                wac = wx[a] * wy[c]
                 for e in range(3):
-                    weight = wx[a] * wy[c] * wz[e]
-                    gv = grid_v[s, base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)]
-                    dpos = stencil_offset(fx, a, c, e)
-                    new_v = new_v + weight * gv
-                    new_C = new_C + (dtype(4.0) * inv_dx * weight) * wp.outer(gv, dpos)
+                    wv = (wac * wz[e]) * grid_v[s, base + ((bi + a) * ny + (bj + c)) * nz + (bk + e)]
+                    sum_ac = sum_ac + wv
+                    col_e = col_e + dtype(e) * wv
+                sum_a = sum_a + sum_ac
+                col_c = col_c + dtype(c) * sum_ac
+            new_v = new_v + sum_a
+            col_a = col_a + dtype(a) * sum_a
+        new_C = (dtype(4.0) * inv_dx) * (wp.matrix_from_cols(col_a, col_c, col_e) - wp.outer(new_v, fx))
         v[s + 1, p] = new_v
         C[s + 1, p] = new_C
         x[s + 1, p] = x[s, p] + grid.dt * new_v
