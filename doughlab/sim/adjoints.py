@@ -6,10 +6,12 @@ custom adjoint): ~3× the forward pass over a substep. Written out here instead:
 
 - stress: τ = U·diag(d)·Uᵀ with d = 2μ(σ′−1)σ′ + λJ(J−1) (V cancels in (F−R)Fᵀ), A = k·τ + m·C; the adjoint
   runs through the return mapping's σ → σ′ (clamp, log, deviatoric projection) and the analytic SVD
-  derivative at the decomposition the forward pass stored — no decomposition in the backward pass.
+  derivative at the decomposition the forward pass stored — no decomposition in the backward pass — taken in
+  the SVD's frame (Uᵀ·Ū, Vᵀ·V̄ straight from UᵀτU and UᵀF̄V).
 - P2G scatter: mvᵢ += wᵢ (m vₚ + Aₚ dᵢ), mᵢ += wᵢ m, dᵢ = (i − fx)·dx → a gather: v̄ₚ += m Σ wᵢ m̄vᵢ,
   Āₚ += Σ wᵢ m̄vᵢ dᵢᵀ, x̄ₚ += (1/dx) Σ [∇wᵢ (m̄vᵢ·(m vₚ + Aₚ dᵢ) + m̄ᵢ m) − wᵢ dx Aₚᵀ m̄vᵢ]; the last term is
-  summed once as −dx Aₚᵀ Σ wᵢ m̄vᵢ, and m vₚ + Aₚ dᵢ is built up over the loop levels (Aₚ dᵢ is affine in i).
+  summed once as −dx Aₚᵀ Σ wᵢ m̄vᵢ, m vₚ + Aₚ dᵢ is built up over the loop levels (Aₚ dᵢ is affine in i), and
+  Āₚ comes from per-level partial sums of wᵢ m̄vᵢ times the node offset, minus (Σ wᵢ m̄vᵢ) fxᵀ.
 - G2P gather: v′ = Σ wᵢ vᵢ, C′ = (4/dx) Σ wᵢ vᵢ eᵢᵀ, x′ = x + dt v′, eᵢ = i − fx (cells) → a scatter: with
   v̄ = v̄′ + dt x̄′, v̄ᵢ += wᵢ v̄ + (4/dx) wᵢ C̄′ eᵢ and
   x̄ += x̄′ + (1/dx) Σ [∇wᵢ (vᵢ·v̄ + (4/dx) vᵢ·C̄′eᵢ) − (4/dx) wᵢ C̄′ᵀ vᵢ]; likewise the last term is summed once
