@@ -173,27 +173,27 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         f"{os.cpu_count()} cores")
 
 
-COMPARISONS = {"svd": ("warp", "jacobi"), "warm": ("jacobi", "jacobi-warm"), "adjoint": ("auto", "hand")}
-"""What ``bench sim --compare`` can set side by side: option → (baseline, candidate)."""
+COMPARISONS = {"svd": ("svd", "warp", "jacobi"), "warm": ("svd", "jacobi", "jacobi-warm"),
+               "adjoint": ("adjoint", "auto", "hand")}
+"""What ``bench sim --compare-…`` can set side by side: comparison → (``run_sim_bench`` field, baseline, candidate)."""
 
 
 def compare_variants(option: str, particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32),
                      substeps: int = 500, segment: int = 20, batch: int = 1, device: str | None = "cpu",
                      dtype: str = "float32", rounds: int = 2) -> dict:
-    """Both values of ``option`` (:data:`COMPARISONS`), interleaved (baseline, candidate, baseline, …), each
-    keeping its best round.
+    """Both values of the comparison ``option`` (:data:`COMPARISONS`), interleaved (baseline, candidate,
+    baseline, …), each keeping its best round.
 
     Returns ``{baseline: {...}, candidate: {...}, "speedup_forward": …, "speedup_grad": …}`` (baseline time /
     candidate time); ``peak_rss_mb`` is the process's peak so far, so it never decreases from one entry to the next.
     """
-    baseline, candidate = COMPARISONS[option]
+    field, baseline, candidate = COMPARISONS[option]
     best: dict[str, SimBenchResult] = {}
     best_grad: dict[str, float] = {}
     best_grad_cpu: dict[str, float] = {}
     for _ in range(rounds):
         for value in (baseline, candidate):
-            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1,
-                              **{"svd" if option == "warm" else option: value})
+            r = run_sim_bench(particles, grid, substeps, segment, batch, device, dtype, repeats=1, **{field: value})
             if value not in best or r.forward_episode_s < best[value].forward_episode_s:
                 best[value] = r
             best_grad[value] = min(best_grad.get(value, float("inf")), r.grad_episode_s)

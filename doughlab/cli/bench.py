@@ -48,9 +48,9 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
     if option:
         result = write_result(compare_variants(option, particles, tuple(grid), substeps, segment, batch, device, dtype),
                               json_path)
-        baseline, candidate = COMPARISONS[option]
+        field, baseline, candidate = COMPARISONS[option]
         for name in (baseline, candidate):
-            print_table(f"doughlab bench sim ({option}={name})", result[name])
+            print_table(f"doughlab bench sim ({field}={name})", result[name])
         print_table(f"{candidate} vs {baseline}", {k: v for k, v in result.items() if "speedup" in k})
         return
     result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd,

@@ -117,9 +117,9 @@ class MPMSim:
         self.workspace.tools.quat[..., 3] = 1.0
         #: adjoints of the same buffers, filled by :meth:`backward_segment`; the hand-written adjoints read the
         #: stored SVD but never differentiate it, so with them its three adjoints are empty (0 slots)
-        self._no_adjoint = {"stress.U", "stress.sigma", "stress.V"} if self.config.adjoint == "hand" else set()
+        no_adjoint = {"stress.U", "stress.sigma", "stress.V"} if self.config.adjoint == "hand" else set()
         self.adjoint = self.workspace.map(
-            lambda name, t: t.new_zeros((0, *t.shape[1:])) if name in self._no_adjoint else torch.zeros_like(t))
+            lambda name, t: t.new_zeros((0, *t.shape[1:])) if name in no_adjoint else torch.zeros_like(t))
         types = {"particles.x": k.vec3, "particles.v": k.vec3, "particles.C": k.mat33, "particles.F": k.mat33,
                  "stress.affine": k.mat33, "stress.U": k.mat33, "stress.sigma": k.vec3, "stress.V": k.mat33,
                  "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
@@ -128,7 +128,7 @@ class MPMSim:
 
         def view(name: str, t: torch.Tensor) -> wp.array:
             arr = wp.from_torch(t, dtype=types[name], requires_grad=False)
-            if name not in self._no_adjoint:
+            if name not in no_adjoint:
                 arr.requires_grad = True
                 arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
             return arr

@@ -86,11 +86,6 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         return vec3(dtype(0.5) * t0 * t0, dtype(0.75) - t1 * t1, dtype(0.5) * t2 * t2)
 
     @wp.func
-    def stencil_offset(fx: vec3, a: int, c: int, e: int):
-        # node (a, c, e) minus particle, in cells
-        return vec3(dtype(a) - fx[0], dtype(c) - fx[1], dtype(e) - fx[2])
-
-    @wp.func
     def affine_in_offset(u: vec3, M: mat33, fx: vec3):
         # u + M·(o − fx) as a function of the node offset o = (a, c, e): its value at o = 0 and M's columns, so
         # a stencil loop builds it up per level (one vector step per node) instead of a 3×3 product per node
@@ -330,8 +325,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
 
     ns = Kernels()
     ns.p2g_stress, ns.p2g, ns.grid_update, ns.g2p = p2g_stress, p2g, grid_update, g2p
-    ns.node_weights, ns.stencil_base, ns.stencil_offset = node_weights, stencil_base, stencil_offset
-    ns.affine_in_offset = affine_in_offset
+    ns.node_weights, ns.stencil_base, ns.affine_in_offset = node_weights, stencil_base, affine_in_offset
     ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
                                                                           ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype

@@ -43,11 +43,4 @@ if ENV_ID not in _gym.registry:
     _gym.register(id=ENV_ID, entry_point="doughlab.tasks.env:RollDoughEnv",
                   vector_entry_point="doughlab.tasks.vector_env:RollDoughVectorEnv")
 
-__all__ = [
-    "ENV_ID", "Camera", "ConfigError", "EnvState", "LossWeights", "PRESETS", "Preset", "RollDoughEnv",
-    "RollDoughVectorEnv", "Rollout", "RolloutResult", "Target",
-    "TaskConfig", "TorchTarget", "configs_for_split", "dough_particles", "emd", "get_preset", "get_rollout",
-    "heldout_configs", "load_config", "make_config", "make_target", "normalized_emd", "partial_point_cloud",
-    "render_frame", "roller_spec", "rollout_loss", "scripted_actions", "state_loss", "target_particles",
-    "train_configs", "visible_mask", "write_video", "load_actions", "record_episode",
-]
+__all__ = ["ENV_ID", *_LAZY]
