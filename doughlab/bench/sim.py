@@ -39,6 +39,7 @@ class SimBenchResult:
     adjoint: str
     substeps: int
     segment: int
+    repeats: int
     substeps_per_s: float
     particle_substeps_per_s: float
     forward_episode_s: float
@@ -116,27 +117,19 @@ def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = 
 
 def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
                   segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                  repeats: int = 2, svd: str = "jacobi-warm", adjoint: str = "hand") -> SimBenchResult:
-    """Measure the engine; see the module docstring. Pins torch to one thread (one core)."""
+                  repeats: int = 3, svd: str = "jacobi-warm", adjoint: str = "hand") -> SimBenchResult:
+    """Measure the engine; see the module docstring. Pins torch to one thread (one core); the episode times are
+    the best of ``repeats`` alternating forward and gradient episodes."""
     torch.set_num_threads(1)
     steps = max(1, substeps // segment)
     sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd, adjoint)
     _, pos, quat = _poses(sim, centre, steps)
     sim.set_state(state0)
     sim.step(pos[:segment + 1], quat[:segment + 1])  # compile / load kernels
-    load_before = os.getloadavg()[0]
-    best_fwd = best_fwd_cpu = float("inf")
-    for _ in range(repeats):
-        sim.set_state(state0)
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for t in range(steps):
-            sim.step(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
-        best_fwd = min(best_fwd, time.perf_counter() - t0)
-        best_fwd_cpu = min(best_fwd_cpu, time.thread_time() - c0)
     sim.set_state(state0)
     phases: dict[str, float] = {}
     adj_phases: dict[str, float] = {}
-    for t in range(steps):  # the same forward pass, each launch (and each adjoint launch) timed on its own
+    for t in range(steps):  # the forward pass once, each launch (and each adjoint launch) timed on its own
         sim.load_tool_poses(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
         sim.run_segment(timings=phases)
         sim.check_segment(t)
@@ -144,13 +137,20 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
         sim.backward_segment(SimState(*(torch.ones_like(getattr(end, n)) for n in ("x", "v", "C", "F"))),
                              timings=adj_phases)
         sim.roll_over()
+    load_before = os.getloadavg()[0]
     rss_before = _rss_mb()
-    best_grad = best_grad_cpu = float("inf")
+    best_fwd = best_fwd_cpu = best_grad = best_grad_cpu = float("inf")
     with _PeakRSS() as peak:
-        for _ in range(repeats):
-            actions, pos, quat = _poses(sim, centre, steps, requires_grad=True)
+        for _ in range(repeats):  # forward and gradient episodes alternate, so a slow spell slows both
+            sim.set_state(state0)
             t0, c0 = time.perf_counter(), time.thread_time()
-            xs = simulate(sim, state0, pos, quat)
+            for t in range(steps):
+                sim.step(pos[t * segment:(t + 1) * segment + 1], quat[t * segment:(t + 1) * segment + 1])
+            best_fwd = min(best_fwd, time.perf_counter() - t0)
+            best_fwd_cpu = min(best_fwd_cpu, time.thread_time() - c0)
+            actions, grad_pos, grad_quat = _poses(sim, centre, steps, requires_grad=True)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            xs = simulate(sim, state0, grad_pos, grad_quat)
             (xs[-1, ..., 1].mean() + xs[1:, ..., 0].var()).backward()
             best_grad = min(best_grad, time.perf_counter() - t0)
             best_grad_cpu = min(best_grad_cpu, time.thread_time() - c0)
@@ -160,8 +160,8 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
     adj_ms = {k: 1e3 * v / total for k, v in adj_phases.items()}
     return SimBenchResult(
         n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, adjoint=adjoint,
-        substeps=total, segment=segment, p2g_ms=ms["stress"] + ms["p2g"], stress_ms=ms["stress"], grid_ms=ms["grid"],
-        g2p_ms=ms["g2p"], clear_ms=ms["clear"], adjoint_ms=sum(adj_ms.values()),
+        substeps=total, segment=segment, repeats=repeats, p2g_ms=ms["stress"] + ms["p2g"], stress_ms=ms["stress"],
+        grid_ms=ms["grid"], g2p_ms=ms["g2p"], clear_ms=ms["clear"], adjoint_ms=sum(adj_ms.values()),
         adj_p2g_ms=adj_ms["stress"] + adj_ms["p2g"], adj_grid_ms=adj_ms["grid"], adj_g2p_ms=adj_ms["g2p"],
         other_ms=1e3 * best_fwd_cpu / total - sum(ms.values()), substeps_per_s=total / best_fwd,
         particle_substeps_per_s=total * particles * batch / best_fwd,

@@ -36,10 +36,11 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         device: str = typer.Option("cpu", help="cpu | cuda"),
         dtype: str = typer.Option("float32", help="float32 | float64"),
         svd: str = typer.Option("jacobi-warm", help="3×3 SVD of the return mapping: jacobi-warm | jacobi | warp"),
-        adjoint: str = typer.Option("hand", help="P2G/G2P adjoints of the gradient: hand | auto (Warp's)"),
+        adjoint: str = typer.Option("hand", help="adjoints of the gradient: hand (written out) | auto (Warp's)"),
         both: bool = typer.Option(False, "--compare-svd", help="run warp's SVD and jacobi, interleaved"),
         both_warm: bool = typer.Option(False, "--compare-warm", help="run jacobi and jacobi-warm, interleaved"),
         both_adjoints: bool = typer.Option(False, "--compare-adjoint", help="run both adjoints, interleaved"),
+        repeats: int = typer.Option(3, min=1, help="forward/gradient episode pairs; the best of each is reported"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Forward substeps/s, per-phase ms per substep (forward and adjoint), gradient/forward time ratio, peak memory."""
     from doughlab.bench.sim import COMPARISONS, compare_variants, run_sim_bench, write_result
@@ -53,8 +54,8 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
             print_table(f"doughlab bench sim ({field}={name})", result[name])
         print_table(f"{candidate} vs {baseline}", {k: v for k, v in result.items() if "speedup" in k})
         return
-    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype, svd=svd,
-                                        adjoint=adjoint), json_path)
+    result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype,
+                                        repeats=repeats, svd=svd, adjoint=adjoint), json_path)
     print_table("doughlab bench sim", result)
 
 

@@ -1,4 +1,4 @@
-"""Hand-written adjoints of the P2G stress, P2G scatter and G2P gather kernels, as Warp kernels.
+"""Hand-written adjoints of the substep's four kernels (P2G stress, P2G scatter, grid update, G2P), as Warp kernels.
 
 Warp differentiates a kernel by replaying its forward body and then the reverse of every statement
 (27 stencil nodes unrolled, and for the stress two more SVDs: the replay's and the one inside the SVD's
@@ -16,6 +16,16 @@ custom adjoint): ~3× the forward pass over a substep. Written out here instead:
   v̄ = v̄′ + dt x̄′, v̄ᵢ += wᵢ v̄ + (4/dx) wᵢ C̄′ eᵢ and
   x̄ += x̄′ + (1/dx) Σ [∇wᵢ (vᵢ·v̄ + (4/dx) vᵢ·C̄′eᵢ) − (4/dx) wᵢ C̄′ᵀ vᵢ]; likewise the last term is summed once
   and v̄ + (4/dx) C̄′eᵢ built up over the loop levels. Both halve the stencil loop's arithmetic.
+- grid update: v = mv/m + dt·g, then each tool's contact, then the walls and the floor's friction → m̄v = v̄/m,
+  m̄ = −v̄·mv/m² through the walls' and the contacts' adjoints (:mod:`doughlab.sim.contact`), the tools'
+  pose adjoints accumulated over the nodes. A node without mass returns at once: Warp's generated adjoint
+  spends ~9 ns on each of them, 97 % of a 32³ grid under the dough task.
+
+The grid's adjoints m̄vᵢ, m̄ᵢ, v̄ᵢ live only within one substep's backward pass, so they have one slot (index 0),
+reused by every substep: 0.9 MB on a 32³ grid that stays in cache, instead of S slots. Each slot's x̄, v̄, C̄, F̄,
+Ā and the grid's m̄v, m̄ are *assigned* by the first (or only) kernel that writes them, and the grid update's
+adjoint clears v̄ᵢ (the G2P adjoint's scatter) after reading it, so of the adjoint buffers only the tools' pose
+adjoints (and v̄ᵢ, in case an earlier pass stopped half-way) are zeroed before a segment's backward pass.
 
 The stencil base is piecewise constant in x (zero derivative), as in Warp's own adjoint of ``floor``.
 ``SimConfig(adjoint="auto")`` uses Warp's generated adjoints instead; the tests compare the two.
@@ -26,18 +36,24 @@ import functools
 
 import warp as wp
 
+from doughlab.sim.contact import build_contact
 from doughlab.sim.kernels import SIGMA_MIN, build_kernels
-from doughlab.sim.svd import build_svd3_adjoint_rotated
+from doughlab.sim.svd import build_rows_of, build_svd3_adjoint_rotated
 
 
 @functools.cache
 def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
-    """The hand-written adjoints ``p2g_adjoint`` and ``g2p_adjoint`` of :func:`build_kernels`' kernels."""
+    """The hand-written adjoints (``stress``, ``p2g``, ``grid``, ``g2p``) of :func:`build_kernels`' four kernels."""
     k = build_kernels(dtype_name, n_tools, svd)
-    dtype, vec3, mat33 = k.dtype, k.vec3, k.mat33
+    dtype, vec3, mat33, quat = k.dtype, k.vec3, k.mat33, k.quat
     GridParams, MaterialParams = k.GridParams, k.MaterialParams
+    BoundaryParams, ToolParams = k.BoundaryParams, k.ToolParams
+    node_index, tool_contact = k.node_index, k.tool_contact
+    tool_contact_adjoint = build_contact(dtype_name).tool_contact_adjoint
+    K = n_tools
     node_weights, stencil_base, affine_in_offset = k.node_weights, k.stencil_base, k.affine_in_offset
     svd3_adjoint_rotated = build_svd3_adjoint_rotated(dtype_name)
+    rows_of = build_rows_of(dtype_name)
 
     @wp.func
     def node_slopes(f: dtype):
@@ -82,8 +98,9 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         G = UT * adj_Fn * V
         # Ū = (τ̄ + τ̄ᵀ)·U·diag(d) + F̄′·V·diag(σ′), V̄ = F̄′ᵀ·U·diag(σ′), taken straight to the SVD's frame:
         # X = Uᵀ·Ū = (M + Mᵀ)·diag(d) + G·diag(σ′), Y = Vᵀ·V̄ = Gᵀ·diag(σ′) — no rotation of Ū, V̄ needed
-        X = (M + wp.transpose(M)) * wp.diag(d) + G * wp.diag(sig)
-        Y = wp.transpose(G) * wp.diag(sig)
+        sig_rows = rows_of(sig)
+        X = wp.cw_mul(M + wp.transpose(M), rows_of(d)) + wp.cw_mul(G, sig_rows)
+        Y = wp.cw_mul(wp.transpose(G), sig_rows)
         trace_d = M[0, 0] + M[1, 1] + M[2, 2]
         adj_sig = vec3()
         for i in range(3):
@@ -102,8 +119,8 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
             if sig_tr[i] > lo:
                 adj_sig_tr[i] = adj_sig_c[i]
         adj_F_tr = svd3_adjoint_rotated(U, sig_tr, V, X, adj_sig_tr, Y)
-        adj_C[s, p] = adj_C[s, p] + mat.p_mass * adj_A + dt * adj_F_tr * wp.transpose(F[s, p])
-        adj_F[s, p] = adj_F[s, p] + wp.transpose(I + dt * C[s, p]) * adj_F_tr
+        adj_C[s, p] = mat.p_mass * adj_A + dt * adj_F_tr * wp.transpose(F[s, p])  # the first (only) writers
+        adj_F[s, p] = wp.transpose(I + dt * C[s, p]) * adj_F_tr
 
     @wp.kernel(module="unique")
     def p2g_adjoint(s: int, grid: GridParams, mat: MaterialParams, x: wp.array2d(dtype=vec3),
@@ -123,8 +140,9 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         # m vₚ + Aₚ dᵢ with dᵢ = (oᵢ − fx)·dx for the node offset oᵢ = (a, c, e), built up per loop level
         u0, ax, ay, az = affine_in_offset(mat.p_mass * v[s, p], A_dx, fx)
         first = b * grid.nx * ny * nz
-        # G = Σ wᵢ m̄vᵢ and Ā = Σ wᵢ m̄vᵢ dᵢᵀ = dx ([Σ wᵢm̄vᵢaᵢ, Σ wᵢm̄vᵢcᵢ, Σ wᵢm̄vᵢeᵢ] − G fxᵀ), the columns from
-        # partial sums per loop level (as in the forward G2P)
+        # G = Σ wᵢ m̄vᵢ, Ā = Σ wᵢ m̄vᵢ dᵢᵀ = dx ([Σ wᵢm̄vᵢaᵢ, Σ wᵢm̄vᵢcᵢ, Σ wᵢm̄vᵢeᵢ] − G fxᵀ) and
+        # x̄ ∝ Σ ∇wᵢ (m̄vᵢ·(m vₚ + Aₚ dᵢ) + m̄ᵢ m): wᵢ = wx_a wy_c wz_e is separable, so every sum is taken one axis
+        # at a time (innermost e, then c, then a) and the per-node work is two FMAs per sum
         G = vec3()
         col_a = vec3()
         col_c = vec3()
@@ -132,28 +150,130 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         adj_fx = vec3()
         for a in range(3):
             ua = u0 + dtype(a) * ax
-            sum_a = vec3()
+            g_a = vec3()  # Σ_c wy Σ_e wz m̄v, and with the offsets c and e
+            gc_a = vec3()
+            ge_a = vec3()
+            px_a = dtype(0.0)  # Σ_c wy Σ_e wz ·along, Σ_c sy Σ_e wz ·along, Σ_c wy Σ_e sz ·along
+            py_a = dtype(0.0)
+            pz_a = dtype(0.0)
             for c in range(3):
                 uac = ua + dtype(c) * ay
-                wac = wx[a] * wy[c]
-                sum_ac = vec3()
+                g_ac = vec3()
+                ge_ac = vec3()
+                w_ac = dtype(0.0)
+                s_ac = dtype(0.0)
                 for e in range(3):
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
-                    g_mv = adj_grid_mv[s, idx]
-                    wg = (wac * wz[e]) * g_mv
-                    sum_ac = sum_ac + wg
-                    col_e = col_e + dtype(e) * wg
-                    along = wp.dot(g_mv, uac + dtype(e) * az) + adj_grid_m[s, idx] * mat.p_mass
-                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wac * sz[e])
-                    adj_fx = adj_fx + along * slope
-                sum_a = sum_a + sum_ac
-                col_c = col_c + dtype(c) * sum_ac
-            G = G + sum_a
-            col_a = col_a + dtype(a) * sum_a
-        adj_v[s, p] = adj_v[s, p] + mat.p_mass * G
-        adj_affine[s, p] = adj_affine[s, p] + dx * (wp.matrix_from_cols(col_a, col_c, col_e) - wp.outer(G, fx))
+                    g_mv = adj_grid_mv[0, idx]
+                    h = wz[e] * g_mv
+                    g_ac = g_ac + h
+                    ge_ac = ge_ac + dtype(e) * h
+                    along = wp.dot(g_mv, uac + dtype(e) * az) + adj_grid_m[0, idx] * mat.p_mass
+                    w_ac = w_ac + wz[e] * along
+                    s_ac = s_ac + sz[e] * along
+                g_a = g_a + wy[c] * g_ac
+                gc_a = gc_a + (dtype(c) * wy[c]) * g_ac
+                ge_a = ge_a + wy[c] * ge_ac
+                px_a = px_a + wy[c] * w_ac
+                py_a = py_a + sy[c] * w_ac
+                pz_a = pz_a + wy[c] * s_ac
+            G = G + wx[a] * g_a
+            col_a = col_a + (dtype(a) * wx[a]) * g_a
+            col_c = col_c + wx[a] * gc_a
+            col_e = col_e + wx[a] * ge_a
+            adj_fx = adj_fx + vec3(sx[a] * px_a, wx[a] * py_a, wx[a] * pz_a)
+        adj_v[s, p] = mat.p_mass * G  # the first (only) writers of v̄ and Ā of this slot
+        adj_affine[s, p] = dx * (wp.matrix_from_cols(col_a, col_c, col_e) - wp.outer(G, fx))
         # the −wᵢ dx Aₚᵀ m̄vᵢ terms sum to −dx Aₚᵀ G: once, outside the stencil loop
         adj_x[s, p] = adj_x[s, p] + (adj_fx - wp.transpose(A_dx) * G) * (dtype(1.0) / dx)
+
+    @wp.func
+    def boundary_conditions_adjoint(vel: vec3, i: int, j: int, k: int, grid: GridParams, bc: BoundaryParams,
+                                    adj_out: vec3):
+        # v̄ of kernels.boundary_conditions at vel given v̄′: the walls zero a component's adjoint where they zeroed
+        # the component; the floor's friction scales (vx, vz) by s = max(0, |vt| + μ vy)/|vt|
+        floor = j < bc.bound and vel[1] < dtype(0.0)
+        v1 = vel
+        vt2 = vel[0] * vel[0] + vel[2] * vel[2]
+        vt_norm = wp.sqrt(vt2)
+        push = vt_norm + bc.floor_friction * vel[1]
+        scale = wp.max(dtype(0.0), push) / vt_norm
+        if floor:
+            v1 = vec3()
+            if vt2 > dtype(1e-60):
+                v1 = vec3(vel[0] * scale, dtype(0.0), vel[2] * scale)
+        top = j > grid.ny - bc.bound and v1[1] > dtype(0.0)
+        wall_x = (i < bc.bound and v1[0] < dtype(0.0)) or (i > grid.nx - bc.bound and v1[0] > dtype(0.0))
+        v2 = v1
+        if wall_x:
+            v2 = vec3(dtype(0.0), v1[1], v1[2])
+        wall_z = (k < bc.bound and v2[2] < dtype(0.0)) or (k > grid.nz - bc.bound and v2[2] > dtype(0.0))
+        a = adj_out
+        if wall_z:
+            a = vec3(a[0], a[1], dtype(0.0))
+        if wall_x:
+            a = vec3(dtype(0.0), a[1], a[2])
+        if top:
+            a = vec3(a[0], dtype(0.0), a[2])
+        if floor:
+            adj = vec3()
+            if vt2 > dtype(1e-60):
+                adj_scale = a[0] * vel[0] + a[2] * vel[2]
+                adj_vt_norm = -adj_scale * scale / vt_norm
+                adj_vy = dtype(0.0)
+                if push >= dtype(0.0):  # the max passed push through (Warp routes a tie to it too)
+                    adj_vt_norm = adj_vt_norm + adj_scale / vt_norm
+                    adj_vy = bc.floor_friction * adj_scale / vt_norm
+                adj_vt2 = adj_vt_norm * dtype(0.5) / vt_norm
+                adj = vec3(a[0] * scale + dtype(2.0) * vel[0] * adj_vt2, adj_vy,
+                           a[2] * scale + dtype(2.0) * vel[2] * adj_vt2)
+            a = adj
+        return a
+
+    @wp.kernel(module="unique")
+    def grid_update_adjoint(s: int, grid: GridParams, bc: BoundaryParams, tools: ToolParams,
+                            grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype),
+                            tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat),
+                            adj_grid_v: wp.array2d(dtype=vec3), adj_grid_mv: wp.array2d(dtype=vec3),
+                            adj_grid_m: wp.array2d(dtype=dtype), adj_tool_pos: wp.array2d(dtype=vec3),
+                            adj_tool_quat: wp.array2d(dtype=quat)):
+        # v = mv/m + dt·g → each tool's contact → the walls, in reverse; an empty node's velocity is the constant 0
+        cell = wp.tid()
+        m = grid_m[s, cell]
+        adj_mv = vec3()
+        adj_m = dtype(0.0)
+        if m > bc.min_mass:
+            b, i, j, k = node_index(cell, grid)
+            mv = grid_mv[s, cell]
+            v0 = mv / m + grid.dt * bc.gravity
+            xpos = grid.origin + vec3(dtype(i), dtype(j), dtype(k)) * grid.dx
+            v = v0
+            for t in range(wp.static(K)):
+                tt = b * wp.static(K) + t
+                v = tool_contact(v, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt], tool_quat[s + 1, tt],
+                                 tools.shape[t], tools.size[t], tools.friction[t], tools.softness[t], grid.dt)
+            adj = boundary_conditions_adjoint(v, i, j, k, grid, bc, adj_grid_v[0, cell])
+            for back in range(wp.static(K)):
+                t = wp.static(K) - 1 - back
+                v = v0  # the tool's input velocity: the contacts before it again
+                for u in range(t):
+                    uu = b * wp.static(K) + u
+                    v = tool_contact(v, xpos, tool_pos[s, uu], tool_quat[s, uu], tool_pos[s + 1, uu],
+                                     tool_quat[s + 1, uu], tools.shape[u], tools.size[u], tools.friction[u],
+                                     tools.softness[u], grid.dt)
+                tt = b * wp.static(K) + t
+                adj, adj_p0, adj_q0, adj_p1, adj_q1 = tool_contact_adjoint(
+                    v, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt], tool_quat[s + 1, tt],
+                    tools.shape[t], tools.size[t], tools.friction[t], tools.softness[t], grid.dt, adj)
+                wp.atomic_add(adj_tool_pos, s, tt, adj_p0)
+                wp.atomic_add(adj_tool_quat, s, tt, adj_q0)
+                wp.atomic_add(adj_tool_pos, s + 1, tt, adj_p1)
+                wp.atomic_add(adj_tool_quat, s + 1, tt, adj_q1)
+            adj_mv = adj / m
+            adj_m = -wp.dot(adj, mv) / (m * m)
+        adj_grid_mv[0, cell] = adj_mv  # every node written, so these need no zeroing
+        adj_grid_m[0, cell] = adj_m
+        adj_grid_v[0, cell] = vec3()  # consumed: clean for the next substep's G2P scatter
 
     @wp.kernel(module="unique")
     def g2p_adjoint(s: int, grid: GridParams, x: wp.array2d(dtype=vec3), grid_v: wp.array2d(dtype=vec3),
@@ -173,28 +293,42 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         # qᵢ = v̄ + (4/dx) C̄′ eᵢ with eᵢ = oᵢ − fx, built up per loop level
         q0, cx, cy, cz = affine_in_offset(adj_v[s + 1, p] + grid.dt * adj_x_new, kC, fx)
         first = b * grid.nx * ny * nz
-        Gv = vec3()  # Σ wᵢ vᵢ
+        # Gv = Σ wᵢ vᵢ and x̄ ∝ Σ ∇wᵢ (vᵢ·qᵢ), one axis at a time as in p2g_adjoint
+        Gv = vec3()
         adj_fx = vec3()
         for a in range(3):
             qa = q0 + dtype(a) * cx
+            g_a = vec3()
+            px_a = dtype(0.0)
+            py_a = dtype(0.0)
+            pz_a = dtype(0.0)
             for c in range(3):
                 qac = qa + dtype(c) * cy
                 wac = wx[a] * wy[c]
+                g_ac = vec3()
+                w_ac = dtype(0.0)
+                s_ac = dtype(0.0)
                 for e in range(3):
-                    weight = wac * wz[e]
                     idx = first + ((base[0] + a) * ny + (base[1] + c)) * nz + (base[2] + e)
                     gv = grid_v[s, idx]
                     q = qac + dtype(e) * cz
-                    wp.atomic_add(adj_grid_v, s, idx, weight * q)
-                    Gv = Gv + weight * gv
-                    slope = vec3(sx[a] * wy[c] * wz[e], wx[a] * sy[c] * wz[e], wac * sz[e])
-                    adj_fx = adj_fx + wp.dot(gv, q) * slope
+                    wp.atomic_add(adj_grid_v, 0, idx, (wac * wz[e]) * q)
+                    g_ac = g_ac + wz[e] * gv
+                    along = wp.dot(gv, q)
+                    w_ac = w_ac + wz[e] * along
+                    s_ac = s_ac + sz[e] * along
+                g_a = g_a + wy[c] * g_ac
+                px_a = px_a + wy[c] * w_ac
+                py_a = py_a + sy[c] * w_ac
+                pz_a = pz_a + wy[c] * s_ac
+            Gv = Gv + wx[a] * g_a
+            adj_fx = adj_fx + vec3(sx[a] * px_a, wx[a] * py_a, wx[a] * pz_a)
         # the −(4/dx) wᵢ C̄′ᵀ vᵢ terms sum to −kCᵀ Gv: once, outside the stencil loop
-        adj_x[s, p] = adj_x[s, p] + adj_x_new + (adj_fx - wp.transpose(kC) * Gv) * inv_dx
+        adj_x[s, p] = adj_x_new + (adj_fx - wp.transpose(kC) * Gv) * inv_dx  # the first writer of x̄ at this slot
 
     class AdjointKernels:
         pass
 
     ns = AdjointKernels()
-    ns.stress, ns.p2g, ns.g2p = stress_adjoint, p2g_adjoint, g2p_adjoint
+    ns.stress, ns.p2g, ns.grid, ns.g2p = stress_adjoint, p2g_adjoint, grid_update_adjoint, g2p_adjoint
     return ns

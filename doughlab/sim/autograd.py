@@ -4,7 +4,9 @@ Forward runs T env steps and keeps only the T+1 boundary states. Backward walks 
 reverse: reload boundary state t, re-run its S substeps (refilling the segment's per-substep slots),
 seed the adjoint of the segment's end state with (gradient from the loss at t+1) + (adjoint handed back
 by segment t+1), replay the segment's adjoint kernels (`MPMSim.backward_segment`), and hand the start
-state's adjoint to segment t−1. Memory is
+state's adjoint to segment t−1. The last segment is not re-run: the forward pass left its slots in the
+workspace (all but the start state, which the boundary copy restores), unless the simulator ran a segment
+since. So a gradient costs two forward passes less one segment, plus the adjoint kernels. Memory is
 O(T·N) for the boundaries plus one segment's workspace, not O(T·S·(N + cells)).
 """
 
@@ -46,7 +48,7 @@ class _Episode(torch.autograd.Function):
             _store(bounds, t + 1, T, sim.segment_end())
             sim.roll_over()
         sim.steps_taken = T
-        ctx.sim, ctx.T = sim, T
+        ctx.sim, ctx.T, ctx.last_run = sim, T, sim.segments_run
         ctx.bounds = bounds
         ctx.save_for_backward(tool_pos, tool_quat)
         return ctx.bounds.x.clone()
@@ -60,10 +62,12 @@ class _Episode(torch.autograd.Function):
         g_pos = torch.zeros_like(tool_pos)
         g_quat = torch.zeros_like(tool_quat)
         for t in reversed(range(T)):
-            sim.set_state(_at(ctx.bounds, t))
-            if sim.K:
-                sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
-            sim.run_segment()
+            sim.set_state(_at(ctx.bounds, t))  # the last segment's start slot, overwritten by roll_over
+            if t < T - 1 or sim.segments_run != ctx.last_run:
+                # replay segment t; the last one is still in the workspace unless the sim ran since the forward
+                if sim.K:
+                    sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
+                sim.run_segment()
             adj, dpos, dquat = sim.backward_segment(SimState(adj.x + grad_xs[t + 1], adj.v, adj.C, adj.F))
             if sim.K:
                 g_pos[t * S:(t + 1) * S + 1] += dpos

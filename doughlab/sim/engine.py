@@ -101,6 +101,9 @@ class MPMSim:
         self._params()
         self._cmds = None  # recorded launches, built on the first segment
         self.steps_taken = 0
+        #: segments run so far (:meth:`run_segment` calls): lets a caller tell whether the workspace still holds
+        #: the segment it ran last
+        self.segments_run = 0
 
     # ------------------------------------------------------------------ buffers
     def _alloc(self) -> None:
@@ -115,11 +118,15 @@ class MPMSim:
             GridSlots(mv=zeros(S, cells, 3), m=zeros(S, cells), v=zeros(S, cells, 3)),
             ToolSlots(pos=zeros(S + 1, BK, 3), quat=zeros(S + 1, BK, 4)))
         self.workspace.tools.quat[..., 3] = 1.0
-        #: adjoints of the same buffers, filled by :meth:`backward_segment`; the hand-written adjoints read the
-        #: stored SVD but never differentiate it, so with them its three adjoints are empty (0 slots)
-        no_adjoint = {"stress.U", "stress.sigma", "stress.V"} if self.config.adjoint == "hand" else set()
+        #: adjoints of the same buffers, filled by :meth:`backward_segment`. The hand-written adjoints read the
+        #: stored SVD but never differentiate it, so with them its three adjoints are empty (0 slots), and they keep
+        #: the grid's adjoints, which live within one substep's backward pass, in one slot (adjoints.py)
+        hand = self.config.adjoint == "hand"
+        no_adjoint = {"stress.U", "stress.sigma", "stress.V"} if hand else set()
+        one_slot = {"grid.mv", "grid.m", "grid.v"} if hand else set()
         self.adjoint = self.workspace.map(
-            lambda name, t: t.new_zeros((0, *t.shape[1:])) if name in no_adjoint else torch.zeros_like(t))
+            lambda name, t: t.new_zeros((0 if name in no_adjoint else 1, *t.shape[1:]))
+            if name in no_adjoint | one_slot else torch.zeros_like(t))
         types = {"particles.x": k.vec3, "particles.v": k.vec3, "particles.C": k.mat33, "particles.F": k.mat33,
                  "stress.affine": k.mat33, "stress.U": k.mat33, "stress.sigma": k.vec3, "stress.V": k.mat33,
                  "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
@@ -128,12 +135,15 @@ class MPMSim:
 
         def view(name: str, t: torch.Tensor) -> wp.array:
             arr = wp.from_torch(t, dtype=types[name], requires_grad=False)
-            if name not in no_adjoint:
+            if name not in no_adjoint | one_slot:  # the slot-for-slot adjoints Warp's generated kernels use
                 arr.requires_grad = True
                 arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
             return arr
 
         self._arrays = self.workspace.map(view)
+        #: Warp views of :attr:`adjoint` (None for an empty buffer), what the hand-written adjoints are given
+        self._adjoint_arrays = self.adjoint.map(
+            lambda name, t: wp.from_torch(t, dtype=types[name], requires_grad=False) if t.numel() else None)
         self._out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def _params(self) -> None:
@@ -213,17 +223,19 @@ class MPMSim:
         """
         k, a, h = self.kernels, self._arrays, self.hand_adjoints
         p, st, g, t = a.particles, a.stress, a.grid, a.tools
-        BN, gp, mp = self.B * self.N, self._grid_params, self._material_params
+        d = self._adjoint_arrays
+        dp, dst, dg, dtool = d.particles, d.stress, d.grid, d.tools
+        BN, gp, mp, bp, tp = self.B * self.N, self._grid_params, self._material_params, self._boundary_params, \
+            self._tool_params
         return [
             ("stress", k.p2g_stress, BN, [s, gp, mp, p.C, p.F, st.affine, st.U, st.sigma, st.V],
-             h and (h.stress, [s, gp, mp, p.C, p.F, st.U, st.sigma, st.V, p.F.grad, st.affine.grad, p.C.grad])),
+             h and (h.stress, [s, gp, mp, p.C, p.F, st.U, st.sigma, st.V, dp.F, dst.affine, dp.C])),
             ("p2g", k.p2g, BN, [s, gp, mp, p.x, p.v, st.affine, g.mv, g.m, self._out_of_grid],
-             h and (h.p2g, [s, gp, mp, p.x, p.v, st.affine, g.mv.grad, g.m.grad, p.x.grad, p.v.grad,
-                            st.affine.grad])),
-            ("grid", k.grid_update, self.B * self.config.n_cells,
-             [s, gp, self._boundary_params, self._tool_params, g.mv, g.m, g.v, t.pos, t.quat], None),
+             h and (h.p2g, [s, gp, mp, p.x, p.v, st.affine, dg.mv, dg.m, dp.x, dp.v, dst.affine])),
+            ("grid", k.grid_update, self.B * self.config.n_cells, [s, gp, bp, tp, g.mv, g.m, g.v, t.pos, t.quat],
+             h and (h.grid, [s, gp, bp, tp, g.mv, g.m, t.pos, t.quat, dg.v, dg.mv, dg.m, dtool.pos, dtool.quat])),
             ("g2p", k.g2p, BN, [s, gp, p.x, p.v, p.C, g.v],
-             h and (h.g2p, [s, gp, p.x, g.v, p.x.grad, p.v.grad, p.C.grad, g.v.grad])),
+             h and (h.g2p, [s, gp, p.x, g.v, dp.x, dp.v, dp.C, dg.v])),
         ]
 
     @staticmethod
@@ -286,6 +298,7 @@ class MPMSim:
         fwd, _ = self._commands()
         for s in range(self.S):
             self._replay(fwd[s], timings)
+        self.segments_run += 1
 
     def check_segment(self, step: int) -> None:
         """Raise SimulationError if the last segment (env step ``step``) diverged or lost a particle."""
@@ -324,8 +337,11 @@ class MPMSim:
         kernel's adjoint, as in :meth:`run_segment`.
         """
         B, N, K, S = self.B, self.N, self.K, self.S
-        for _, g in self.adjoint.buffers():
-            g.zero_()
+        # Warp's adjoints accumulate into every buffer; the hand-written ones assign all but these (adjoints.py)
+        accumulated = ("grid.v", "tools.pos", "tools.quat") if self.hand_adjoints else None
+        for name, g in self.adjoint.buffers():
+            if accumulated is None or name in accumulated:
+                g.zero_()
         for n in _STATE:
             value = getattr(end_adjoint, n)
             getattr(self.adjoint.particles, n)[S].copy_(value.reshape(B * N, *value.shape[2:]))

@@ -15,6 +15,7 @@ import functools
 
 import warp as wp
 
+from doughlab.sim.contact import build_contact
 from doughlab.sim.svd import build_svd3, build_svd3_warm
 
 SIGMA_MIN = 0.05
@@ -36,6 +37,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     svd3 = build_svd3(dtype_name, svd)
     warm = svd == "jacobi-warm"
     svd3_warm = build_svd3_warm(dtype_name)
+    tool_contact = build_contact(dtype_name).tool_contact
 
     @wp.struct
     class GridParams:
@@ -93,37 +95,6 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
                 vec3(M[0, 2], M[1, 2], M[2, 2]))
 
     @wp.func
-    def sdf_local(shape: int, size: vec3, p: vec3):
-        # signed distance of point p (tool frame) to the tool surface
-        if shape == 0:  # capsule along x
-            q = vec3(p[0] - wp.clamp(p[0], -size[1], size[1]), p[1], p[2])
-            return wp.length(q) - size[0]
-        if shape == 1:  # cylinder along x, flat caps
-            r = wp.sqrt(p[1] * p[1] + p[2] * p[2]) - size[0]
-            h = wp.abs(p[0]) - size[1]
-            ro = wp.max(r, dtype(0.0))
-            ho = wp.max(h, dtype(0.0))
-            outside = wp.sqrt(ro * ro + ho * ho)
-            return outside + wp.min(wp.max(r, h), dtype(0.0))
-        if shape == 2:  # box, half extents
-            q = vec3(wp.abs(p[0]) - size[0], wp.abs(p[1]) - size[1], wp.abs(p[2]) - size[2])
-            qo = vec3(wp.max(q[0], dtype(0.0)), wp.max(q[1], dtype(0.0)), wp.max(q[2], dtype(0.0)))
-            return wp.length(qo) + wp.min(wp.max(q[0], wp.max(q[1], q[2])), dtype(0.0))
-        return wp.length(p) - size[0]  # sphere
-
-    @wp.func
-    def sdf_normal_local(shape: int, size: vec3, p: vec3):
-        # outward unit normal by central differences of the SDF (tool frame)
-        h = dtype(1e-4)
-        ex = vec3(h, dtype(0.0), dtype(0.0))
-        ey = vec3(dtype(0.0), h, dtype(0.0))
-        ez = vec3(dtype(0.0), dtype(0.0), h)
-        g = vec3(sdf_local(shape, size, p + ex) - sdf_local(shape, size, p - ex),
-                 sdf_local(shape, size, p + ey) - sdf_local(shape, size, p - ey),
-                 sdf_local(shape, size, p + ez) - sdf_local(shape, size, p - ez))
-        return g / (wp.length(g) + dtype(1e-12))
-
-    @wp.func
     def return_mapping(U: mat33, sig_tr: vec3, V: mat33, mu: dtype, yield_stress: dtype):
         # von Mises return mapping in log strain (PlasticineLab) of F_tr = U·diag(σ_tr)·Vᵀ: projected F and σ
         sig = sig_tr
@@ -137,30 +108,6 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
             eps = eps - (delta_gamma / eps_hat_norm) * eps_hat
             sig = vec3(wp.exp(eps[0]), wp.exp(eps[1]), wp.exp(eps[2]))
         return U * wp.diag(sig) * wp.transpose(V), sig
-
-    @wp.func
-    def tool_contact(vel: vec3, xpos: vec3, p0: vec3, q0: quat, p1: vec3, q1: quat, shape: int, size: vec3,
-                     friction: dtype, softness: dtype, dt: dtype):
-        # node velocity after contact with one rigid tool moving from pose (p0, q0) to (p1, q1) over the substep
-        local = wp.quat_rotate_inv(q0, xpos - p0)
-        dist = sdf_local(shape, size, local)
-        influence = wp.min(wp.exp(-dist * softness), dtype(1.0))
-        vout = vel
-        if (softness > dtype(0.0) and influence > dtype(0.1)) or dist <= dtype(0.0):
-            n = wp.quat_rotate(q0, sdf_normal_local(shape, size, local))
-            tool_v = (wp.quat_rotate(q1, local) + p1 - xpos) / dt  # the tool's velocity at this node
-            rel = vel - tool_v
-            vn = wp.dot(rel, n)
-            rel_new = rel
-            if vn < dtype(0.0):
-                vt = rel - vn * n
-                vt_norm = wp.length(vt)
-                if vt_norm > dtype(1e-30):
-                    rel_new = vt * (wp.max(dtype(0.0), vt_norm + friction * vn) / vt_norm)
-                else:
-                    rel_new = vt
-            vout = tool_v + rel_new * influence + rel * (dtype(1.0) - influence)
-        return vout
 
     @wp.func
     def boundary_conditions(vel: vec3, i: int, j: int, k: int, grid: GridParams, bc: BoundaryParams):
@@ -256,21 +203,25 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
                     wp.atomic_add(grid_mv, s, idx, weight * (uac + dtype(e) * az))
                     wp.atomic_add(grid_m, s, idx, weight * mat.p_mass)
 
-    @wp.kernel(module="unique")
-    def grid_update(s: int, grid: GridParams, bc: BoundaryParams, tools: ToolParams,
-                    grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype), grid_v: wp.array2d(dtype=vec3),
-                    tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat)):
-        cell = wp.tid()
+    @wp.func
+    def node_index(cell: int, grid: GridParams):
+        # scene b and node (i, j, k) of a flat grid index
         ny, nz = grid.ny, grid.nz
         n_cells = grid.nx * ny * nz
         b = cell // n_cells
         r = cell - b * n_cells
-        i = r // (ny * nz)
-        j = (r // nz) % ny
-        k = r % nz
+        return b, r // (ny * nz), (r // nz) % ny, r % nz
+
+    @wp.kernel(module="unique")
+    def grid_update(s: int, grid: GridParams, bc: BoundaryParams, tools: ToolParams,
+                    grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype), grid_v: wp.array2d(dtype=vec3),
+                    tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat)):
+        # node velocity: momentum / mass + gravity, then each tool's contact (doughlab.sim.contact), then the walls
+        cell = wp.tid()
         m = grid_m[s, cell]
         vout = vec3()
         if m > bc.min_mass:  # nodes with a vanishing B-spline weight are skipped (their adjoint 1/m² overflows)
+            b, i, j, k = node_index(cell, grid)
             vout = grid_mv[s, cell] / m + grid.dt * bc.gravity
             xpos = grid.origin + vec3(dtype(i), dtype(j), dtype(k)) * grid.dx
             for t in range(wp.static(K)):
@@ -326,6 +277,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     ns = Kernels()
     ns.p2g_stress, ns.p2g, ns.grid_update, ns.g2p = p2g_stress, p2g, grid_update, g2p
     ns.node_weights, ns.stencil_base, ns.affine_in_offset = node_weights, stencil_base, affine_in_offset
+    ns.node_index, ns.tool_contact = node_index, tool_contact
     ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
                                                                           ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype

@@ -219,6 +219,21 @@ def build_svd3_adjoint(dtype_name: str):
 
 
 @functools.cache
+def build_rows_of(dtype_name: str):
+    """``rows_of(d) -> mat33`` whose every row is d: ``wp.cw_mul(M, rows_of(d))`` = M·diag(d) and
+    ``wp.cw_mul(M, wp.transpose(rows_of(d)))`` = diag(d)·M in 9 products instead of a full 3×3 product's 27."""
+    dtype = wp.float32 if dtype_name == "float32" else wp.float64
+    mat33 = wp.types.matrix((3, 3), dtype)
+    vec3 = wp.types.vector(3, dtype)
+
+    @wp.func
+    def rows_of(d: vec3):
+        return mat33(d[0], d[1], d[2], d[0], d[1], d[2], d[0], d[1], d[2])
+
+    return rows_of
+
+
+@functools.cache
 def build_svd3_adjoint_rotated(dtype_name: str):
     """``svd3_adjoint_rotated(U, sigma, V, X, adj_sigma, Y) -> adj_A``: :func:`build_svd3_adjoint`'s derivative given
     X = Uᵀ·Ū and Y = Vᵀ·V̄ (a caller that has them in that frame saves the rotations):
@@ -227,6 +242,7 @@ def build_svd3_adjoint_rotated(dtype_name: str):
     vec3 = wp.types.vector(3, dtype)
     mat33 = wp.types.matrix((3, 3), dtype)
     guard = 1e-6 if dtype_name == "float32" else 1e-12  # Warp's SVD_EPSILON: near-equal singular values
+    rows_of = build_rows_of(dtype_name)
 
     @wp.func
     def svd3_adjoint_rotated(U: mat33, sigma: vec3, V: mat33, X: mat33, adj_sigma: vec3, Y: mat33):
@@ -237,9 +253,10 @@ def build_svd3_adjoint_rotated(dtype_name: str):
         f02 = dtype(1.0) / wp.min(sz2 - sx2, dtype(-guard))
         f12 = dtype(1.0) / wp.min(sz2 - sy2, dtype(-guard))
         Fm = mat33(dtype(0.0), f01, f02, -f01, dtype(0.0), f12, -f02, -f12, dtype(0.0))
-        s_mat = wp.diag(sigma)
+        s_rows = rows_of(sigma)
         skew_u = wp.cw_mul(Fm, X - wp.transpose(X))
         skew_v = wp.cw_mul(Fm, Y - wp.transpose(Y))
-        return U * (skew_u * s_mat + s_mat * skew_v + wp.diag(adj_sigma)) * wp.transpose(V)
+        inner = wp.cw_mul(skew_u, s_rows) + wp.cw_mul(skew_v, wp.transpose(s_rows)) + wp.diag(adj_sigma)
+        return U * inner * wp.transpose(V)
 
     return svd3_adjoint_rotated

@@ -67,6 +67,35 @@ def test_hand_written_adjoints_equal_warps_generated_ones(dtype, rtol):
         assert (hand - auto).abs().max() <= rtol * scale
 
 
+TOOLS = {"cylinder": [ToolSpec("cylinder", (0.05, 0.12, 0.0), softness=666.0)],
+         "box, hard contact": [ToolSpec("box", (0.12, 0.04, 0.06), friction=0.5)],
+         "sphere and capsule": [ToolSpec("sphere", (0.06, 0.0, 0.0), softness=300.0), PIN]}
+
+
+@pytest.mark.parametrize("tools", TOOLS.values(), ids=TOOLS.keys())
+def test_hand_written_grid_adjoint_equals_warps_for_every_tool_shape(tools):
+    """The grid update's hand-written adjoint (contact with each SDF, friction, walls) gives Warp's gradients."""
+    K = len(tools)
+    grads = {}
+    for adjoint in ("hand", "auto"):
+        sim = MPMSim(replace(CFG, adjoint=adjoint), tools, N)
+        actions = torch.tensor([[0.5, 0.3, -1.0], [-0.7, 0.4, -0.6]] * 2, dtype=torch.float64)[:, None]
+        actions = actions.repeat(1, K, 1).reshape(T, K, 3).requires_grad_(True)
+        x0 = X0.clone().requires_grad_(True)
+        centre = torch.tensor([[0.5, 0.47, 0.5], [0.45, 0.5, 0.55]][:K], dtype=torch.float64)
+        pos, quat, *_ = rolling_pin_poses(centre, torch.tensor([0.0, 0.7][:K], dtype=torch.float64), actions,
+                                          (0.05, 0.1, 0.06), sim.S, radius=0.05)
+        # (T·S+1, K, ...) poses of the K tools of the one scene: (T·S+1, 1, K, ...)
+        xs = simulate(sim, SimState.at_rest(x0), pos[:, None], quat[:, None])
+        ((xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()).backward()
+        grads[adjoint] = (actions.grad.clone(), x0.grad.clone())
+    for hand, auto in zip(grads["hand"], grads["auto"], strict=True):
+        assert torch.isfinite(auto).all() and auto.abs().max() > 0
+        assert (hand - auto).abs().max() <= 1e-10 * auto.abs().max()
+    # every tool pushes the dough: its vertical action moves the loss
+    assert (grads["hand"][0][:, :, 2].abs().amax(0) > 1e-4).all()
+
+
 def test_checkpointed_equals_single_segment():
     """Segments of 5 substeps (checkpointed) and one 20-substep segment give the same gradient."""
     actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None]
@@ -85,6 +114,44 @@ def test_checkpointed_equals_single_segment():
     assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-8, atol=1e-10)
     assert torch.allclose(grads[0][1], grads[1][1], rtol=1e-8, atol=1e-10)
     assert grads[0][0].abs().sum() > 0
+
+
+def test_backward_replays_the_last_segment_only_when_the_sim_ran_since():
+    """The last segment's slots are reused from the forward pass, unless the sim stepped before the backward."""
+    grads, replays = [], []
+    for step_between in (False, True):
+        sim = MPMSim(CFG, [PIN], N)
+        actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)
+        pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64),
+                                          torch.zeros(1, dtype=torch.float64), actions, (0.05, 0.1, 0.06),
+                                          sim.S, radius=0.05)
+        xs = simulate(sim, SimState.at_rest(X0), pos[:, :, None], quat[:, :, None])
+        if step_between:  # another scene through the same sim: the workspace no longer holds the last segment
+            sim.set_state(SimState.at_rest(X0 + 0.01))
+            sim.step(pos[:sim.S + 1, :, None].detach() + 0.02, quat[:sim.S + 1, :, None].detach())
+        before = sim.segments_run
+        ((xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()).backward()
+        grads.append(actions.grad.clone())
+        replays.append(sim.segments_run - before)
+    assert replays == [T - 1, T]
+    assert torch.allclose(grads[0], grads[1], rtol=1e-12, atol=1e-14)
+    assert grads[0].abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("adjoint", ["hand", "auto"])
+def test_a_second_backward_pass_through_the_same_sim_gives_the_same_gradient(adjoint):
+    """The hand-written adjoints assign most adjoint buffers instead of zeroing them first: what an earlier backward
+    pass left there (here: of other actions) must not leak into the next one."""
+    sim = MPMSim(replace(CFG, adjoint=adjoint), [PIN], N)
+    grads = []
+    for scale in (1.0, -0.5, 1.0):
+        actions = (scale * torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None]).requires_grad_(True)
+        x0 = X0.clone().requires_grad_(True)
+        episode_loss(sim, actions, x0).backward()
+        grads.append((actions.grad.clone(), x0.grad.clone()))
+    assert not torch.allclose(grads[0][0], grads[1][0])
+    for first, again in zip(grads[0], grads[2], strict=True):
+        assert torch.equal(first, again)
 
 
 def test_rolling_pin_bounds_clip_the_centre_and_the_roll():

@@ -385,8 +385,28 @@ def test_bench_sim_cli_compares_cold_and_warm_jacobi(tmp_path):
                                                     / data["jacobi-warm"]["forward_episode_s"])
 
 
+def test_bench_sim_cli_reports_the_best_of_its_repeats(tmp_path):
+    """``bench sim --repeats N`` times N forward/gradient pairs; the ratio is that of the best of each."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+
+    out = tmp_path / "sim.json"
+    res = CliRunner().invoke(app, ["bench", "sim", "--particles", "200", "--grid", "12", "12", "12", "--substeps",
+                                   "20", "--segment", "10", "--repeats", "2", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    assert data["repeats"] == 2 and data["adjoint"] == "hand"
+    assert data["grad_over_forward"] == pytest.approx(data["grad_episode_s"] / data["forward_episode_s"])
+    assert data["adj_grid_ms"] > 0 and data["adjoint_ms"] == pytest.approx(
+        data["adj_p2g_ms"] + data["adj_grid_ms"] + data["adj_g2p_ms"])
+
+
 def test_hand_adjoints_keep_no_adjoint_buffers_for_the_stored_svd():
-    """With the hand-written adjoints the SVD's adjoints are empty (they are never read); Warp's need them."""
+    """With the hand-written adjoints the SVD's adjoints are empty (they are never read) and the grid's have one slot;
+    Warp's need them all."""
     cfg = SimConfig(grid=(16, 12, 16), dx=1 / 16, dt=4e-4, substeps=5)
     hand = MPMSim(cfg, [ToolSpec("sphere", (0.08, 0, 0))], 300)
     auto = MPMSim(replace(cfg, adjoint="auto"), [ToolSpec("sphere", (0.08, 0, 0))], 300)
@@ -394,8 +414,13 @@ def test_hand_adjoints_keep_no_adjoint_buffers_for_the_stored_svd():
         assert getattr(hand.adjoint.stress, name).numel() == 0
         assert getattr(auto.adjoint.stress, name).shape == getattr(auto.workspace.stress, name).shape
     assert hand.adjoint.stress.affine.shape == hand.workspace.stress.affine.shape
+    for name in ("mv", "m", "v"):  # the grid's adjoints: one slot, reused by every substep
+        assert getattr(hand.adjoint.grid, name).shape == (1, *getattr(hand.workspace.grid, name).shape[1:])
+        assert getattr(auto.adjoint.grid, name).shape == getattr(auto.workspace.grid, name).shape
     svd_bytes = sum(getattr(auto.workspace.stress, n).numel() * 4 for n in ("U", "sigma", "V"))
-    assert auto.memory_bytes() - hand.memory_bytes() == svd_bytes
+    grid_bytes = sum(getattr(auto.workspace.grid, n).numel() * 4 * (cfg.substeps - 1) // cfg.substeps
+                     for n in ("mv", "m", "v"))
+    assert auto.memory_bytes() - hand.memory_bytes() == svd_bytes + grid_bytes
 
 
 def test_the_cli_and_the_task_presets_import_without_the_metric_or_the_env():
