@@ -193,15 +193,19 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         # v̄ of kernels.boundary_conditions at vel given v̄′: the walls zero a component's adjoint where they zeroed
         # the component; the floor's friction scales (vx, vz) by s = max(0, |vt| + μ vy)/|vt|
         floor = j < bc.bound and vel[1] < dtype(0.0)
-        v1 = vel
         vt2 = vel[0] * vel[0] + vel[2] * vel[2]
-        vt_norm = wp.sqrt(vt2)
-        push = vt_norm + bc.floor_friction * vel[1]
-        scale = wp.max(dtype(0.0), push) / vt_norm
+        sliding = floor and vt2 > dtype(1e-60)
+        vt_norm = dtype(1.0)
+        push = dtype(0.0)
+        scale = dtype(0.0)
+        v1 = vel
         if floor:
             v1 = vec3()
-            if vt2 > dtype(1e-60):
-                v1 = vec3(vel[0] * scale, dtype(0.0), vel[2] * scale)
+        if sliding:
+            vt_norm = wp.sqrt(vt2)
+            push = vt_norm + bc.floor_friction * vel[1]
+            scale = wp.max(dtype(0.0), push) / vt_norm
+            v1 = vec3(vel[0] * scale, dtype(0.0), vel[2] * scale)
         top = j > grid.ny - bc.bound and v1[1] > dtype(0.0)
         wall_x = (i < bc.bound and v1[0] < dtype(0.0)) or (i > grid.nx - bc.bound and v1[0] > dtype(0.0))
         v2 = v1
@@ -217,7 +221,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
             a = vec3(a[0], dtype(0.0), a[2])
         if floor:
             adj = vec3()
-            if vt2 > dtype(1e-60):
+            if sliding:
                 adj_scale = a[0] * vel[0] + a[2] * vel[2]
                 adj_vt_norm = -adj_scale * scale / vt_norm
                 adj_vy = dtype(0.0)

@@ -203,7 +203,9 @@ def build_contact(dtype_name: str):
             vt_norm = wp.length(vt)
             sliding = vn < dtype(0.0) and vt_norm > dtype(1e-30)
             push = vt_norm + friction * vn
-            scale = wp.max(dtype(0.0), push) / vt_norm
+            scale = dtype(0.0)
+            if sliding:
+                scale = wp.max(dtype(0.0), push) / vt_norm
             rel_new = rel
             if vn < dtype(0.0):
                 rel_new = vt
