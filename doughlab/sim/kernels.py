@@ -8,7 +8,8 @@ the adjoints of a whole segment can be replayed. Scalar parameters travel in ``@
 (:class:`GridParams`, :class:`MaterialParams`, :class:`BoundaryParams`, :class:`ToolParams`), so no two
 of them can be swapped by position.
 
-Kernels are built per (dtype, tools per scene, SVD method) by :func:`build_kernels` and cached.
+Kernels are built per (dtype, tools per scene, SVD method) by :func:`build_kernels` and cached; the tools'
+SDFs and contact are :mod:`doughlab.sim.contact`'s, the adjoints :mod:`doughlab.sim.adjoints`'.
 """
 
 import functools
