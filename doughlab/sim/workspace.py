@@ -3,7 +3,9 @@
 Every field is 2-D or more with the substep slot first: particle slots 0..S (S+1), grid slots 0..S−1,
 tool-pose slots 0..S. Items are flat over scenes: particle p of scene b is row b·N + p, tool t of scene b
 row b·K + t, grid node (i, j, k) of scene b row ((b·nx + i)·ny + j)·nz + k. The same dataclasses hold
-the values (torch), their adjoints (torch) and the Warp views of both that the kernels see.
+the values (torch), their adjoints (torch) and the Warp views of both that the kernels see. An adjoint may have
+fewer slots than its value: with the hand-written adjoints the grid's have one and the stored SVD's none
+(``MPMSim._alloc``).
 """
 
 from __future__ import annotations
