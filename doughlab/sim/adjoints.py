@@ -48,7 +48,7 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     dtype, vec3, mat33, quat = k.dtype, k.vec3, k.mat33, k.quat
     GridParams, MaterialParams = k.GridParams, k.MaterialParams
     BoundaryParams, ToolParams = k.BoundaryParams, k.ToolParams
-    node_index, tool_contact = k.node_index, k.tool_contact
+    node_index, tool_contacts = k.node_index, k.tool_contacts
     tool_contact_adjoint = build_contact(dtype_name).tool_contact_adjoint
     K = n_tools
     node_weights, stencil_base, affine_in_offset = k.node_weights, k.stencil_base, k.affine_in_offset
@@ -251,20 +251,12 @@ def build_adjoint_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
             mv = grid_mv[s, cell]
             v0 = mv / m + grid.dt * bc.gravity
             xpos = grid.origin + vec3(dtype(i), dtype(j), dtype(k)) * grid.dx
-            v = v0
-            for t in range(wp.static(K)):
-                tt = b * wp.static(K) + t
-                v = tool_contact(v, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt], tool_quat[s + 1, tt],
-                                 tools.shape[t], tools.size[t], tools.friction[t], tools.softness[t], grid.dt)
+            v = tool_contacts(wp.static(K), v0, xpos, s, b, tools, tool_pos, tool_quat, grid.dt)
             adj = boundary_conditions_adjoint(v, i, j, k, grid, bc, adj_grid_v[0, cell])
             for back in range(wp.static(K)):
                 t = wp.static(K) - 1 - back
-                v = v0  # the tool's input velocity: the contacts before it again
-                for u in range(t):
-                    uu = b * wp.static(K) + u
-                    v = tool_contact(v, xpos, tool_pos[s, uu], tool_quat[s, uu], tool_pos[s + 1, uu],
-                                     tool_quat[s + 1, uu], tools.shape[u], tools.size[u], tools.friction[u],
-                                     tools.softness[u], grid.dt)
+                # the tool's input velocity: the contacts before it, again
+                v = tool_contacts(t, v0, xpos, s, b, tools, tool_pos, tool_quat, grid.dt)
                 tt = b * wp.static(K) + t
                 adj, adj_p0, adj_q0, adj_p1, adj_q1 = tool_contact_adjoint(
                     v, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt], tool_quat[s + 1, tt],

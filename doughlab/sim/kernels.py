@@ -213,6 +213,20 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
         r = cell - b * n_cells
         return b, r // (ny * nz), (r // nz) % ny, r % nz
 
+    @wp.func
+    def tool_contacts(n: int, vel: vec3, xpos: vec3, s: int, b: int, tools: ToolParams,
+                      tool_pos: wp.array2d(dtype=vec3), tool_quat: wp.array2d(dtype=quat), dt: dtype):
+        # node velocity after the contacts of scene b's first n tools over substep s, in order (the loop is
+        # unrolled over all K tools, so Warp's generated adjoint differentiates it)
+        v = vel
+        for t in range(wp.static(K)):
+            if t < n:
+                tt = b * wp.static(K) + t
+                v = tool_contact(v, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt],
+                                 tool_quat[s + 1, tt], tools.shape[t], tools.size[t], tools.friction[t],
+                                 tools.softness[t], dt)
+        return v
+
     @wp.kernel(module="unique")
     def grid_update(s: int, grid: GridParams, bc: BoundaryParams, tools: ToolParams,
                     grid_mv: wp.array2d(dtype=vec3), grid_m: wp.array2d(dtype=dtype), grid_v: wp.array2d(dtype=vec3),
@@ -225,11 +239,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
             b, i, j, k = node_index(cell, grid)
             vout = grid_mv[s, cell] / m + grid.dt * bc.gravity
             xpos = grid.origin + vec3(dtype(i), dtype(j), dtype(k)) * grid.dx
-            for t in range(wp.static(K)):
-                tt = b * wp.static(K) + t
-                vout = tool_contact(vout, xpos, tool_pos[s, tt], tool_quat[s, tt], tool_pos[s + 1, tt],
-                                    tool_quat[s + 1, tt], tools.shape[t], tools.size[t], tools.friction[t],
-                                    tools.softness[t], grid.dt)
+            vout = tool_contacts(wp.static(K), vout, xpos, s, b, tools, tool_pos, tool_quat, grid.dt)
             vout = boundary_conditions(vout, i, j, k, grid, bc)
         grid_v[s, cell] = vout
 
@@ -278,7 +288,7 @@ def build_kernels(dtype_name: str, n_tools: int, svd: str = "warp"):
     ns = Kernels()
     ns.p2g_stress, ns.p2g, ns.grid_update, ns.g2p = p2g_stress, p2g, grid_update, g2p
     ns.node_weights, ns.stencil_base, ns.affine_in_offset = node_weights, stencil_base, affine_in_offset
-    ns.node_index, ns.tool_contact = node_index, tool_contact
+    ns.node_index, ns.tool_contacts = node_index, tool_contacts
     ns.GridParams, ns.MaterialParams, ns.BoundaryParams, ns.ToolParams = (GridParams, MaterialParams, BoundaryParams,
                                                                           ToolParams)
     ns.vec3, ns.mat33, ns.quat, ns.dtype = vec3, mat33, quat, dtype
