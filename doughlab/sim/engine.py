@@ -131,19 +131,19 @@ class MPMSim:
                  "stress.affine": k.mat33, "stress.U": k.mat33, "stress.sigma": k.vec3, "stress.V": k.mat33,
                  "grid.mv": k.vec3, "grid.m": k.dtype, "grid.v": k.vec3, "tools.pos": k.vec3,
                  "tools.quat": k.quat}
-        grads = dict(self.adjoint.buffers())
+        #: Warp views of :attr:`adjoint` (None for an empty buffer), what the hand-written adjoints are given
+        self._adjoint_arrays = self.adjoint.map(
+            lambda name, t: wp.from_torch(t, dtype=types[name], requires_grad=False) if t.numel() else None)
+        grads = dict(self._adjoint_arrays.buffers())
 
         def view(name: str, t: torch.Tensor) -> wp.array:
             arr = wp.from_torch(t, dtype=types[name], requires_grad=False)
             if name not in no_adjoint | one_slot:  # the slot-for-slot adjoints Warp's generated kernels use
                 arr.requires_grad = True
-                arr.grad = wp.from_torch(grads[name], dtype=types[name], requires_grad=False)
+                arr.grad = grads[name]
             return arr
 
         self._arrays = self.workspace.map(view)
-        #: Warp views of :attr:`adjoint` (None for an empty buffer), what the hand-written adjoints are given
-        self._adjoint_arrays = self.adjoint.map(
-            lambda name, t: wp.from_torch(t, dtype=types[name], requires_grad=False) if t.numel() else None)
         self._out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
 
     def _params(self) -> None:
