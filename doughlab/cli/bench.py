@@ -69,6 +69,8 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
            sequential: bool = typer.Option(True, help="with --batch: also run one at a time and compare"),
            emd_weight: float = typer.Option(None, help="with --batch: weight of the final state's EMD in the "
                                                        "expert's loss (default 0: PlasticineLab's loss)"),
+           softness: float = typer.Option(None, help="with --batch: roller contact softness of the optimised "
+                                                     "episodes (default: the preset's, 666)"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
 
@@ -82,7 +84,7 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
             raise typer.Exit(2)
         try:
             result = run_batch_bench(preset.value, configs, batch, iterations, score_every, lr, sequential, json_path,
-                                     emd_weight)
+                                     emd_weight, softness)
         except ValueError as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None

@@ -77,6 +77,8 @@ def generate(
     init: str = typer.Option(None, help="expert warm start: scripted | zero"),
     emd_weight: float = typer.Option(None, help="expert: weight of the final state's EMD added to PlasticineLab's "
                                                 "loss (default 0: PL's loss; README \"The EMD term\")"),
+    softness: float = typer.Option(None, help="expert: roller contact softness of the optimised episodes (default: "
+                                              "the preset's, PlasticineLab's 666; 0 = the env's hard contact)"),
     batch: int = typer.Option(1, help="demonstrations optimised together in one batched simulation per task"),
 ) -> None:
     """Generate expert demonstrations by trajectory optimisation (resumable; skips finished episodes)."""
@@ -84,7 +86,8 @@ def generate(
     from doughlab.expert import expert_settings
 
     try:
-        settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init, emd_weight=emd_weight)
+        settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init, emd_weight=emd_weight,
+                                   softness=softness)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

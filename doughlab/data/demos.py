@@ -45,11 +45,13 @@ def demo_jobs(preset: str, split: str = "train", episodes: int = 150, seed: int 
 
 
 def _spec_dict(spec: DemoSpec) -> dict:
-    """The spec as hashed into an episode's fingerprint: ``emd_weight`` only when set, so the stores made before
-    it existed keep their fingerprints."""
+    """The spec as hashed into an episode's fingerprint: ``emd_weight`` and ``softness`` only when set, so the
+    stores made before they existed keep their fingerprints."""
     d = asdict(spec)
     if not spec.settings.emd_weight:
         del d["settings"]["emd_weight"]
+    if spec.settings.softness is None:
+        del d["settings"]["softness"]
     return d
 
 

@@ -31,8 +31,8 @@ class ReproduceSettings:
     """Sizes of one reproduction run.
 
     demo_episodes: expert demonstrations (uniform over the 125 training configurations);
-    expert_iterations / expert_lr / expert_emd_weight: trajectory-optimisation overrides (None: the preset's
-    :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: imitation training
+    expert_iterations / expert_lr / expert_emd_weight / expert_softness: trajectory-optimisation overrides (None:
+    the preset's :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: imitation training
     (gradient steps; ``val_fraction`` of the demonstrated *configurations* is held out of training);
     train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
     plateau_patience > 0: stop after that many validations without improvement; val_rollouts: validation
@@ -67,6 +67,7 @@ class ReproduceSettings:
     expert_iterations: int | None = None
     expert_lr: float | None = None
     expert_emd_weight: float | None = None
+    expert_softness: float | None = None
     demo_batch: int = 1
     sac_steps: int | None = None
     heldout_configs: int = 10
@@ -101,6 +102,7 @@ class ReproduceSettings:
                   ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
                   ("expert_emd_weight", self.expert_emd_weight is None or self.expert_emd_weight >= 0,
                    "must be ≥ 0"),
+                  ("expert_softness", self.expert_softness is None or self.expert_softness >= 0, "must be ≥ 0"),
                   ("eval_checkpoint", self.eval_checkpoint in EVAL_CHECKPOINTS, f"must be one of {EVAL_CHECKPOINTS}"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
@@ -114,7 +116,7 @@ class ReproduceSettings:
         from doughlab.expert import expert_settings
 
         return expert_settings(self.preset, iterations=self.expert_iterations, lr=self.expert_lr,
-                               emd_weight=self.expert_emd_weight)
+                               emd_weight=self.expert_emd_weight, softness=self.expert_softness)
 
     def sac_budget(self) -> int:
         """SAC environment steps: ``sac_steps`` or the preset's :func:`doughlab.rl.sac_budget`."""

@@ -31,7 +31,8 @@ class ExpertSettings:
     ``score`` among the scored iterates (the soft-contact loss and the hard-contact score disagree
     in places; see README "Expert"); grad_clip: max gradient norm (0 = off); emd_weight: weight of the final
     state's EMD to the target added to PlasticineLab's loss (``LossWeights.emd``; 0, the default, is PL's loss;
-    README "Expert", "The EMD term").
+    README "Expert", "The EMD term"); softness: the roller contact softness of the optimised episodes (None: the
+    preset's ``opt_softness``, PlasticineLab's 666; 0: the env's hard contact; README "Expert", "Contact softness").
     """
 
     iterations: int = 1000
@@ -41,16 +42,23 @@ class ExpertSettings:
     select: Literal["loss", "score"] = "loss"
     grad_clip: float = 0.0
     emd_weight: float = 0.0
+    softness: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.emd_weight >= 0 and np.isfinite(self.emd_weight)):
             raise ValueError(f"emd_weight must be a finite number ≥ 0, got {self.emd_weight}")
+        if self.softness is not None and not (self.softness >= 0 and np.isfinite(self.softness)):
+            raise ValueError(f"softness must be a finite number ≥ 0, got {self.softness}")
 
     def loss_preset(self, preset: Preset) -> Preset:
-        """``preset`` with this expert's loss weights (the EMD term's weight set; the rest is the preset's)."""
-        if self.emd_weight == preset.weights.emd:
-            return preset
-        return replace(preset, weights=replace(preset.weights, emd=float(self.emd_weight)))
+        """``preset`` with this expert's loss: the EMD term's weight and the contact softness set, the rest the
+        preset's (``preset`` itself when neither differs)."""
+        out = preset
+        if self.emd_weight != preset.weights.emd:
+            out = replace(out, weights=replace(out.weights, emd=float(self.emd_weight)))
+        if self.softness is not None and self.softness != preset.opt_softness:
+            out = replace(out, opt_softness=float(self.softness))
+        return out
 
 
 # The paper's settings at paper scale; cheaper ones, measured, at quick/tiny (see README "Expert").

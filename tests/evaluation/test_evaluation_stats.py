@@ -86,6 +86,10 @@ def test_reproduce_settings_overrides_are_typed_and_checked():
         reproduce_settings("tiny", {"expert_emd_weight": "-1"})
     with pytest.raises(ValueError, match="expert_emd_weight.*number"):
         reproduce_settings("tiny", {"expert_emd_weight": "abc"})
+    assert reproduce_settings("tiny", {"expert_softness": "2000"}).expert_settings().softness == 2000.0
+    assert reproduce_settings("tiny").expert_settings().softness is None
+    with pytest.raises(ValueError, match="expert_softness.*≥ 0"):
+        reproduce_settings("tiny", {"expert_softness": "-5"})
 
 
 def test_write_json_is_atomic(tmp_path):

@@ -87,7 +87,42 @@ def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint
     # stores made before the field existed keep their fingerprints; a set weight makes another store
     old_style = demo_jobs("tiny", episodes=1, settings=s)[0]
     spec = asdict(old_style.args)
-    del spec["settings"]["emd_weight"]
+    del spec["settings"]["emd_weight"], spec["settings"]["softness"]
     assert old_style.fingerprint == job_fingerprint({"preset": p.summary(), "spec": spec})
     assert demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1, emd_weight=1.0))[0].fingerprint \
+        != old_style.fingerprint
+
+
+def test_the_softness_changes_the_optimised_contact_and_only_then_the_fingerprint():
+    from dataclasses import asdict
+
+    from doughlab.data.demos import demo_jobs
+    from doughlab.data.generate import job_fingerprint
+    from doughlab.tasks.rollout import get_rollout
+
+    p = get_preset("tiny")
+    with pytest.raises(ValueError, match="softness"):
+        ExpertSettings(softness=-1.0)
+    with pytest.raises(ValueError, match="softness"):
+        ExpertSettings(softness=float("nan"))
+    assert ExpertSettings().loss_preset(p) is p and ExpertSettings(softness=p.opt_softness).loss_preset(p) is p
+    hard = ExpertSettings(softness=0.0).loss_preset(p)
+    assert hard.opt_softness == 0.0 and hard.weights == p.weights
+    assert get_rollout(CFG, hard).softness == 0.0
+    # the same plan, another contact model: the soft roller (666) pushes dough it does not touch, the hard one
+    # (0, the env's) only dough inside it, so the episodes and their losses differ
+    plan = torch.as_tensor(scripted_actions(CFG, "tiny"), dtype=torch.float32)
+    soft_x = get_rollout(CFG, p).run(plan).x[-1]
+    hard_x = get_rollout(CFG, hard).run(plan).x[-1]
+    assert (soft_x - hard_x).abs().max() > 1e-3
+    a = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1), final_score=False)
+    b = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1, softness=0.0), final_score=False)
+    assert a.loss_curve[0] != pytest.approx(b.loss_curve[0], rel=1e-4)
+    # stores made before the field existed keep their fingerprints; a set softness makes another store
+    s = ExpertSettings(iterations=1, lr=0.1)
+    old_style = demo_jobs("tiny", episodes=1, settings=s)[0]
+    spec = asdict(old_style.args)
+    del spec["settings"]["softness"], spec["settings"]["emd_weight"]
+    assert old_style.fingerprint == job_fingerprint({"preset": p.summary(), "spec": spec})
+    assert demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1, softness=0.0))[0].fingerprint \
         != old_style.fingerprint

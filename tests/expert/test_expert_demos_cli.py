@@ -42,6 +42,13 @@ def test_view_of_a_missing_store_fails_clearly(tmp_path):
     assert res.exit_code == 2 and "error" in res.output
 
 
+def test_a_negative_softness_is_one_error_line(tmp_path):
+    res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
+                                   str(tmp_path / "d"), "--softness", "-1"])
+    assert res.exit_code == 2 and "softness must be a finite number ≥ 0" in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "d").exists()
+
+
 def test_a_negative_emd_weight_is_one_error_line(tmp_path):
     res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
                                    str(tmp_path / "d"), "--emd-weight", "-1"])
