@@ -59,10 +59,7 @@ def test_select_by_loss_keeps_the_lowest_loss():
 
 
 def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint():
-    from dataclasses import asdict
 
-    from doughlab.data.demos import demo_jobs
-    from doughlab.data.generate import job_fingerprint
     from doughlab.tasks.metric import emd
     from doughlab.tasks.rollout import get_rollout
 
@@ -84,20 +81,25 @@ def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint
         get_rollout(CFG, ExpertSettings(emd_weight=w).loss_preset(p)).loss(plan).backward()
         grads.append(plan.grad)
     assert (grads[1] - grads[0]).norm() > 0.05 * grads[0].norm()  # the EMD term steers the plan
-    # stores made before the field existed keep their fingerprints; a set weight makes another store
-    old_style = demo_jobs("tiny", episodes=1, settings=s)[0]
-    spec = asdict(old_style.args)
-    del spec["settings"]["emd_weight"], spec["settings"]["softness"]
-    assert old_style.fingerprint == job_fingerprint({"preset": p.summary(), "spec": spec})
-    assert demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1, emd_weight=1.0))[0].fingerprint \
-        != old_style.fingerprint
+    _fingerprint_changes_only_when_set(ExpertSettings(iterations=1, lr=0.1, emd_weight=1.0))
 
 
-def test_the_softness_changes_the_optimised_contact_and_only_then_the_fingerprint():
+def _fingerprint_changes_only_when_set(changed: ExpertSettings) -> None:
+    """Stores made before ``emd_weight`` and ``softness`` existed keep their fingerprints; ``changed``, which sets
+    one of them, makes another store."""
     from dataclasses import asdict
 
     from doughlab.data.demos import demo_jobs
     from doughlab.data.generate import job_fingerprint
+
+    old_style = demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1))[0]
+    spec = asdict(old_style.args)
+    del spec["settings"]["emd_weight"], spec["settings"]["softness"]
+    assert old_style.fingerprint == job_fingerprint({"preset": get_preset("tiny").summary(), "spec": spec})
+    assert demo_jobs("tiny", episodes=1, settings=changed)[0].fingerprint != old_style.fingerprint
+
+
+def test_the_softness_changes_the_optimised_contact_and_only_then_the_fingerprint():
     from doughlab.tasks.rollout import get_rollout
 
     p = get_preset("tiny")
@@ -118,11 +120,4 @@ def test_the_softness_changes_the_optimised_contact_and_only_then_the_fingerprin
     a = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1), final_score=False)
     b = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1, softness=0.0), final_score=False)
     assert a.loss_curve[0] != pytest.approx(b.loss_curve[0], rel=1e-4)
-    # stores made before the field existed keep their fingerprints; a set softness makes another store
-    s = ExpertSettings(iterations=1, lr=0.1)
-    old_style = demo_jobs("tiny", episodes=1, settings=s)[0]
-    spec = asdict(old_style.args)
-    del spec["settings"]["softness"], spec["settings"]["emd_weight"]
-    assert old_style.fingerprint == job_fingerprint({"preset": p.summary(), "spec": spec})
-    assert demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1, softness=0.0))[0].fingerprint \
-        != old_style.fingerprint
+    _fingerprint_changes_only_when_set(ExpertSettings(iterations=1, lr=0.1, softness=0.0))
