@@ -72,6 +72,7 @@ class _Episode(torch.autograd.Function):
             if sim.K:
                 g_pos[t * S:(t + 1) * S + 1] += dpos
                 g_quat[t * S:(t + 1) * S + 1] += dquat
+        sim.set_state(_at(ctx.bounds, T))  # the replays left the first segment's start there; a later step continues
         return (None, adj.x + grad_xs[0], adj.v, adj.C, adj.F, g_pos, g_quat)
 
 
@@ -80,7 +81,7 @@ def simulate(sim: MPMSim, state0: SimState, tool_pos: torch.Tensor, tool_quat: t
 
     state0: initial state (tensors may require grad). tool_pos (T·S+1,B,K,3) and tool_quat
     (T·S+1,B,K,4, xyzw, normalised here) are the tools' poses at every substep boundary.
-    Returns x (T+1,B,N,3); after the call ``sim`` holds the final state.
+    Returns x (T+1,B,N,3); after the call, and again after the backward pass, ``sim`` holds the final state.
     """
     if (tool_pos.shape[0] - 1) % sim.S:
         raise ValueError(f"tool poses must cover T·S+1 substep boundaries with S = {sim.S}, got {tool_pos.shape[0]}")

@@ -138,6 +138,24 @@ def test_backward_replays_the_last_segment_only_when_the_sim_ran_since():
     assert grads[0].abs().max() > 1e-3
 
 
+def test_the_sim_holds_the_final_state_after_the_backward_pass():
+    """The backward pass replays segments from their start states; afterwards the sim is back at the episode's end,
+    so a step continues the episode, not its first segment."""
+    sim = MPMSim(CFG, [PIN], N)
+    actions = torch.tensor([[0.5, 0.2, -1.0]] * T, dtype=torch.float64)[:, None].requires_grad_(True)
+    pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64),
+                                      torch.zeros(1, dtype=torch.float64), actions, (0.05, 0.1, 0.06), sim.S,
+                                      radius=0.05)
+    xs = simulate(sim, SimState.at_rest(X0), pos[:, :, None], quat[:, :, None])
+    end = sim.get_state()
+    assert torch.equal(sim.positions()[0], xs[-1, 0])
+    (xs[-1, 0, :, 1] * WEIGHTS).sum().backward()
+    after = sim.get_state()
+    for n in ("x", "v", "C", "F"):
+        assert torch.equal(getattr(after, n), getattr(end, n)), n
+    assert not torch.equal(sim.positions()[0], X0) and sim.steps_taken == T
+
+
 @pytest.mark.parametrize("adjoint", ["hand", "auto"])
 def test_a_second_backward_pass_through_the_same_sim_gives_the_same_gradient(adjoint):
     """The hand-written adjoints assign most adjoint buffers instead of zeroing them first: what an earlier backward
