@@ -77,7 +77,7 @@ def _parse_sets(items: list[str] | None) -> dict[str, str]:
 
 def reproduce_cmd(
     preset: Preset = typer.Option(Preset.quick, help="tiny (minutes, CI) | quick (CPU default; about 1 h per "
-                                                     "seed on 2 cores after 40-70 min of demonstrations) | "
+                                                     "seed on 2 cores after about 40 min of demonstrations) | "
                                                      "paper (GPUs / a cluster)"),
     seeds: int = typer.Option(1, help="training seeds per learned method"),
     out: Path = typer.Option(None, help="run directory (default runs/reproduce-PRESET); rerun to resume"),
