@@ -4,6 +4,7 @@ their conversion from the command line's ``--set key=value`` strings."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -100,9 +101,10 @@ class ReproduceSettings:
                   ("workers", self.workers >= 1, "must be ≥ 1"),
                   ("eval_batch", self.eval_batch >= 1, "must be ≥ 1"),
                   ("sac_steps", self.sac_steps is None or self.sac_steps >= 1, "must be ≥ 1"),
-                  ("expert_emd_weight", self.expert_emd_weight is None or self.expert_emd_weight >= 0,
-                   "must be ≥ 0"),
-                  ("expert_softness", self.expert_softness is None or self.expert_softness >= 0, "must be ≥ 0"),
+                  ("expert_iterations", self.expert_iterations is None or self.expert_iterations >= 0, "must be ≥ 0"),
+                  ("expert_lr", _none_or_finite(self.expert_lr, 0.0, strict=True), "must be a finite number > 0"),
+                  ("expert_emd_weight", _none_or_finite(self.expert_emd_weight, 0.0), "must be a finite number ≥ 0"),
+                  ("expert_softness", _none_or_finite(self.expert_softness, 0.0), "must be a finite number ≥ 0"),
                   ("eval_checkpoint", self.eval_checkpoint in EVAL_CHECKPOINTS, f"must be one of {EVAL_CHECKPOINTS}"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
@@ -135,6 +137,11 @@ class ReproduceSettings:
                 raise SettingsError(f"unknown reproduce setting {key!r}; known: {sorted(known)}")
             changes[key] = convert(key, value, getattr(self, key))
         return dataclasses.replace(self, **changes).validate()
+
+
+def _none_or_finite(value: float | None, low: float, strict: bool = False) -> bool:
+    """True for None or a finite number ≥ ``low`` (> ``low`` with ``strict``)."""
+    return value is None or (math.isfinite(value) and (value > low if strict else value >= low))
 
 
 def convert(key: str, value: Any, current: Any) -> Any:
