@@ -45,6 +45,12 @@ class ExpertSettings:
     softness: float | None = None
 
     def __post_init__(self) -> None:
+        if self.iterations < 0 or self.score_every < 0:
+            raise ValueError(f"iterations and score_every must be ≥ 0, got {self.iterations} and {self.score_every}")
+        if not (self.lr > 0 and np.isfinite(self.lr)):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
+        if not (self.grad_clip >= 0 and np.isfinite(self.grad_clip)):
+            raise ValueError(f"grad_clip must be a finite number ≥ 0, got {self.grad_clip}")
         if not (self.emd_weight >= 0 and np.isfinite(self.emd_weight)):
             raise ValueError(f"emd_weight must be a finite number ≥ 0, got {self.emd_weight}")
         if self.softness is not None and not (self.softness >= 0 and np.isfinite(self.softness)):

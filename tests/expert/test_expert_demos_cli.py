@@ -3,6 +3,7 @@
 import json
 
 import imageio.v3 as iio
+import pytest
 from typer.testing import CliRunner
 
 from doughlab.cli.main import app
@@ -40,6 +41,16 @@ def test_generate_info_view_and_resume(tmp_path):
 def test_view_of_a_missing_store_fails_clearly(tmp_path):
     res = CliRunner().invoke(app, ["demos", "view", str(tmp_path / "nope"), "--out", str(tmp_path / "v.gif")])
     assert res.exit_code == 2 and "error" in res.output
+
+
+@pytest.mark.parametrize("option, value, message", [("--lr", "0", "lr must be a finite number > 0"),
+                                                     ("--lr", "inf", "lr must be a finite number > 0"),
+                                                     ("--iterations", "-2", "iterations and score_every must be ≥ 0")])
+def test_a_bad_expert_setting_is_one_error_line(tmp_path, option, value, message):
+    res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
+                                   str(tmp_path / "d"), option, value])
+    assert res.exit_code == 2 and message in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "d").exists()
 
 
 def test_a_negative_softness_is_one_error_line(tmp_path):
