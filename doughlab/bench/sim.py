@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
-from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
+from doughlab.sim import MPMSim, SimConfig, SimConfigError, SimState, ToolSpec, rolling_pin_poses, simulate
 
 
 @dataclass
@@ -120,8 +120,11 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
                   repeats: int = 3, svd: str = "jacobi-warm", adjoint: str = "hand") -> SimBenchResult:
     """Measure the engine; see the module docstring. Pins torch to one thread (one core); the episode times are
     the best of ``repeats`` alternating forward and gradient episodes."""
+    if segment < 1 or substeps < segment or substeps % segment:
+        raise SimConfigError(f"substeps must be a positive multiple of segment, got substeps={substeps}, "
+                         f"segment={segment}")
     torch.set_num_threads(1)
-    steps = max(1, substeps // segment)
+    steps = substeps // segment
     sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd, adjoint)
     _, pos, quat = _poses(sim, centre, steps)
     sim.set_state(state0)

@@ -65,6 +65,9 @@ def test_unknown_configuration_is_a_config_error():
 def test_bad_simulator_config_is_a_sim_config_error():
     res = _invoke(["bench", "sim", "--grid", "0", "4", "4", "--particles", "10", "--substeps", "2", "--segment", "1"])
     _assert_one_line(res, "grid must be 3 integers")
+    for substeps, segment in (("0", "20"), ("30", "20"), ("20", "0")):  # refused, not rounded to whole segments
+        res = _invoke(["bench", "sim", "--particles", "10", "--substeps", substeps, "--segment", segment])
+        _assert_one_line(res, "substeps must be a positive multiple of segment")
 
 
 def test_unknown_preset_is_one_line_from_the_library_and_a_choice_on_the_command_line(tmp_path):
