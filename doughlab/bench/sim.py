@@ -122,7 +122,7 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
     the best of ``repeats`` alternating forward and gradient episodes."""
     if segment < 1 or substeps < segment or substeps % segment:
         raise SimConfigError(f"substeps must be a positive multiple of segment, got substeps={substeps}, "
-                         f"segment={segment}")
+                             f"segment={segment}")
     torch.set_num_threads(1)
     steps = substeps // segment
     sim, state0, centre = _scene(particles, grid, batch, device, dtype, segment, svd, adjoint)
