@@ -59,7 +59,6 @@ def test_select_by_loss_keeps_the_lowest_loss():
 
 
 def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint():
-
     from doughlab.tasks.metric import emd
     from doughlab.tasks.rollout import get_rollout
 
