@@ -91,9 +91,12 @@ def generate(
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    if batch < 1:
-        typer.echo(f"error: --batch must be ≥ 1, got {batch}", err=True)
-        raise typer.Exit(2)
+    for bad, message in ((batch < 1, f"--batch must be ≥ 1, got {batch}"),
+                         (episodes < 1, f"--episodes must be ≥ 1, got {episodes}"),
+                         (split not in ("train", "heldout"), f"--split must be train or heldout, got {split!r}")):
+        if bad:
+            typer.echo(f"error: {message}", err=True)
+            raise typer.Exit(2)
     summary = generate_demos(out, preset.value, split, episodes, workers, executor, address, seed, settings,
                              batch=batch)
     typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "written", "skipped",

@@ -43,25 +43,15 @@ def test_view_of_a_missing_store_fails_clearly(tmp_path):
     assert res.exit_code == 2 and "error" in res.output
 
 
-@pytest.mark.parametrize("option, value, message", [("--lr", "0", "lr must be a finite number > 0"),
-                                                     ("--lr", "inf", "lr must be a finite number > 0"),
-                                                     ("--iterations", "-2", "iterations and score_every must be ≥ 0")])
-def test_a_bad_expert_setting_is_one_error_line(tmp_path, option, value, message):
+@pytest.mark.parametrize("option, value, message", [
+    ("--lr", "0", "lr must be a finite number > 0"), ("--lr", "inf", "lr must be a finite number > 0"),
+    ("--iterations", "-2", "iterations and score_every must be ≥ 0"),
+    ("--softness", "-1", "softness must be a finite number ≥ 0"),
+    ("--emd-weight", "-1", "emd_weight must be a finite number ≥ 0"),
+    ("--episodes", "0", "--episodes must be ≥ 1"), ("--split", "nope", "--split must be train or heldout"),
+    ("--batch", "0", "--batch must be ≥ 1")])
+def test_a_bad_generation_option_is_one_error_line(tmp_path, option, value, message):
     res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
                                    str(tmp_path / "d"), option, value])
     assert res.exit_code == 2 and message in res.output
-    assert "Traceback" not in res.output and not (tmp_path / "d").exists()
-
-
-def test_a_negative_softness_is_one_error_line(tmp_path):
-    res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
-                                   str(tmp_path / "d"), "--softness", "-1"])
-    assert res.exit_code == 2 and "softness must be a finite number ≥ 0" in res.output
-    assert "Traceback" not in res.output and not (tmp_path / "d").exists()
-
-
-def test_a_negative_emd_weight_is_one_error_line(tmp_path):
-    res = CliRunner().invoke(app, ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out",
-                                   str(tmp_path / "d"), "--emd-weight", "-1"])
-    assert res.exit_code == 2 and "emd_weight must be a finite number ≥ 0" in res.output
     assert "Traceback" not in res.output and not (tmp_path / "d").exists()
