@@ -17,3 +17,7 @@ class UnknownNameError(DoughlabError, ValueError):
 
 class FileFormatError(DoughlabError, ValueError):
     """A file that doughlab wrote cannot be read back (invalid JSON, ...)."""
+
+
+class ArgumentRangeError(DoughlabError, ValueError):
+    """A numeric argument outside its range (a benchmark's sizes and counts, ...)."""

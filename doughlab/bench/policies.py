@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
+from doughlab.errors import ArgumentRangeError
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
 
@@ -95,7 +96,10 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
     setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference.
     """
     if chunk < 1 or not 1 <= execute <= chunk:
-        raise ValueError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
+        raise ArgumentRangeError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
+    if calls < 1 or train_steps < 1 or batch_size < 1 or threads < 1:
+        raise ArgumentRangeError(f"calls, train_steps, batch_size and threads must be ≥ 1, got {calls}, {train_steps}, "
+                         f"{batch_size} and {threads}")
     setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)

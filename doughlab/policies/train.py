@@ -90,6 +90,10 @@ class TrainConfig:
         if self.steps < 1 and self.epochs <= 0:
             raise TrainDataError(f"the budget must be ≥ 1 step or > 0 epochs (steps {self.steps}, "
                                  f"epochs {self.epochs})")
+        if self.batch_size < 1:
+            raise TrainDataError(f"batch_size must be ≥ 1, got {self.batch_size}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise TrainDataError(f"lr must be a finite number > 0, got {self.lr}")
         if not 0 <= self.warmup_fraction <= 0.05:
             raise TrainDataError(f"warmup_fraction must be in [0, 0.05], got {self.warmup_fraction}")
         if self.plateau_patience < 0:

@@ -21,3 +21,15 @@ def test_latency_per_action_is_the_chunk_inference_over_the_executed_actions():
     assert rows["diffusion"]["denoiser"] == "mlp" and rows["diffusion"]["meets_train_target"] is None
     with pytest.raises(ValueError, match="execute"):
         run_policies_bench("tiny", "pointnet", ("bc",), chunk=2, execute=3)
+
+
+@pytest.mark.parametrize("args, message", [(["--chunk", "0"], "need chunk ≥ 1"),
+                                           (["--calls", "0"], "calls, train_steps, batch_size and threads must be"),
+                                           (["--train-steps", "0"], "must be ≥ 1, got 50, 0, 100 and 1")])
+def test_bad_bench_sizes_are_one_error_line(args, message):
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+
+    res = CliRunner().invoke(app, ["bench", "policies", "--preset", "tiny", "--kinds", "bc", *args])
+    assert res.exit_code == 2 and "error: " in res.output and message in res.output and "Traceback" not in res.output

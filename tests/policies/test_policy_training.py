@@ -83,6 +83,14 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
         assert torch.allclose(p, q, atol=1e-6), name
 
 
+@pytest.mark.parametrize("field, value, message", [("batch_size", 0, "batch_size must be ≥ 1"),
+                                                   ("lr", 0.0, "lr must be a finite number > 0"),
+                                                   ("lr", float("nan"), "lr must be a finite number > 0")])
+def test_a_bad_train_config_is_refused_on_construction(field, value, message):
+    with pytest.raises(TrainDataError, match=message):
+        TrainConfig(steps=10, **{field: value})
+
+
 def test_bad_datasets_fail_before_training(tmp_path):
     ds = linear_dataset()
     policy = build_policy("bc", ds, preset="tiny")
