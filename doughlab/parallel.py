@@ -26,6 +26,8 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any, Literal
 
+from doughlab.errors import ArgumentRangeError
+
 EXECUTOR_KINDS = ("local", "ray")
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -223,7 +225,7 @@ def make_executor(kind: Literal["local", "ray"] = "local", workers: int | None =
     when ``address`` is None, else on the cluster at ``address`` (e.g. ``"auto"`` or ``"ray://host:10001"``).
     """
     if workers is not None and int(workers) < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise ArgumentRangeError(f"workers must be ≥ 1, got {workers}")
     if kind == "local":
         if address is not None:
             raise ValueError("address is only used by the ray executor")

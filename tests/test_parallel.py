@@ -68,7 +68,7 @@ def test_make_executor_kinds() -> None:
         assert isinstance(ex, LocalExecutor) and ex.workers == 2
     with pytest.raises(ValueError, match="unknown executor 'dask'"):
         make_executor("dask")
-    with pytest.raises(ValueError, match="workers must be >= 1"):
+    with pytest.raises(ValueError, match="workers must be ≥ 1"):
         make_executor("local", workers=0)
 
 

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.errors import DoughlabError
+from doughlab.errors import ArgumentRangeError, DoughlabError
 from doughlab.evaluation.agents import AgentSpec, agent_spec
 from doughlab.evaluation.episodes import EpisodeJob, run_job
 from doughlab.evaluation.subsets import resolve_configs
@@ -257,7 +257,8 @@ def run_evaluations(specs: Sequence[EvalSpec], executor: Any = None, workers: in
                 on_complete(st.spec, summaries[i])
     if jobs:
         own = executor is None
-        ex = make_executor(kind, workers=min(workers or 2, len(jobs)), address=address) if own else executor
+        n = 2 if workers is None else workers  # 0 or less is refused by make_executor, not read as the default
+        ex = make_executor(kind, workers=min(n, len(jobs)), address=address) if own else executor
         try:
             for k, records in ex.imap_unordered(run_job, [j for _, j in jobs]):
                 i = jobs[k][0]
@@ -296,6 +297,8 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
     """
     if int(rollouts) != rollouts or rollouts < 1:
         raise ValueError(f"rollouts must be a positive integer, got {rollouts!r}")
+    if workers is not None and workers < 1:  # refused before anything is written
+        raise ArgumentRangeError(f"workers must be ≥ 1, got {workers}")
     out = Path(out)
     marker = "eval.json" if rollouts > 1 else "rollouts.json"
     if (out / marker).is_file():

@@ -137,3 +137,10 @@ def test_bad_rollouts_and_sac_reward_are_one_line(tmp_path):
     assert not (tmp_path / "e").exists()  # refused before anything is written
     _assert_one_line(_invoke(["train", "sac", "--preset", "tiny", "--out", str(tmp_path / "s"), "--reward", "final"]),
                      "reward")
+
+
+def test_zero_workers_is_one_line_and_writes_nothing(tmp_path):
+    for cmd in (["evaluate", "--policy", "scripted", "--preset", "tiny", "--out", str(tmp_path / "e")],
+                ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out", str(tmp_path / "e")]):
+        _assert_one_line(_invoke([*cmd, "--workers", "0"]), "workers must be ≥ 1, got 0")
+        assert not (tmp_path / "e").exists()
