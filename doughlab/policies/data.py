@@ -108,6 +108,10 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
     episodes only (None: all). Everything about the data is checked before the first step. Returns the policy
     and the training log.
     """
+    if not 0 <= val_fraction < 1:  # also refuses NaN
+        raise TrainDataError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if val_rollouts < 0:
+        raise TrainDataError(f"val_rollouts must be ≥ 0, got {val_rollouts}")
     if isinstance(setting, str) or setting is None:
         from doughlab.policies.setting import get_setting
 

@@ -90,10 +90,20 @@ class TrainConfig:
         if self.steps < 1 and self.epochs <= 0:
             raise TrainDataError(f"the budget must be ≥ 1 step or > 0 epochs (steps {self.steps}, "
                                  f"epochs {self.epochs})")
-        if self.batch_size < 1:
-            raise TrainDataError(f"batch_size must be ≥ 1, got {self.batch_size}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise TrainDataError(f"lr must be a finite number > 0, got {self.lr}")
+        f = math.isfinite
+        checks = [("batch_size", self.batch_size >= 1, "≥ 1"),
+                  ("lr", f(self.lr) and self.lr > 0, "a finite number > 0"),
+                  *[(n, f(getattr(self, n)) and getattr(self, n) >= 0, "a finite number ≥ 0")
+                    for n in ("epochs", "weight_decay", "noise_std", "plateau_min_delta")],
+                  ("grad_clip", f(self.grad_clip), "a finite number (≤ 0 disables it)"),
+                  ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
+                  *[(n, getattr(self, n) >= low, f"≥ {low}") for n, low in (
+                      ("ckpt_every", 1), ("eval_every", 0), ("log_every", 1), ("warmup_steps", 0), ("stop_after", 0),
+                      ("val_max_samples", 1))],
+                  ("lr_schedule", self.lr_schedule in ("cosine", "constant"), "'cosine' or 'constant'")]
+        for name, ok, what in checks:
+            if not ok:
+                raise TrainDataError(f"{name} must be {what}, got {getattr(self, name)!r}")
         if not 0 <= self.warmup_fraction <= 0.05:
             raise TrainDataError(f"warmup_fraction must be in [0, 0.05], got {self.warmup_fraction}")
         if self.plateau_patience < 0:

@@ -53,6 +53,13 @@ def test_train_a_few_steps_on_a_store(store, tmp_path):
 def test_missing_and_empty_stores_fail_clearly(tmp_path):
     with pytest.raises(TrainDataError, match="does not exist"):
         load_demo_splits(tmp_path / "nothing")
+    cfg = TrainConfig(steps=1)
+    for val_fraction, val_rollouts, message in ((1.5, 0, "val_fraction must be in"), (float("nan"), 0, "val_fraction"),
+                                                (0.1, -1, "val_rollouts must be ≥ 0")):
+        with pytest.raises(TrainDataError, match=message):  # before the store is read or the run directory made
+            train_from_store("bc", tmp_path / "nothing", tmp_path / "run", cfg, val_fraction, "tiny",
+                             val_rollouts=val_rollouts)
+        assert not (tmp_path / "run").exists()
     with DemoStore(tmp_path / "empty", mode="w"):
         pass
     with pytest.raises(TrainDataError, match="no episodes"):

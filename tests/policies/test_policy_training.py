@@ -83,9 +83,12 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
         assert torch.allclose(p, q, atol=1e-6), name
 
 
-@pytest.mark.parametrize("field, value, message", [("batch_size", 0, "batch_size must be ≥ 1"),
-                                                   ("lr", 0.0, "lr must be a finite number > 0"),
-                                                   ("lr", float("nan"), "lr must be a finite number > 0")])
+@pytest.mark.parametrize("field, value, message", [
+    ("batch_size", 0, "batch_size must be ≥ 1"), ("lr", 0.0, "lr must be a finite number > 0"),
+    ("lr", float("nan"), "lr must be a finite number > 0"),
+    ("noise_std", -1.0, "noise_std must be a finite number ≥ 0"),
+    ("epochs", -2.0, "epochs must be a finite number ≥ 0"), ("ckpt_every", -1, "ckpt_every must be ≥ 1"),
+    ("plateau_min_delta", -1.0, "plateau_min_delta must be"), ("lr_schedule", "step", "lr_schedule must be")])
 def test_a_bad_train_config_is_refused_on_construction(field, value, message):
     with pytest.raises(TrainDataError, match=message):
         TrainConfig(steps=10, **{field: value})
