@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from doughlab.errors import ArgumentRangeError
+
 TASKS = ("step", "multimodal", "particle")
 
 STEP_EDGES = (0.25, 0.5, 0.75)
@@ -100,7 +102,7 @@ def make_task(name: str, n_train: int | None = None, n_test: int | None = None, 
                        torch.full((n_test,), math.inf), near_threshold=0.0, mode_tolerance=0.1)
     if name == "particle":
         if dim < 1:
-            raise ValueError(f"particle task needs dim >= 1, got {dim}")
+            raise ArgumentRangeError(f"particle task needs dim ≥ 1, got {dim}")
         n_train, n_test = n_train or 2000, n_test or 2000
         obs = torch.rand(n_train, 3 * dim, generator=g)
         test = torch.rand(n_test, 3 * dim, generator=g)

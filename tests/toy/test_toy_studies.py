@@ -75,6 +75,13 @@ def test_toy_cli_writes_json_and_plot(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+def test_a_particle_task_without_dimensions_is_one_error_line(tmp_path):
+    res = CliRunner().invoke(app, ["toy", "--task", "particle", "--json", str(tmp_path / "p.json"), "--dim", "0",
+                                   "--methods", "bc"])
+    assert res.exit_code == 2 and "error: particle task needs dim ≥ 1, got 0" in res.output
+    assert not (tmp_path / "p.json").exists()
+
+
 def test_diffusion_modes_reuse_one_training_and_change_only_the_sampler():
     s = ToySettings(steps=60, hidden=(32, 32), n_test=300, methods=("diffusion",), diffusion_steps=4,
                     diffusion_modes=(8,))
