@@ -299,6 +299,8 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
         raise ValueError(f"rollouts must be a positive integer, got {rollouts!r}")
     if workers is not None and workers < 1:  # refused before anything is written
         raise ArgumentRangeError(f"workers must be ≥ 1, got {workers}")
+    if videos < 0:
+        raise ArgumentRangeError(f"videos must be ≥ 0, got {videos}")
     out = Path(out)
     marker = "eval.json" if rollouts > 1 else "rollouts.json"
     if (out / marker).is_file():

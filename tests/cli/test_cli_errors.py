@@ -139,8 +139,11 @@ def test_bad_rollouts_and_sac_reward_are_one_line(tmp_path):
                      "reward")
 
 
-def test_zero_workers_is_one_line_and_writes_nothing(tmp_path):
+def test_zero_workers_or_negative_videos_are_one_line_and_write_nothing(tmp_path):
     for cmd in (["evaluate", "--policy", "scripted", "--preset", "tiny", "--out", str(tmp_path / "e")],
                 ["demos", "generate", "--preset", "tiny", "--episodes", "1", "--out", str(tmp_path / "e")]):
         _assert_one_line(_invoke([*cmd, "--workers", "0"]), "workers must be ≥ 1, got 0")
         assert not (tmp_path / "e").exists()
+    _assert_one_line(_invoke(["evaluate", "--policy", "scripted", "--preset", "tiny", "--out", str(tmp_path / "e"),
+                              "--videos", "-1"]), "videos must be ≥ 0, got -1")
+    assert not (tmp_path / "e").exists()
