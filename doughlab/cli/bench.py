@@ -61,7 +61,7 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
 
 @app.command("expert")
 def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
-           configs: int = typer.Option(4, help="training configurations"),
+           configs: int = typer.Option(4, min=1, help="training configurations"),
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
            score_every: int = typer.Option(None, help="score the plan every N iterations"),
@@ -110,7 +110,7 @@ def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
                                                  "latency per inference / K"),
              calls: int = typer.Option(50, help="timed predict calls per kind"),
              train_steps: int = typer.Option(3, help="timed training steps per kind"),
-             threads: int = typer.Option(1, help="torch CPU threads"),
+             threads: int = typer.Option(1, min=1, help="torch CPU threads"),
              json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
     from doughlab.bench.policies import run_policies_bench, write_result
@@ -128,7 +128,7 @@ def env(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
         steps: int = typer.Option(0, help="vectorised steps (0: one episode, the preset's horizon)"),
         baseline: bool = typer.Option(True, help="also measure B = 1 in the same run (speedup_vs_batch1)"),
         device: str = typer.Option("cpu", help="simulator device: cpu | cuda"),
-        threads: int = typer.Option(1, help="torch CPU threads"),
+        threads: int = typer.Option(1, min=1, help="torch CPU threads"),
         seed: int = typer.Option(0, help="seed of the configurations and random actions"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Vector-env steps/s (all scenes) and per-step ms: simulation, observation, loss, EMD, reset, other."""

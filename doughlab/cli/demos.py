@@ -111,7 +111,7 @@ def view(
     path: Path = typer.Argument(..., help="demo store directory"),
     episode: int = typer.Option(0, help="episode index"),
     out: Path = typer.Option(..., help="video file (.mp4 or .gif)"),
-    fps: int = typer.Option(10),
+    fps: int = typer.Option(10, min=1),
 ) -> None:
     """Re-simulate a stored episode's actions and write a video of it."""
     from doughlab.data import DemoStore

@@ -109,7 +109,7 @@ def toy_cmd(
                                                            "linspace (the last two end at t = 0)"),
     diffusion_modes: str = typer.Option("", help="diffusion: also predict with the same weights and the mode of N "
                                                   "draws for each comma-separated N (rows diffusion@mode<N>)"),
-    threads: int = typer.Option(1, help="torch CPU threads"),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
     import torch

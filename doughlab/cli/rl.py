@@ -33,7 +33,7 @@ def sac(
     progress: bool = typer.Option(True, help="show a progress bar"),
     device: str = typer.Option("", help="torch device of the networks (default: preset's; cpu | cuda | auto)"),
     env_device: str = typer.Option("", help="simulator device of every env (default: cpu)"),
-    threads: int = typer.Option(1, help="torch threads per process"),
+    threads: int = typer.Option(1, min=1, help="torch threads per process"),
     reward: str = typer.Option("step", help="training reward: step (L(t−1) − L(t)) | pl (PlasticineLab's L(0) − L(t))"),
 ) -> None:
     """Train the SAC baseline on random training configurations; evaluate on held-out ones; resumable."""

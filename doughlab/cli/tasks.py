@@ -121,7 +121,7 @@ def ceiling(split: str = typer.Option("heldout", help="train | heldout"),
 def bench(presets: str = typer.Option("quick,paper", help="comma-separated presets"),
           config: str = typer.Option("train-062", help="configuration to time"),
           device: str = typer.Option("cpu", help="cpu | cuda"),
-          repeats: int = typer.Option(2, help="timed repetitions (best kept)"),
+          repeats: int = typer.Option(2, min=1, help="timed repetitions (best kept)"),
           compare: str = typer.Option("", help="comma-separated configurations on which to compare the "
                                       "scripted policy's flattening across the presets"),
           out: Path = typer.Option(Path("runs/bench/tasks.json"), help="JSON output")) -> None:
@@ -159,7 +159,7 @@ def render(config: str = typer.Option(..., "--config", help="canonical name (tra
                                             "'scripted' / 'noop'"),
            out: Path = typer.Option(Path("video.mp4"), "--out", help=".mp4 or .gif"),
            preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
-           fps: int = typer.Option(10), size: int = typer.Option(256, help="frame size in pixels"),
+           fps: int = typer.Option(10, min=1), size: int = typer.Option(256, min=16, help="frame size in pixels"),
            device: str = typer.Option("cpu", help="simulator device")) -> None:
     """Run an episode in the env and write it as a video (dough, target outline, roller)."""
     from doughlab.tasks.configs import ConfigError, load_config

@@ -147,3 +147,15 @@ def test_zero_workers_or_negative_videos_are_one_line_and_write_nothing(tmp_path
     _assert_one_line(_invoke(["evaluate", "--policy", "scripted", "--preset", "tiny", "--out", str(tmp_path / "e"),
                               "--videos", "-1"]), "videos must be ≥ 0, got -1")
     assert not (tmp_path / "e").exists()
+
+
+def test_counts_below_their_minimum_are_usage_errors(tmp_path):
+    """Options that count something (frames per second, repeats, threads, configurations) refuse 0 at parsing."""
+    for cmd in (["configs", "bench", "--presets", "tiny", "--out", str(tmp_path / "b.json"), "--repeats", "0"],
+                ["render", "--config", "train-000", "--preset", "tiny", "--out", str(tmp_path / "r.gif"), "--fps", "0"],
+                ["bench", "env", "--preset", "tiny", "--threads", "0"],
+                ["bench", "expert", "--preset", "tiny", "--configs", "0"]):
+        res = _invoke(cmd)
+        assert res.exit_code == 2 and "Traceback" not in res.output, (cmd, res.output)
+        assert "Invalid value" in res.output and isinstance(res.exception, SystemExit), (cmd, res.output)
+    assert not list(tmp_path.iterdir())
