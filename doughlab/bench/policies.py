@@ -99,7 +99,7 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
         raise ArgumentRangeError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
     if calls < 1 or train_steps < 1 or batch_size < 1 or threads < 1:
         raise ArgumentRangeError(f"calls, train_steps, batch_size and threads must be ≥ 1, got {calls}, {train_steps}, "
-                         f"{batch_size} and {threads}")
+                                 f"{batch_size} and {threads}")
     setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
