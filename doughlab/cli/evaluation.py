@@ -110,23 +110,28 @@ def reproduce_cmd(
 
 def compare_cmd(
     run_a: Path = typer.Argument(..., help="run directory A (the reference)"),
-    run_b: Path = typer.Argument(..., help="run directory B (the variant)"),
+    run_b: Path = typer.Argument(None, help="run directory B (the variant); without it, A's own rows are compared "
+                                 "(the study's paired differences, as in its results.md)"),
     methods: str = typer.Option(None, help="comma-separated methods (default: every method evaluated in both)"),
     json_out: Path = typer.Option(None, "--json", help="write the comparison here as JSON"),
     md_out: Path = typer.Option(None, "--md", help="write the markdown table here"),
 ) -> None:
     """Two reproduce runs side by side: per method and split, the paired difference B − A over the (seed,
-    configuration) episodes both evaluated, with a 95 % bootstrap CI, and the settings that differ."""
-    from doughlab.evaluation.compare import compare_markdown, compare_runs
+    configuration) episodes both evaluated, with a 95 % bootstrap CI and a t interval over seeds, and the settings
+    that differ. With one run: the study's own paired differences (its rows against each other)."""
+    from doughlab.evaluation.compare import compare_markdown, compare_runs, study_comparisons
     from doughlab.evaluation.context import ReproduceError
     from doughlab.io import write_json
 
     names = [m.strip() for m in methods.split(",") if m.strip()] if methods else None
     try:
-        result = compare_runs(run_a, run_b, names)
+        if run_b is None:
+            result, text = study_comparisons(run_a, names)
+        else:
+            result = compare_runs(run_a, run_b, names)
+            text = compare_markdown(result)
     except ReproduceError as e:
         _fail(str(e))
-    text = compare_markdown(result)
     if json_out is not None:
         write_json(json_out, result)
     if md_out is not None:
@@ -167,3 +172,31 @@ def convergence_cmd(
     if json_out is not None:
         write_json(json_out, conv)
     typer.echo(convergence_markdown(conv, labels) or f"{study}: no validated training run")
+
+
+def calibrate_cmd(
+    study: Path = typer.Argument(..., help="a reproduce run directory or a published study (e.g. docs/quick)"),
+    seeds: str = typer.Option("1,2,3,5,10", help="comma-separated numbers of seeds to simulate"),
+    effect: float = typer.Option(0.15, help="the true difference for the power column (normalized EMD)"),
+    sims: int = typer.Option(400, min=1, help="simulated comparisons per number of seeds and case"),
+    seed: int = typer.Option(0, help="seed of the simulation and its bootstraps"),
+    json_out: Path = typer.Option(None, "--json", help="write the measurement here as JSON"),
+    md_out: Path = typer.Option(None, "--md", help="write the markdown tables here"),
+) -> None:
+    """How often the study's CIs resolve a difference that is not there, at 1, 2, 3, 5, 10 seeds: run-to-run
+    variance from the study's own seeds, every seed pair compared as two one-seed runs, and simulated nulls and
+    power for the bootstrap and for Student's t over the seeds."""
+    from doughlab.evaluation.calibration import calibrate, calibration_markdown
+    from doughlab.io import write_json, write_text
+
+    try:
+        counts = tuple(int(s) for s in seeds.split(",") if s.strip())
+    except ValueError:
+        _fail(f"--seeds must be comma-separated whole numbers, got {seeds!r}")
+    result = calibrate(study, counts, effect, sims, seed)
+    text = calibration_markdown(result)
+    if json_out is not None:
+        write_json(json_out, result)
+    if md_out is not None:
+        write_text(md_out, text)
+    typer.echo(text)

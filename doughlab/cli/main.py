@@ -26,6 +26,7 @@ app.command("reproduce")(evaluation.reproduce_cmd)
 app.command("compare")(evaluation.compare_cmd)
 app.command("publish")(evaluation.publish_cmd)
 app.command("convergence")(evaluation.convergence_cmd)
+app.command("calibrate")(evaluation.calibrate_cmd)
 app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":

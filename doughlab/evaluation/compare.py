@@ -22,9 +22,17 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.comparisons import paired_difference
+from doughlab.evaluation.comparisons import (
+    comparisons,
+    comparisons_markdown,
+    interval_text,
+    paired_difference,
+    study_pairs,
+    verdict,
+)
 from doughlab.evaluation.context import SPLITS, ReproduceError
 from doughlab.evaluation.evaluate import load_evaluation, record_scores
+from doughlab.evaluation.methods import SEEDLESS
 from doughlab.evaluation.settings import with_defaults
 from doughlab.evaluation.stats import floored
 from doughlab.io import read_json
@@ -117,8 +125,20 @@ def compare_runs(a: str | Path, b: str | Path, methods: list[str] | None = None)
                        & {r["config"] for sd in seeds for r in da[m][split][sd]})
             rows.append({"method": m, "split": split, "a_mean": _mean(pair["A"][split], configs),
                          "b_mean": _mean(pair["B"][split], configs),
-                         **{k: d[k] for k in ("mean", "ci95", "n", "seeds", "configs", "resolved")}})
+                         **{k: d[k] for k in ("mean", "ci95", "n", "seeds", "configs", "resolved", "ci95_seeds",
+                                              "resolved_seeds")}})
     return {"a": str(a), "b": str(b), "settings_differ": settings_diff(a, b), "rows": rows}
+
+
+def study_comparisons(run: str | Path, methods: list[str] | None = None) -> tuple[dict[str, Any], str]:
+    """One run's (or published study's) own paired differences, :func:`doughlab.evaluation.comparisons.study_pairs`
+    (only pairs of ``methods`` when given), recomputed from its episode scores: ``({"study", "rows"}, markdown)``."""
+    data = load_run(run)
+    pairs = [(a, b) for a, b in study_pairs(list(data)) if methods is None or (a in methods and b in methods)]
+    if not pairs:
+        raise ReproduceError(f"{run}: no pair of the study's rows to compare among {sorted(data)}")
+    rows = comparisons(data, pairs)
+    return {"study": str(run), "rows": rows}, f"Study `{run}`: A − B.\n\n" + comparisons_markdown(rows, {})
 
 
 def compare_markdown(result: dict[str, Any]) -> str:
@@ -130,12 +150,15 @@ def compare_markdown(result: dict[str, Any]) -> str:
     else:
         lines.append("Settings that differ: " + ("; ".join(f"`{k}` {va!r} → {vb!r}" for k, (va, vb) in diff.items())
                                                  if diff else "none") + ".")
-    lines += ["", "| method | split | A | B | B − A [95 % CI] | pairs | CI excludes 0 |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "| method | split | A | B | B − A [95 % CI] | pairs | CI excludes 0 | over seeds (t) | "
+              "t excludes 0 |", "|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
-        lo, hi = r["ci95"]
-        ci = f"[{lo:+.3f}, {hi:+.3f}]" if math.isfinite(lo) else "[–]"
-        verdict = ("yes: B > A" if lo > 0 else "yes: B < A") if r["resolved"] else "no"
         lines.append(f"| {r['method']} | {r['split']} | {r['a_mean']:.3f} | {r['b_mean']:.3f} | "
-                     f"{r['mean']:+.3f} {ci} | {r['n']} | {verdict} |")
+                     f"{r['mean']:+.3f} {interval_text(r['ci95'], 3)} | {r['n']} | {verdict(r, '', 'B', 'A')} | "
+                     f"{interval_text(r.get('ci95_seeds'), 3)} | {verdict(r, '_seeds', 'B', 'A')} |")
+    seeds = min((r["seeds"] for r in result["rows"] if r["method"] not in SEEDLESS), default=0)
+    if seeds and seeds < 3:
+        lines += ["", f"With {seeds} seed(s) paired the bootstrap CI leaves out {'all' if seeds == 1 else 'most'} of "
+                  "the run-to-run spread: where nothing changed it excludes 0 far more often than 5 % of the time "
+                  "(`doughlab calibrate` measures how often on a study's own scores)."]
     return "\n".join(lines) + "\n"

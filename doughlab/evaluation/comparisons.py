@@ -7,6 +7,12 @@ bootstrap_ci`). Pairing removes the spread over configurations that both methods
 resolves differences the two rows' own CIs overlap on. A seedless row (the expert, the scripted warm start)
 is paired with every seed of the other. ``resolved`` is True where the CI excludes 0.
 
+Each row also carries ``ci95_seeds``, Student's t over the per-seed mean differences (df = seeds − 1; None with
+one seed) and ``resolved_seeds``: a training seed as the unit, so it holds however few seeds there are. With 3
+seeds the bootstrap's false-positive rate is near its nominal 5 %, with 1–2 it is not (measured:
+``doughlab calibrate``, README "How far the CIs can be trusted"); a difference both intervals resolve is the
+safer claim.
+
 The pairs (:func:`study_pairs`): the paper's ordering (IBC-Langevin > IBC-DFO > explicit BC) in each setting,
 diffusion against BC and IBC-Langevin, every learner's setting against the paper's single frame, and every
 learner against the scripted warm start it has to beat and the expert it imitates (on the training split, the
@@ -20,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.stats import bootstrap_ci, floored, score_matrix
+from doughlab.evaluation.stats import bootstrap_ci, floored, score_matrix, seed_t_interval
 
 LEARNERS = ("bc", "bc-gaussian", "ibc-dfo", "ibc-langevin", "diffusion")
 PAPER_ORDER = (("ibc-langevin", "ibc-dfo"), ("ibc-dfo", "bc"), ("ibc-langevin", "bc"))
@@ -64,8 +70,11 @@ def paired_difference(data: dict[str, Any], a: str, b: str, split: str) -> dict[
     if len(ok) == 0:
         return None
     lo, hi = bootstrap_ci(d)
+    t = seed_t_interval(d)
     return {"a": a, "b": b, "split": split, "mean": float(ok.mean()), "ci95": [lo, hi], "n": int(len(ok)),
-            "seeds": len(rows), "configs": len(configs), "resolved": bool(lo > 0 or hi < 0)}
+            "seeds": len(rows), "configs": len(configs), "resolved": bool(lo > 0 or hi < 0),
+            "ci95_seeds": None if t is None else list(t),
+            "resolved_seeds": None if t is None else bool(t[0] > 0 or t[1] < 0)}
 
 
 def comparisons(data: dict[str, Any], pairs: list[tuple[str, str]] | None = None) -> list[dict[str, Any]]:
@@ -81,21 +90,34 @@ def comparisons(data: dict[str, Any], pairs: list[tuple[str, str]] | None = None
     return out
 
 
-def verdict(row: dict[str, Any]) -> str:
-    """"yes: A > B" / "yes: A < B" where the CI excludes 0, else "no"."""
-    if not row["resolved"]:
+def verdict(row: dict[str, Any], key: str = "", a: str = "A", b: str = "B") -> str:
+    """"yes: A > B" / "yes: A < B" where the CI excludes 0, else "no"; ``key="_seeds"``: the t interval over seeds
+    ("–" where the row has none: one seed)."""
+    ci = row.get("ci95" + key)
+    if ci is None:
+        return "–"
+    if not row["resolved" + key]:
         return "no"
-    return "yes: A > B" if row["ci95"][0] > 0 else "yes: A < B"
+    return f"yes: {a} > {b}" if ci[0] > 0 else f"yes: {a} < {b}"
+
+
+def interval_text(ci: list[float] | None, digits: int = 2) -> str:
+    """``[lo, hi]`` with signs, "[–]" for a NaN interval, "–" for none."""
+    if ci is None:
+        return "–"
+    lo, hi = ci
+    return f"[{lo:+.{digits}f}, {hi:+.{digits}f}]" if math.isfinite(lo) else "[–]"
 
 
 def comparisons_markdown(rows: list[dict[str, Any]], labels: dict[str, str]) -> str:
-    """A table of the paired differences (A − B, mean [95 % CI], resolved or not)."""
+    """A table of the paired differences (A − B, mean [95 % CI], resolved or not, by the bootstrap and by the
+    t interval over seeds)."""
     if not rows:
         return ""
-    lines = ["| A − B | split | mean difference [95 % CI] | pairs | CI excludes 0 |", "|---|---|---|---|---|"]
+    lines = ["| A − B | split | mean difference [95 % CI] | pairs | CI excludes 0 | over seeds (t) | t excludes 0 |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lo, hi = r["ci95"]
-        ci = f"[{lo:+.2f}, {hi:+.2f}]" if math.isfinite(lo) else "[–]"
         lines.append(f"| {labels.get(r['a'], r['a'])} − {labels.get(r['b'], r['b'])} | {r['split']} | "
-                     f"{r['mean']:+.2f} {ci} | {r['n']} | {verdict(r)} |")
+                     f"{r['mean']:+.2f} {interval_text(r['ci95'])} | {r['n']} | {verdict(r)} | "
+                     f"{interval_text(r.get('ci95_seeds'))} | {verdict(r, '_seeds')} |")
     return "\n".join(lines) + "\n"

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.evaluation.comparisons import verdict
+from doughlab.evaluation.comparisons import interval_text, verdict
 from doughlab.evaluation.convergence import add_evaluated_scores, convergence, convergence_rows
 from doughlab.evaluation.figures import contact_sheet, heatmap, heatmap_grid, learning_curves, score_range
 from doughlab.evaluation.tables import (
@@ -137,10 +137,13 @@ def _comparisons_html(results: dict[str, Any]) -> list[str]:
         return []
     label = {m: r["label"] for m, r in results["methods"].items()}
     body = [(f"{label.get(r['a'], r['a'])} − {label.get(r['b'], r['b'])}", r["split"],
-             f"{r['mean']:+.2f} [{r['ci95'][0]:+.2f}, {r['ci95'][1]:+.2f}]", r["n"], verdict(r)) for r in rows]
+             f"{r['mean']:+.2f} {interval_text(r['ci95'])}", r["n"], verdict(r),
+             interval_text(r.get("ci95_seeds")), verdict(r, "_seeds")) for r in rows]
     return ["<h3>Paired differences</h3>", "<p>Score of A minus score of B on the same configurations and seeds; "
-            "95 % CI by the table's bootstrap.</p>",
-            _table_html(("A − B", "split", "mean [95 % CI]", "pairs", "CI excludes 0"), body)]
+            "95 % CI by the table's bootstrap, and Student's t over the per-seed mean differences (the seed as "
+            "the unit; none with one seed).</p>",
+            _table_html(("A − B", "split", "mean [95 % CI]", "pairs", "CI excludes 0", "over seeds (t)",
+                         "t excludes 0"), body)]
 
 
 def _table_html(header: tuple[str, ...], rows: list[tuple]) -> str:

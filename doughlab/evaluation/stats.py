@@ -13,6 +13,11 @@ Reported: the mean and standard deviation over all (seed, configuration) scores 
 seeds, then configurations, with replacement; 2,000 resamples, seeded), so it covers both the spread over
 configurations and over training seeds. With one seed it is the bootstrap over configurations. Also the
 standard deviation of the per-seed means (``seed_std``, 0 with one seed).
+
+:func:`seed_t_interval` is the other interval a difference is read with: Student's t over the per-seed means
+(df = seeds − 1), the training seed as the unit. With 1–2 seeds the bootstrap cannot see the run-to-run spread
+(one seed: none of it) and resolves differences that are not there; the t interval covers it at any number of
+seeds, at the price of width (``doughlab calibrate`` measures both on a study's own scores).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.stats import t as student_t
 
 N_BOOTSTRAP = 2000
 CI_LEVEL = 0.95
@@ -49,6 +55,18 @@ def bootstrap_ci(scores: np.ndarray, n_boot: int = N_BOOTSTRAP, level: float = C
     means = means[np.isfinite(means)]
     a = (1 - level) / 2
     return (float(np.quantile(means, a)), float(np.quantile(means, 1 - a)))
+
+
+def seed_t_interval(scores: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float] | None:
+    """Student-t interval of the mean of the per-seed means of a (seeds, configs) array (NaN left out of each
+    seed's mean), df = seeds − 1; None with fewer than 2 seeds that have a finite score."""
+    s = np.atleast_2d(np.asarray(scores, dtype=float))
+    means = np.array([np.nanmean(r) for r in s if np.isfinite(r).any()])
+    if len(means) < 2:
+        return None
+    half = float(student_t.ppf(0.5 + level / 2, len(means) - 1)) * float(means.std(ddof=1)) / math.sqrt(len(means))
+    centre = float(means.mean())
+    return (centre - half, centre + half)
 
 
 def aggregate(scores: np.ndarray) -> dict[str, Any]:

@@ -94,3 +94,23 @@ def test_cli_writes_json_and_markdown(tmp_path):
     assert (tmp_path / "out" / "cmp.md").read_text().startswith("A = ")
     bad = CliRunner().invoke(app, ["compare", str(a), str(tmp_path / "none")])
     assert bad.exit_code == 2 and "error: " in bad.output and "Traceback" not in bad.output
+    assert "With 1 seed(s) paired the bootstrap CI leaves out all" in res.output  # bc has one seed here
+
+
+def test_one_run_compares_its_own_rows_with_both_intervals(tmp_path):
+    """``doughlab compare RUN``: the study's pairs (IBC-Langevin − IBC-DFO, …) from its episode scores, each with the
+    bootstrap CI and the t interval over seeds."""
+    base = [0.1, 0.5, 0.3, 0.7]
+    run = _run(tmp_path / "a", {}, {
+        "ibc-langevin": {0: {"heldout": [v + 0.2 for v in base]}, 1: {"heldout": [v + 0.21 for v in base]}},
+        "ibc-dfo": {0: {"heldout": base}, 1: {"heldout": base}},
+        "sac": {0: {"heldout": base}}})
+    res = CliRunner().invoke(app, ["compare", str(run), "--json", str(tmp_path / "own.json")])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "own.json").read_text())["rows"]
+    assert [(r["a"], r["b"], r["split"]) for r in rows] == [("ibc-langevin", "ibc-dfo", "heldout")]
+    assert rows[0]["mean"] == pytest.approx(0.205) and rows[0]["resolved"] and rows[0]["resolved_seeds"]
+    row = "| ibc-langevin − ibc-dfo | heldout | +0.20 [+0.20, +0.21] | 8 | yes: A > B | [+0.14, +0.27] | yes: A > B |"
+    assert row in res.output  # t over the seed means 0.20, 0.21 (df = 1)
+    none = CliRunner().invoke(app, ["compare", str(run), "--methods", "sac"])
+    assert none.exit_code == 2 and "no pair of the study's rows" in none.output
