@@ -169,7 +169,9 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
     paired = comparisons_markdown(results.get("comparisons", []),
                                   {m: r["label"] for m, r in results["methods"].items()})
     if paired:
-        notes += ["", "Paired differences (the same configurations and seeds; 95 % CI by the same bootstrap):", "",
+        notes += ["", "Paired differences (the same configurations and seeds; 95 % CI by the same bootstrap, and "
+                  "Student's t over the per-seed differences, the seed as the unit; `doughlab calibrate` measures "
+                  "how often each resolves a difference that is not there):", "",
                   paired.rstrip("\n")]
     return "\n".join(lines + notes) + "\n"
 
