@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 
 import numpy as np
@@ -101,13 +102,15 @@ def _warm_start_demo(spec: DemoSpec) -> tuple[dict, dict]:
 def generate_demos(out: str | os.PathLike, preset: str = "quick", split: str = "train", episodes: int = 150,
                    workers: int | None = None, executor: str = "local", address: str | None = None,
                    seed: int = 0, settings: ExpertSettings | None = None, progress: bool = True,
-                   overwrite: bool = False, batch: int = 1) -> dict:
+                   overwrite: bool = False, batch: int = 1, on_result: Callable[[int, int], None] | None = None
+                   ) -> dict:
     """Generate (or resume) a demonstration store at ``out``; returns the generation summary.
 
-    ``batch``: demonstrations per executor task, optimised together in one batched simulation."""
+    ``batch``: demonstrations per executor task, optimised together in one batched simulation. ``on_result``:
+    as :func:`doughlab.data.generate.generate_episodes`'s (finished, to do) after each demonstration."""
     jobs = demo_jobs(preset, split, episodes, seed, settings)
     attrs = {"preset": get_preset(preset).name, "split": split, "seed": seed,
              "settings": asdict(jobs[0].args.settings)}
     with make_executor(executor, workers=workers, address=address) as ex:
         return generate_episodes(out, jobs, demo_episode, ex, progress=progress, attrs=attrs, overwrite=overwrite,
-                                 batch=batch, batch_fn=demo_batch if batch > 1 else None)
+                                 batch=batch, batch_fn=demo_batch if batch > 1 else None, on_result=on_result)

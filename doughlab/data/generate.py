@@ -137,6 +137,7 @@ def generate_episodes(
     attrs: dict[str, Any] | None = None,
     batch: int = 1,
     batch_fn: Callable[[list[Job]], list[EpisodeResult]] | None = None,
+    on_result: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Generate the episodes of ``jobs`` not yet in the store at ``store_path``; return a summary.
 
@@ -149,6 +150,9 @@ def generate_episodes(
     ``overwrite``: start a fresh store instead of resuming. ``attrs``: store-level attributes to record.
     ``batch``, ``batch_fn``: run B jobs per executor task through ``batch_fn(jobs)`` (B results, in order);
     ``episode_fn`` is then unused except with ``batch=1`` or no ``batch_fn``.
+    ``on_result(finished, todo)``: called once before the first job (finished = 0) and after each job's outcome
+    (stored or failed), ``todo`` being the jobs this call runs (the store's episodes are skipped), e.g. to
+    mirror the progress elsewhere.
 
     Summary keys: ``store, jobs, skipped, written, failed`` (key -> message), ``episodes, steps,
     expert_score_mean`` (whole store), ``wall_s``.
@@ -209,10 +213,14 @@ def generate_episodes(
 
         own = executor is None
         ex = executor if executor is not None else make_executor("local", workers=1)
+        if on_result is not None:
+            on_result(0, len(todo))
         try:
-            for pos, outcome in _outcomes(ex, todo, episode_fn, batch_fn, int(batch)):
+            for finished, (pos, outcome) in enumerate(_outcomes(ex, todo, episode_fn, batch_fn, int(batch)), 1):
                 ok, out, _ = outcome
                 bar.update(1)
+                if on_result is not None:
+                    on_result(finished, len(todo))
                 if not ok:
                     failed[todo[pos].key] = out[0]
                     if on_error == "raise":

@@ -37,15 +37,20 @@ class Progress:
         """Start stage ``name`` with ``total`` units of work (a bar is shown when total > 0)."""
         self.close_bar()
         self.stage_index += 1
-        self.stage_name, self._done, self._total = name, 0, total or 0
+        self.stage_name, self._done, self._total = name, 0, 0
         self._stage_t0 = time.perf_counter()
         el = time.perf_counter() - self.t0
         self.log(f"[{self.stage_index}/{self.n_stages}] {name}  (elapsed {fmt_s(el)})")
-        if self.enabled and total:
+        self.set_total(total or 0, unit)
+
+    def set_total(self, total: int, unit: str = "it") -> None:
+        """The current stage's units of work, once known (the bar starts then; the count so far is kept)."""
+        self._total = total
+        if self.enabled and total and self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=f"  {name}", unit=unit, file=self.stream, dynamic_ncols=True,
-                            leave=False)
+            self.bar = tqdm(total=total, initial=self._done, desc=f"  {self.stage_name}", unit=unit,
+                            file=self.stream, dynamic_ncols=True, leave=False)
         self._write()
 
     def advance(self, n: int = 1, postfix: str | None = None) -> None:

@@ -118,6 +118,28 @@ def test_rerun_of_a_finished_store_writes_nothing(tmp_path: Path, reference_stor
     assert_same_store(path, reference_store)
 
 
+def test_on_result_counts_the_jobs_this_call_runs(tmp_path: Path) -> None:
+    """``on_result(finished, todo)``: once before the first job, then after each; stored episodes are not counted,
+    and the reproduce progress mirror (``progress.json``) follows it during the demonstrations."""
+    from doughlab.evaluation.progress import Progress
+
+    path = tmp_path / "demos"
+    generate_episodes(path, synthetic_jobs(2), synthetic_episode, progress=False)
+    prog = Progress(tmp_path, 1, enabled=False)
+    prog.stage("demos")
+    calls, mirrored = [], []
+
+    def on_result(finished: int, todo: int) -> None:
+        calls.append((finished, todo))
+        prog.set_total(todo) if finished == 0 else prog.advance()
+        mirrored.append(json.loads((tmp_path / "progress.json").read_text()))
+
+    generate_episodes(path, synthetic_jobs(5), synthetic_episode, progress=False, on_result=on_result)
+    assert calls == [(0, 3), (1, 3), (2, 3), (3, 3)]
+    assert [(m["done"], m["total"]) for m in mirrored] == [(0, 3), (1, 3), (2, 3), (3, 3)]
+    assert mirrored[-1]["stage"] == "demos" and mirrored[1]["eta_s"] is not None
+
+
 def test_rerun_with_other_settings_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "demos"
     generate_episodes(path, synthetic_jobs(3), synthetic_episode, progress=False)

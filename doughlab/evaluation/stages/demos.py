@@ -21,9 +21,16 @@ def run(ctx: RunContext) -> dict[str, Any]:
             if st.n_episodes >= s.demo_episodes:
                 ctx.progress.log(f"    {st.n_episodes} demonstrations already in {store_path}: skipped")
                 return st.summary()
+
+    def on_result(finished: int, todo: int) -> None:  # mirrors the demonstrations done into progress.json
+        if finished == 0:
+            ctx.progress.set_total(todo, "demo")
+        else:
+            ctx.progress.advance()
+
     summary = generate_demos(store_path, preset=s.preset, split="train", episodes=s.demo_episodes,
                              workers=s.workers, executor=ctx.executor, address=ctx.address, seed=0,
-                             settings=s.expert_settings(), progress=ctx.progress.enabled, batch=s.demo_batch)
+                             settings=s.expert_settings(), progress=False, batch=s.demo_batch, on_result=on_result)
     if summary.get("failed"):
         raise ReproduceError(f"demonstrations failed: {summary['failed']}")
     with DemoStore(store_path, mode="r") as st:
