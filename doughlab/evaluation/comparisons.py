@@ -8,10 +8,10 @@ resolves differences the two rows' own CIs overlap on. A seedless row (the exper
 is paired with every seed of the other. ``resolved`` is True where the CI excludes 0.
 
 Each row also carries ``ci95_seeds``, Student's t over the per-seed mean differences (df = seeds − 1; None with
-one seed) and ``resolved_seeds``: a training seed as the unit, so it holds however few seeds there are. With 3
-seeds the bootstrap's false-positive rate is near its nominal 5 %, with 1–2 it is not (measured:
-``doughlab calibrate``, README "How far the CIs can be trusted"); a difference both intervals resolve is the
-safer claim.
+one seed) and ``resolved_seeds``: a training seed as the unit, so it holds however few seeds there are. At
+``quick`` the bootstrap's false-positive rate was measured at 0.08–0.12 with 3 seeds and 0.10–0.44 with 1–2,
+against its nominal 0.05 (``doughlab calibrate``, README "How far the CIs can be trusted"); a difference both
+intervals resolve is the safer claim.
 
 The pairs (:func:`study_pairs`): the paper's ordering (IBC-Langevin > IBC-DFO > explicit BC) in each setting,
 diffusion against BC and IBC-Langevin, every learner's setting against the paper's single frame, and every
