@@ -8,6 +8,10 @@ executed action is the per-inference latency / K (``latency_ms_per_action``; the
 Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100), with the
 PointNet++ grouping stored beside each observation as training does (``train_samples_per_s``) and recomputed in
 every batch (``train_samples_per_s_online``).
+Roofline (:mod:`doughlab.bench.roofline`): ``train_gflop_per_sample`` (loss + backward, counted op by op) and
+``predict_gflop`` (one call) against ``matmul_peak_gflops`` (a large float32 matmul on the same threads) give
+``train_roofline_samples_per_s`` and ``latency_roofline_ms``, the fastest the same arithmetic could run here, and
+``train_peak_fraction``, the share of that rate the step reaches.
 Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
 
@@ -21,6 +25,7 @@ from typing import Any
 import torch
 
 from doughlab.bench.results import write_result  # noqa: F401  (the CLI writes through it)
+from doughlab.bench.roofline import count_flops, matmul_peak_gflops
 from doughlab.errors import ArgumentRangeError
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
@@ -65,6 +70,23 @@ def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> tuple[list[
     return times, cpu
 
 
+def _flops(policy, data: ArrayDataset, batch_size: int) -> tuple[float, float]:
+    """GFLOP of one training sample (loss + backward at ``batch_size``, stored grouping) and of one ``predict``."""
+    gen = torch.Generator().manual_seed(0)
+    obs, act = data.take(torch.arange(batch_size) % len(data))
+    policy.train()
+
+    def step() -> None:
+        loss, _ = policy.loss(obs, act, generator=gen)
+        loss.backward()
+
+    train = count_flops(step) / batch_size
+    policy.zero_grad(set_to_none=True)
+    one = {k: v[:1].numpy() for k, v in data.obs.items() if k in ("points", "goal", "tool")}
+    predict = count_flops(lambda: policy.predict(one, generator=gen))
+    return train / 1e9, predict / 1e9
+
+
 def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
@@ -106,8 +128,9 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
     data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal, chunk=chunk)
     out: dict[str, Any] = {"preset": preset, "encoder": encoder, "n_points": n_points, "n_goal": n_goal,
                            "obs_per_call": 1, "chunk": chunk, "execute": execute, "threads": threads,
-                           "torch": torch.__version__,
-                           "machine": platform.processor() or platform.machine(), "methods": {}}
+                           "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+                           "matmul_peak_gflops": matmul_peak_gflops(), "methods": {}}
+    peak = out["matmul_peak_gflops"]
     for kind in kinds:
         policy = build_policy(kind, data, preset=preset, encoder=encoder, setting=setting)
         ms, cpu = _latency(policy, data, calls, warmup)
@@ -125,6 +148,10 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
         row["meets_train_target"] = (None if kind not in TARGET_SAMPLES_PER_S
                                      else row["train_samples_per_s"] >= TARGET_SAMPLES_PER_S[kind])
         row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps)
+        row["train_gflop_per_sample"], row["predict_gflop"] = _flops(policy, with_groupings(policy, data), batch_size)
+        row["train_roofline_samples_per_s"] = peak / row["train_gflop_per_sample"]
+        row["train_peak_fraction"] = row["train_samples_per_s"] / row["train_roofline_samples_per_s"]
+        row["latency_roofline_ms"] = 1e3 * row["predict_gflop"] / peak / execute
         row["train_batch_size"] = batch_size
         row["parameters"] = sum(p.numel() for p in policy.parameters())
         out["methods"][kind] = row

@@ -80,6 +80,8 @@ def reproduce_cmd(
                                                      "seed on 2 cores after about 40 min of demonstrations) | "
                                                      "paper (GPUs / a cluster)"),
     seeds: int = typer.Option(1, help="training seeds per learned method"),
+    first_seed: int = typer.Option(0, help="the first training seed (seeds FIRST … FIRST+SEEDS−1): more seeds of a "
+                                           "study run elsewhere, joined by `doughlab merge`"),
     out: Path = typer.Option(None, help="run directory (default runs/reproduce-PRESET); rerun to resume"),
     workers: int = typer.Option(None, help="parallel worker processes (default: the preset's)"),
     executor: str = typer.Option("local", help="local | ray"),
@@ -99,7 +101,7 @@ def reproduce_cmd(
     out = out or Path(f"runs/reproduce-{preset.value}")
     try:
         results = reproduce(out, preset=preset.value, seeds=seeds, overrides=overrides, executor=executor,
-                            address=address, progress=not quiet,
+                            address=address, progress=not quiet, first_seed=first_seed,
                             stages=[s.strip() for s in stages.split(",") if s.strip()])
     except (ReproduceError, ValueError) as e:
         _fail(str(e))
@@ -157,6 +159,25 @@ def publish_cmd(
     typer.echo(f"copied {len(manifest['files'])} files from {run} to {dest} ({dest / MANIFEST})")
     if manifest["kept"]:
         typer.echo(f"kept from before (not in this run): {', '.join(manifest['kept'])}")
+
+
+def merge_cmd(
+    parts: list[Path] = typer.Argument(..., help="two or more reproduce run directories or published studies of one "
+                                       "study, each with other training seeds (reproduce --first-seed)"),
+    out: Path = typer.Option(..., "--out", help="where the merged study goes (not one of the parts)"),
+) -> None:
+    """Join parts of one study that ran different training seeds (on other machines or in other sittings) into one
+    table: results.json|md|csv, per-episode scores, training logs, heatmaps and report.html over all their seeds."""
+    from doughlab.evaluation.context import ReproduceError
+    from doughlab.evaluation.merge import merge_studies
+
+    try:
+        results = merge_studies(parts, out)
+    except ReproduceError as e:
+        _fail(str(e))
+    seeds = sorted({s for r in results["methods"].values() for s in r["seeds"]})
+    typer.echo((out / "results.md").read_text())
+    typer.echo(f"merged {len(parts)} parts, seeds {', '.join(map(str, seeds))} → {out}")
 
 
 def convergence_cmd(

@@ -33,16 +33,15 @@ from doughlab.evaluation.tables import (
 )
 from doughlab.io import copy_file, write_json, write_text
 
-__all__ = ["build_results", "report_html", "table_rows", "write_all", "write_figures"]
+__all__ = ["build_results", "report_html", "table_rows", "write_all", "write_figures", "write_heatmaps", "write_tables"]
 
 
 def _all_records(data: dict[str, Any], m: str) -> list[dict]:
     return [r for split in ("heldout", "train") for recs in data[m][split].values() for r in recs]
 
 
-def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], preset: str,
-                  contact_configs: int) -> dict[str, Any]:
-    """Heatmaps, contact sheet and rollout videos; returns their relative paths."""
+def write_heatmaps(out: Path, data: dict[str, Any], results: dict[str, Any], preset: str) -> dict[str, Any]:
+    """Every method's heatmap, one colour scale for all (needs the scores only); returns their relative paths."""
     present = [m for m in results["methods"] if m in data]
     LABELS = {m: results["methods"][m]["label"] for m in present}
     arts: dict[str, Any] = {"heatmaps": {}, "rollouts": {}}
@@ -58,6 +57,16 @@ def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], pres
     heatmap_grid({m: _all_records(data, m) for m in present}, out / "heatmap_all.png",
                  titles={m: LABELS[m] for m in present})
     arts["heatmap_all"] = "heatmap_all.png"
+    return arts
+
+
+def write_figures(out: Path, data: dict[str, Any], results: dict[str, Any], preset: str,
+                  contact_configs: int) -> dict[str, Any]:
+    """Heatmaps, contact sheet and rollout videos (these two need the evaluations' files); returns their
+    relative paths."""
+    arts = write_heatmaps(out, data, results, preset)
+    present = [m for m in results["methods"] if m in data]
+    LABELS = {m: results["methods"][m]["label"] for m in present}
     # contact sheet: seed 0 (first seed) of each method on the first held-out configurations
     rows = []
     for m in present:
@@ -91,7 +100,13 @@ def write_all(out: Path, results: dict[str, Any], data: dict[str, Any], meta: di
     collected ``data``, the ``results`` and the run's metadata ``meta`` (settings, seeds, ``sac_steps``,
     machine, timings, ...)."""
     s = meta["settings"]
-    arts = write_figures(out, data, results, s["preset"], s["contact_configs"])
+    write_tables(out, results, data, meta, write_figures(out, data, results, s["preset"], s["contact_configs"]))
+
+
+def write_tables(out: Path, results: dict[str, Any], data: dict[str, Any], meta: dict[str, Any],
+                 arts: dict[str, Any]) -> None:
+    """The learning curves, ``results.json|csv|md``, ``per_config_scores.json``, ``run.json`` and
+    ``report.html`` (with the figures ``arts`` already written)."""
     curves = meta.get("learning_curves") or {}
     scores = per_config_scores(data, list(results["methods"]))
     conv = convergence(curves)

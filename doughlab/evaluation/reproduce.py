@@ -115,18 +115,20 @@ class StageClock:
 
 
 def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides: dict[str, Any] | None = None,
-              executor: str = "local", address: str | None = None, progress: bool = True,
+              executor: str = "local", address: str | None = None, progress: bool = True, first_seed: int = 0,
               stages: Sequence[str] = tuple(STAGES),
               on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run (or resume) the whole study into ``out``; returns the results (as in ``results.json`` plus
     confidence intervals and per-seed numbers under ``"methods"``).
 
-    seeds: training seeds 0..seeds−1 of every learned method; overrides: :class:`ReproduceSettings` fields;
+    seeds: training seeds first_seed … first_seed+seeds−1 of every learned method (a later ``first_seed`` runs
+    more seeds of the same study elsewhere; ``doughlab merge`` joins the parts);
+    overrides: :class:`ReproduceSettings` fields;
     executor/address: ``local`` processes or ``ray`` (see :func:`doughlab.parallel.make_executor`);
     stages: run only some stages of :data:`STAGES` (later ones need the earlier ones' artifacts).
     """
-    if seeds < 1:
-        raise SettingsError(f"seeds must be ≥ 1, got {seeds}")
+    if seeds < 1 or first_seed < 0:
+        raise SettingsError(f"need seeds ≥ 1 and first_seed ≥ 0, got seeds={seeds}, first_seed={first_seed}")
     unknown = [name for name in stages if name not in STAGES]
     if unknown:
         raise UnknownNameError(f"unknown stage {unknown[0]!r}; stages are {', '.join(STAGES)}")
@@ -136,11 +138,13 @@ def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides:
     _check_settings(out, settings)
     timings = read_json(out / "timings.json", default={"runs": []})
     timings["runs"].append({"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}, "total_s": 0.0,
-                            "seeds": seeds, "workers": settings.workers, "executor": executor})
+                            "seeds": seeds, "first_seed": first_seed, "workers": settings.workers,
+                            "executor": executor})
     prog = Progress(out, n_stages=len(stages), enabled=progress)
-    ctx = RunContext(out=out, settings=settings, seeds=list(range(seeds)), executor=executor, address=address,
-                     progress=prog, timings=timings)
-    prog.log(f"doughlab reproduce: preset {preset}, {seeds} seed(s), {settings.workers} worker(s) → {out}")
+    ctx = RunContext(out=out, settings=settings, seeds=list(range(first_seed, first_seed + seeds)), executor=executor,
+                     address=address, progress=prog, timings=timings)
+    prog.log(f"doughlab reproduce: preset {preset}, seeds {ctx.seeds[0]}–{ctx.seeds[-1]}, {settings.workers} "
+             f"worker(s) → {out}")
     outputs: dict[str, Any] = {}
     try:
         for name in stages:

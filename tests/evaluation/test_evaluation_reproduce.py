@@ -237,3 +237,31 @@ def test_publish_copies_the_small_outputs_with_their_hashes(run_dir, tmp_path):
     assert r.exit_code == 2 and "has not finished its report" in r.output and not (tmp_path / "x").exists()
     r = CliRunner().invoke(app, ["publish", str(tmp_path), str(tmp_path / "x")])
     assert r.exit_code == 2 and "not a reproduce run" in r.output
+
+
+@pytest.mark.slow
+def test_a_later_seed_run_elsewhere_merges_into_the_study(run_dir, tmp_path):
+    """``--first-seed 1`` on a copy of the demonstrations trains and evaluates seed 1 only; ``merge`` joins it with
+    the study's seed 0 and reproduces both parts' own numbers."""
+    import shutil
+
+    from doughlab.evaluation.merge import merge_studies
+
+    out, part = run_dir["out"], tmp_path / "seed1"
+    shutil.copytree(out / "demos", part / "demos")
+    shutil.copy(out / "settings.json", part / "settings.json")
+    r = subprocess.run(_cmd(part) + ["--first-seed", "1"], capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert {p.name for p in (part / "train" / "bc").iterdir()} == {"seed1"}
+    one = json.loads((part / "results.json").read_text())
+    assert one["bc"]["seeds"] == [1] and one["expert"]["seeds"] == [0]
+    merged = merge_studies([out, part], tmp_path / "merged")
+    zero = json.loads((out / "results.json").read_text())
+    for m in ("bc", "ibc-dfo", "ibc-langevin"):
+        row = merged["methods"][m]
+        assert row["seeds"] == [0, 1], m
+        assert row["per_seed"]["0"] == zero[m]["per_seed"]["0"] and row["per_seed"]["1"] == one[m]["per_seed"]["1"]
+        assert row["heldout_mean"] == pytest.approx(np.mean([zero[m]["per_seed"]["0"]["heldout_mean"],
+                                                             one[m]["per_seed"]["1"]["heldout_mean"]]))
+    drift = json.loads((tmp_path / "merged" / "run.json").read_text())["seedless_max_abs_diff"]
+    assert set(drift) == {"expert", "scripted"} and max(drift.values()) < 1e-6  # the same episodes again

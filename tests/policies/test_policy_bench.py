@@ -33,3 +33,31 @@ def test_bad_bench_sizes_are_one_error_line(args, message):
 
     res = CliRunner().invoke(app, ["bench", "policies", "--preset", "tiny", "--kinds", "bc", *args])
     assert res.exit_code == 2 and "error: " in res.output and message in res.output and "Traceback" not in res.output
+
+
+def test_flops_are_counted_through_backward_and_autograd_grad():
+    import torch
+
+    from doughlab.bench.roofline import count_flops, matmul_peak_gflops
+
+    B, i, o = 5, 7, 11
+    lin = torch.nn.Linear(i, o)
+    x = torch.randn(B, i, requires_grad=True)
+    assert count_flops(lambda: lin(x)) == 2 * B * i * o
+    assert count_flops(lambda: lin(x).sum().backward()) == 3 * 2 * B * i * o  # forward, ∂x, ∂W
+    # a Langevin step's gradient: ∂E/∂x only, inside torch.autograd.grad (FlopCounterMode refuses this)
+    assert count_flops(lambda: torch.autograd.grad(lin(x).sum(), x)) == 2 * 2 * B * i * o
+    assert 1.0 < matmul_peak_gflops(n=256, repeats=2) < 1e5
+
+
+def test_the_roofline_bounds_the_measured_rate():
+    res = run_policies_bench("tiny", "pointnet", ("bc", "ibc-dfo"), n_points=64, n_goal=32, calls=3, warmup=1,
+                             train_steps=1, batch_size=8)
+    peak = res["matmul_peak_gflops"]
+    for kind, row in res["methods"].items():
+        assert row["train_roofline_samples_per_s"] == pytest.approx(peak / row["train_gflop_per_sample"]), kind
+        assert row["train_peak_fraction"] == pytest.approx(row["train_samples_per_s"]
+                                                           / row["train_roofline_samples_per_s"])
+        assert 0 < row["latency_roofline_ms"] <= row["latency_ms_per_action"], kind
+    # DFO scores 1 + N negatives per sample through the energy MLP: far more arithmetic than BC's one action
+    assert res["methods"]["ibc-dfo"]["train_gflop_per_sample"] > 2 * res["methods"]["bc"]["train_gflop_per_sample"]
