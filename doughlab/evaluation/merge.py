@@ -8,7 +8,8 @@ steps, configurations, the expert's score). A learned method's seeds must not re
 methods that do not depend on a seed (expert, scripted warm start) are taken from the first part, and how far
 the others' scores are from it is recorded (``seedless_max_abs_diff``; 0 when the parts replicate).
 
-Written into ``dest``: ``results.json|md|csv``, ``per_config_scores.json``, ``run.json`` (the parts' timings
+Written into ``dest``: ``settings.json`` (so ``doughlab publish`` copies a merged study like a run),
+``results.json|md|csv``, ``per_config_scores.json``, ``run.json`` (the parts' timings
 one after the other, their training summaries joined, ``merged_from``), ``training_logs.json`` with
 ``learning_curves.png``, the heatmaps and ``report.html``. The contact sheet and the rollout videos need the
 evaluations' files and stay with the parts.
@@ -26,7 +27,7 @@ from doughlab.evaluation.context import SPLITS, ReproduceError
 from doughlab.evaluation.methods import SEEDLESS
 from doughlab.evaluation.report import build_results, write_heatmaps, write_tables
 from doughlab.evaluation.settings import EXECUTION_FIELDS
-from doughlab.io import read_json
+from doughlab.io import read_json, write_json
 
 DEMO_KEYS = ("episodes", "steps", "configs")
 """``run.json["demos"]`` fields that must be equal across the parts (and the expert's score within 1e-6)."""
@@ -164,5 +165,6 @@ def merge_studies(sources: Sequence[str | Path], dest: str | Path) -> dict[str, 
     _fill_inference_ms(results, parts)
     meta = _merged_meta(parts, seeds, drift)
     dest.mkdir(parents=True, exist_ok=True)
+    write_json(dest / "settings.json", {"settings": meta["settings"]})  # as a run's: `publish` and `compare` read it
     write_tables(dest, results, data, meta, write_heatmaps(dest, data, results, meta["settings"]["preset"]))
     return results

@@ -88,6 +88,10 @@ def test_two_parts_give_the_table_of_the_whole(tmp_path, whole):
     assert "3 training seed(s)" in (out / "results.md").read_text()
     for name in ("heatmap.png", "heatmap_all.png", "learning_curves.png", "report.html", "results.csv"):
         assert (out / name).stat().st_size > 0, name
+    from doughlab.evaluation.publish import publish
+
+    manifest = publish(out, tmp_path / "docs")  # a merged study publishes like a run
+    assert manifest["study"]["seeds"] == 3 and "contact_sheet.png" not in manifest["files"]
 
 
 def test_a_seedless_method_that_differs_between_the_parts_is_measured(tmp_path, whole):
