@@ -143,8 +143,8 @@ def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides:
     prog = Progress(out, n_stages=len(stages), enabled=progress)
     ctx = RunContext(out=out, settings=settings, seeds=list(range(first_seed, first_seed + seeds)), executor=executor,
                      address=address, progress=prog, timings=timings)
-    prog.log(f"doughlab reproduce: preset {preset}, seeds {ctx.seeds[0]}–{ctx.seeds[-1]}, {settings.workers} "
-             f"worker(s) → {out}")
+    which = f"seed {first_seed}" if seeds == 1 else f"seeds {first_seed}–{first_seed + seeds - 1}"
+    prog.log(f"doughlab reproduce: preset {preset}, {which}, {settings.workers} worker(s) → {out}")
     outputs: dict[str, Any] = {}
     try:
         for name in stages:
