@@ -77,7 +77,8 @@ def _with_config_fields(records: list[dict]) -> list[dict]:
 def _max_abs_diff(a: dict[int, list[dict]], b: dict[int, list[dict]]) -> float:
     sa = {r["config"]: r.get("score") for recs in a.values() for r in recs}
     diffs = [abs(r["score"] - sa[r["config"]]) for recs in b.values() for r in recs
-             if r.get("score") is not None and sa.get(r["config"]) is not None]
+             if r.get("score") is not None and sa.get(r["config"]) is not None
+             and math.isfinite(r["score"]) and math.isfinite(sa[r["config"]])]
     return max(diffs, default=0.0)
 
 
