@@ -143,12 +143,13 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
         if kind == "diffusion":
             row["denoiser"] = policy.denoiser_kind
         row["meets_target"] = None if row["target_ms"] is None else row["latency_ms_per_action"] <= row["target_ms"]
-        row["train_samples_per_s"] = _throughput(policy, with_groupings(policy, data), batch_size, train_steps)
+        grouped = with_groupings(policy, data)
+        row["train_samples_per_s"] = _throughput(policy, grouped, batch_size, train_steps)
         row["train_target_samples_per_s"] = TARGET_SAMPLES_PER_S.get(kind)
         row["meets_train_target"] = (None if kind not in TARGET_SAMPLES_PER_S
                                      else row["train_samples_per_s"] >= TARGET_SAMPLES_PER_S[kind])
         row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps)
-        row["train_gflop_per_sample"], row["predict_gflop"] = _flops(policy, with_groupings(policy, data), batch_size)
+        row["train_gflop_per_sample"], row["predict_gflop"] = _flops(policy, grouped, batch_size)
         row["train_roofline_samples_per_s"] = peak / row["train_gflop_per_sample"]
         row["train_peak_fraction"] = row["train_samples_per_s"] / row["train_roofline_samples_per_s"]
         row["latency_roofline_ms"] = 1e3 * row["predict_gflop"] / peak / execute

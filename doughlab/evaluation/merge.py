@@ -26,7 +26,7 @@ from doughlab.evaluation.compare import load_run
 from doughlab.evaluation.context import SPLITS, ReproduceError
 from doughlab.evaluation.methods import SEEDLESS
 from doughlab.evaluation.report import build_results, write_heatmaps, write_tables
-from doughlab.evaluation.settings import EXECUTION_FIELDS
+from doughlab.evaluation.settings import EXECUTION_FIELDS, with_defaults
 from doughlab.io import read_json, write_json
 
 DEMO_KEYS = ("episodes", "steps", "configs")
@@ -38,13 +38,15 @@ def _part(path: Path) -> dict[str, Any]:
     if not isinstance(run, dict) or "settings" not in run or "methods" not in run:
         raise ReproduceError(f"{path}: no run.json with settings and methods (write the run's report first: "
                              "`doughlab reproduce --stages report`)")
-    return {"path": path, "run": run, "data": load_run(path), "curves": read_json(path / "training_logs.json") or {}}
+    return {"path": path, "run": run, "data": load_run(path), "results": read_json(path / "results.json") or {},
+            "curves": read_json(path / "training_logs.json") or {}}
 
 
 def _check_same_study(first: dict[str, Any], other: dict[str, Any]) -> None:
     a, b = first["run"], other["run"]
-    sa = {k: v for k, v in a["settings"].items() if k not in EXECUTION_FIELDS}
-    sb = {k: v for k, v in b["settings"].items() if k not in EXECUTION_FIELDS}
+    # a setting a part predates: its default (as `reproduce` and `compare` read recorded settings)
+    sa = {k: v for k, v in with_defaults(a["settings"]).items() if k not in EXECUTION_FIELDS}
+    sb = {k: v for k, v in with_defaults(b["settings"]).items() if k not in EXECUTION_FIELDS}
     diff = sorted(k for k in set(sa) | set(sb) if sa.get(k) != sb.get(k))
     if diff:
         what = ", ".join(f"{k}: {sa.get(k)!r} vs {sb.get(k)!r}" for k in diff)
@@ -136,8 +138,7 @@ def _fill_inference_ms(results: dict[str, Any], parts: Sequence[dict[str, Any]])
             continue
         vals = []
         for p in parts:
-            src = read_json(p["path"] / "results.json") or {}
-            r = src.get(m) or (p["run"].get("baselines") or {}).get(m) or {}
+            r = p["results"].get(m) or (p["run"].get("baselines") or {}).get(m) or {}
             if r.get("inference_ms_per_step") is not None:
                 vals.append((r["inference_ms_per_step"], len(r.get("seeds") or [0])))
         if vals:
