@@ -63,11 +63,16 @@ def train_cmd(
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
     cache_grouping: bool = typer.Option(True, "--cache-grouping/--no-cache-grouping",
                                         help="compute each training observation's PointNet++ grouping once"),
+    policy_set: list[str] = typer.Option(None, "--policy-set",
+                                         help="set a field of the policy's config, dotted for nested ones: "
+                                              "--policy-set noise_draws=8 (diffusion) or "
+                                              "--policy-set dfo.n_samples=4096; repeatable"),
 ) -> None:
     """Train a policy on a demonstration store; keeps the best checkpoint by closed-loop validation score."""
     import torch
 
     from doughlab.policies.data import train_from_store
+    from doughlab.policies.overrides import parse_overrides
     from doughlab.policies.setting import SettingError, get_setting
     from doughlab.policies.train import TrainConfig, TrainDataError
 
@@ -83,7 +88,7 @@ def train_cmd(
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,
-                              val_rollouts=val_rollouts)
+                              val_rollouts=val_rollouts, config_overrides=parse_overrides(policy_set or []))
     best = log.get("best") or {}
     Console().print(f"[bold]{kind.value}[/] ({chosen.name}): {log['n_train']} training / {log['n_val']} validation "
                     f"samples; best step {best.get('step')} ({log.get('val_metric')} {best.get('metric')}); "
@@ -109,6 +114,8 @@ def toy_cmd(
                                                            "linspace (the last two end at t = 0)"),
     diffusion_modes: str = typer.Option("", help="diffusion: also predict with the same weights and the mode of N "
                                                   "draws for each comma-separated N (rows diffusion@mode<N>)"),
+    diffusion_noise_draws: int = typer.Option(1, help="diffusion: noised copies of each training sample per step, "
+                                                      "each its own noise and timestep (1: Chi et al.)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
@@ -122,7 +129,7 @@ def toy_cmd(
         s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
                         langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
                         diffusion_samples=diffusion_samples, diffusion_spacing=diffusion_spacing,
-                        diffusion_modes=_draw_counts(diffusion_modes))
+                        diffusion_modes=_draw_counts(diffusion_modes), diffusion_noise_draws=diffusion_noise_draws)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     study = run_study(task.value, s)

@@ -53,7 +53,10 @@ class ReproduceSettings:
     evaluation episodes stepped together in one batched simulator (1: one at a time); methods: what to run
     (names of :data:`doughlab.evaluation.methods.REGISTRY`); eval_checkpoint: which checkpoint of an imitation
     learner is evaluated, ``best`` (chosen by the validation score) or ``last`` (the weights at the end of
-    training: the budget's end or the plateau stop), the ablation that asks what the checkpoint choice is worth.
+    training: the budget's end or the plateau stop), the ablation that asks what the checkpoint choice is worth;
+    policy_set: policy config overrides, each ``KIND:key=value`` (``diffusion:noise_draws=8``; a dotted key for a
+    nested config, ``ibc-dfo:dfo.n_samples=4096``; the value as JSON, without commas), applied to every row of that
+    policy kind in both settings (the ablation of one hyper-parameter; :func:`doughlab.policies.base.override_config`).
     """
 
     preset: str
@@ -81,6 +84,7 @@ class ReproduceSettings:
     encoder: str = "pointnet2"
     methods: tuple[str, ...] = tuple(REGISTRY)
     eval_checkpoint: str = "best"
+    policy_set: tuple[str, ...] = ()
 
     def validate(self) -> ReproduceSettings:
         get_preset(self.preset)
@@ -111,7 +115,32 @@ class ReproduceSettings:
         for name, ok, why in checks:
             if not ok:
                 raise SettingsError(f"reproduce setting {name} = {getattr(self, name)!r}: {why}")
+        if self.policy_set:
+            self.policy_overrides()
         return self
+
+    def policy_overrides(self) -> dict[str, dict[str, Any]]:
+        """``policy_set`` as ``{kind: {key: value}}``, each checked against that kind's config at this preset
+        (:class:`SettingsError` naming the entry: a malformed one, an unknown kind or field, a rejected value)."""
+        from doughlab.errors import DoughlabError
+        from doughlab.policies.base import override_config
+        from doughlab.policies.overrides import parse_overrides
+        from doughlab.policies.presets import KINDS, default_config
+
+        out: dict[str, dict[str, Any]] = {}
+        for entry in self.policy_set:
+            kind, sep, item = entry.partition(":")
+            try:
+                if not sep or kind not in KINDS:
+                    raise SettingsError(f"an entry is KIND:key=value with KIND one of {list(KINDS)}")
+                change = parse_overrides([item])
+                if any(k == "setting" or k.startswith("setting.") for k in change):
+                    raise SettingsError("the setting is the reproduce setting `setting`, not a policy_set key")
+                override_config(default_config(kind, self.preset, self.encoder), change, kind)
+            except (DoughlabError, ValueError) as e:
+                raise SettingsError(f"reproduce setting policy_set entry {entry!r}: {e}") from None
+            out.setdefault(kind, {}).update(change)
+        return out
 
     def expert_settings(self):
         """The expert's :class:`doughlab.expert.ExpertSettings` at this preset with the overrides."""

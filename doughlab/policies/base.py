@@ -132,6 +132,19 @@ def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     return cls(**kwargs)
 
 
+def override_config(config: Any, overrides: dict[str, Any] | None, kind: str = "policy") -> Any:
+    """A copy of the config dataclass ``config`` with the dotted ``overrides`` set (``{"noise_draws": 8,
+    "dfo.n_samples": 4096}``, :func:`doughlab.policies.overrides.apply_overrides`). An unknown key, or a value the
+    config rejects on construction, raises :class:`OverrideError` with one line."""
+    if not overrides:
+        return config
+    changed = apply_overrides(dataclasses.asdict(config), overrides, type(config), kind)
+    try:
+        return config_from_dict(type(config), changed)
+    except (TypeError, ValueError) as e:
+        raise OverrideError(f"{kind} overrides {overrides} rejected: {e}") from e
+
+
 def _to_tuple(value: Any) -> Any:
     return tuple(_to_tuple(v) for v in value) if isinstance(value, list) else value
 

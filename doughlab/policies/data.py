@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from doughlab.policies.base import CheckpointError, Policy, load_policy, read_checkpoint_meta
+from doughlab.policies.base import CheckpointError, Policy, load_policy, override_config, read_checkpoint_meta
+from doughlab.policies.presets import default_config
 from doughlab.policies.runner import rollout_scores
 from doughlab.policies.setting import SETTINGS, Setting
 from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, build_policy, check_dataset, train
@@ -98,15 +99,17 @@ def closed_loop_metric(configs: list[dict], preset: str, seed: int = 0):
 
 def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainConfig, val_fraction: float = 0.1,
                      preset: str = "quick", encoder: str = "pointnet2", setting: Setting | str | None = None,
-                     val_rollouts: int = 0, episodes: int | None = None, **overrides: Any) -> tuple[Policy, dict]:
+                     val_rollouts: int = 0, episodes: int | None = None,
+                     config_overrides: dict[str, Any] | None = None, **overrides: Any) -> tuple[Policy, dict]:
     """``doughlab train``: split ``data`` by configuration, build the policy (or resume ``out/last``), train.
 
     ``setting``: the observation/action setting (name or :class:`Setting`; default ``single-frame``).
     ``val_rollouts`` > 0: the checkpoint is chosen by the closed-loop normalized EMD of rollouts on (up to) that
     many validation configurations at the store's preset; 0 (the default here; ``doughlab train`` and
     ``reproduce`` ask for 4): by validation action MSE. ``episodes``: train on the store's first that many
-    episodes only (None: all). Everything about the data is checked before the first step. Returns the policy
-    and the training log.
+    episodes only (None: all). ``config_overrides``: dotted config fields set on the preset's default config
+    (``{"noise_draws": 8}``; ``doughlab train --policy-set``); resuming a run trained with other values is refused.
+    Everything about the data is checked before the first step. Returns the policy and the training log.
     """
     if not 0 <= val_fraction < 1:  # also refuses NaN
         raise TrainDataError(f"val_fraction must be in [0, 1), got {val_fraction}")
@@ -116,6 +119,9 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         from doughlab.policies.setting import get_setting
 
         setting = get_setting(setting or "single-frame")
+    if any(k == "setting" or k.startswith("setting.") for k in config_overrides or {}):
+        raise TrainDataError("the observation/action setting is not a config override: use setting= "
+                             "(doughlab train --setting, --obs-frames, …)")
     out = Path(out)
     last = out / "last"
     if cfg.resume and (last / "train_state.pt").is_file():
@@ -127,17 +133,22 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         if policy.setting != setting:
             raise CheckpointError(f"{out} was trained with setting {policy.setting.name!r} ({policy.setting}); "
                                   f"cannot resume it with {setting.name!r} (use another --out or delete it)")
+        if override_config(policy.config, config_overrides, kind) != policy.config:
+            raise CheckpointError(f"{out} was trained with other values of {sorted(config_overrides or {})}; "
+                                  f"cannot resume it with {config_overrides} (use another --out or delete it)")
         train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         check_dataset(train_set, policy.spec, policy.action_dim, "training")
     else:
         train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         torch.manual_seed(cfg.seed)  # the initial weights
-        policy = build_policy(kind, train_set, preset, encoder, setting=setting, **overrides)
+        config = override_config(default_config(kind, preset, encoder), config_overrides, kind)
+        policy = build_policy(kind, train_set, preset, encoder, config=config, setting=setting, **overrides)
     metric, rollout_configs = None, _task_configs(info["val_configs"])[:max(0, val_rollouts)]
     if rollout_configs:
         metric = closed_loop_metric(rollout_configs, info.get("preset") or preset, cfg.seed)
     log = train(policy, train_set, val_set, out, cfg, val_metric=metric,
                 log_extra={"data": info, "val_rollouts": len(rollout_configs),
+                           "config_overrides": config_overrides or {},
                            "val_metric": "-normalized_emd (closed loop)" if metric else "action_mse"})
     return policy, log
 

@@ -7,6 +7,8 @@ denoiser ε_θ(aₜ, t, f) conditioned on the shared encoder's features f (:mod:
 
     L = E_{a₀, ε ~ N(0, I), t ~ U{0..T−1}} ‖ε − ε_θ(√ᾱₜ·a₀ + √(1−ᾱₜ)·ε, t, f(o))‖²
 
+(estimated per sample with ``noise_draws`` draws of (ε, t))
+
 and sampled with DDIM (η = 0, ``inference_steps`` steps from Gaussian noise, predicted a₀ clipped to
 [−1, 1]). With ``samples`` = N > 1 it draws N chunks per observation and returns the one of highest kernel
 density among them (:func:`kde_mode`): the mode of the sampled distribution rather than a draw from it.
@@ -51,7 +53,9 @@ class DiffusionConfig:
     ``setting.chunk``; the denoiser works on the whole flat chunk). ``samples``: chunks drawn per observation
     (1: one draw, as Chi et al.; N > 1: the draw of highest Gaussian-kernel density among the N, bandwidth
     ``mode_bandwidth`` in RMS normalized-action units; an inference setting, overridable when a checkpoint is
-    loaded).
+    loaded). ``noise_draws``: noised copies of each training sample per step, each with its own ε and t (the
+    encoder runs once per sample; 1: Chi et al.; K > 1 averages K draws of the DDPM loss per sample, as IBC's
+    loss sees many negatives per sample).
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -71,6 +75,7 @@ class DiffusionConfig:
     clip_sample: bool = True
     prediction: str = "epsilon"
     ema_decay: float = 0.995
+    noise_draws: int = 1
     samples: int = 1
     mode_bandwidth: float = 0.1
 
@@ -99,6 +104,8 @@ class DiffusionConfig:
                              f"got {self.inference_steps}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws must be ≥ 1, got {self.noise_draws}")
         if self.samples < 1 or not self.mode_bandwidth > 0:
             raise ValueError(f"need samples ≥ 1 and mode_bandwidth > 0; got {self.samples}, {self.mode_bandwidth}")
         if self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
@@ -145,8 +152,11 @@ class DiffusionPolicy(Policy):
     # -- training -------------------------------------------------------------------------------------
     def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
         x, _ = self.prepare_obs(obs)
+        K = self.config.noise_draws
         a0 = self.prepare_action(action)  # (B, H·A)
         feats = self.encoder(x)
+        if K > 1:  # K noised copies of each sample, each its own (ε, t); the features are shared
+            a0, feats = a0.repeat_interleave(K, dim=0), feats.repeat_interleave(K, dim=0)
         noise = torch.randn(a0.shape, generator=generator, device=a0.device)
         t = torch.randint(0, self.config.train_timesteps, (a0.shape[0],), generator=generator, device=a0.device)
         noisy = self.train_scheduler.add_noise(a0, noise, t)

@@ -62,6 +62,8 @@ class ToySettings:
     # the same trained diffusion weights also predict with the mode of N draws for each N here (rows
     # ``diffusion@mode<N>``): one training, several samplers
     diffusion_modes: tuple[int, ...] = ()
+    # noised copies of each training sample per step (DiffusionConfig.noise_draws; 1: Chi et al.)
+    diffusion_noise_draws: int = 1
     n_train: int | None = None
     n_test: int | None = None
     dim: int = 2
@@ -76,7 +78,7 @@ class ToySettings:
         if unknown:
             raise ValueError(f"unknown toy method(s) {unknown}; choose from {list(KINDS)}")
         DiffusionConfig(inference_steps=self.diffusion_steps, samples=self.diffusion_samples,
-                        timestep_spacing=self.diffusion_spacing)
+                        timestep_spacing=self.diffusion_spacing, noise_draws=self.diffusion_noise_draws)
 
 
 def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
@@ -90,7 +92,8 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
                                   dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
     elif kind == "diffusion":
         cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps,
-                                  samples=s.diffusion_samples, timestep_spacing=s.diffusion_spacing)
+                                  samples=s.diffusion_samples, timestep_spacing=s.diffusion_spacing,
+                                  noise_draws=s.diffusion_noise_draws)
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,

@@ -181,3 +181,26 @@ def test_a_stage_killed_midway_keeps_the_time_it_ran(tmp_path):
     assert 100.5 <= final["stages"]["train"] <= 100.0 + elapsed + 1e-6
     assert final["total_s"] == final["stages"]["train"]
     assert not clock._thread.is_alive()
+
+
+def test_policy_set_reaches_every_row_of_its_kind_and_bad_entries_are_refused(tmp_path):
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import SettingsError, reproduce_settings
+    from doughlab.evaluation.stages.train import pending_jobs
+
+    settings = reproduce_settings("tiny", {"methods": "bc,diffusion,diffusion@single-frame",
+                                           "policy_set": "diffusion:noise_draws=4"})
+    assert settings.policy_overrides() == {"diffusion": {"noise_draws": 4}}
+    ctx = RunContext(out=tmp_path, settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings={})
+    jobs = {j.method: dict(j.options) for j in pending_jobs(ctx)}
+    assert jobs["diffusion"]["config_overrides"] == {"noise_draws": 4}
+    assert jobs["diffusion@single-frame"] == {"setting": "single-frame", "policy": "diffusion",
+                                              "config_overrides": {"noise_draws": 4}}
+    assert "config_overrides" not in jobs["bc"]  # without an entry for its kind a job is what it was
+    for bad, says in (("diffusion:nope=1", "no field 'nope'"), ("dp:noise_draws=2", "KIND:key=value"),
+                      ("diffusion:noise_draws=0", "noise_draws must be ≥ 1"),
+                      ("ibc-dfo:setting.chunk=2", "not a policy_set key")):
+        with pytest.raises(SettingsError, match=f"policy_set entry '{bad}'.*{says}"):
+            reproduce_settings("tiny", {"policy_set": bad})

@@ -273,3 +273,52 @@ def test_overrides_name_fields_and_refuse_unknown_ones(fitted, tmp_path):
         load_policy(tmp_path / "ckpt", overrides={"samples": 0})
     with pytest.raises(CheckpointError, match="weights do not match"):
         load_policy(tmp_path / "ckpt", overrides={"hidden": [8, 8]})
+
+
+def test_noise_draws_is_the_loss_of_k_noised_copies_of_each_sample():
+    """noise_draws = K gives exactly the K = 1 loss on the batch with each sample repeated K times (the same
+    generator: each copy its own ε and t), and its gradient is the mean over the K copies."""
+    ds = bimodal_dataset(n=16)
+    obs, act = ds.take(torch.arange(16))
+    torch.manual_seed(0)
+    one = build_policy("diffusion", ds, preset="tiny")
+    many = build_policy("diffusion", ds, preset="tiny", noise_draws=4)
+    many.load_state_dict(one.state_dict())
+    k4, _ = many.loss(obs, act, generator=torch.Generator().manual_seed(3))
+    rep, _ = one.loss(obs.repeat_interleave(4, 0), act.repeat_interleave(4, 0),
+                      generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(k4, rep, rtol=1e-6)
+    k1, _ = one.loss(obs, act, generator=torch.Generator().manual_seed(3))
+    assert not torch.allclose(k4, k1)  # other draws: not the same estimate
+    with pytest.raises(ValueError, match="noise_draws"):
+        DiffusionConfig(noise_draws=0)
+
+
+def test_train_from_store_sets_config_fields_and_refuses_to_resume_with_others(tmp_path):
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+    from doughlab.data import DemoStore
+    from doughlab.data.synthetic import synthetic_episode, synthetic_jobs
+
+    store = tmp_path / "store"
+    with DemoStore(store, mode="w") as s:
+        for job in synthetic_jobs(3, seed=1, steps=(5, 8), n_points=48, n_goal=24):
+            r = synthetic_episode(job)
+            s.append_episode(job.key, r.arrays, r.meta)
+    out = tmp_path / "run"
+    args = ["train", "diffusion", "--data", str(store), "--out", str(out), "--batch-size", "8", "--ckpt-every", "2",
+            "--encoder", "pointnet", "--preset", "tiny", "--val-fraction", "0.34", "--steps", "2"]
+    res = CliRunner().invoke(app, [*args, "--policy-set", "noise_draws=3", "--policy-set", "time_dim=8"])
+    assert res.exit_code == 0, res.output
+    trained = load_policy(out / "last")
+    assert (trained.config.noise_draws, trained.config.time_dim) == (3, 8)
+    import json
+
+    assert json.loads((out / "train_log.json").read_text())["config_overrides"] == {"noise_draws": 3, "time_dim": 8}
+    for bad, says in ((["--policy-set", "noise_draws=5", "--policy-set", "time_dim=8"], "other values"),
+                      (["--policy-set", "nope=1"], "no field 'nope'"),
+                      (["--policy-set", "setting.chunk=2"], "not a config override")):
+        res = CliRunner().invoke(app, [*args, *bad])
+        assert res.exit_code != 0 and says in res.output and "Traceback" not in res.output, res.output
+    assert load_policy(out / "last").config.noise_draws == 3  # nothing written over

@@ -18,6 +18,7 @@ from typing import Any
 from doughlab.evaluation.context import RunContext
 from doughlab.evaluation.methods import Method
 from doughlab.evaluation.progress import num
+from doughlab.evaluation.settings import ReproduceSettings
 from doughlab.io import read_json, write_json
 
 
@@ -145,7 +146,14 @@ def make_job(ctx: RunContext, method: Method, seed: int) -> TrainJob:
                     batch_size=s.batch_size, val_fraction=s.val_fraction, encoder=s.encoder,
                     epochs=s.train_epochs, plateau_patience=s.plateau_patience, val_rollouts=s.val_rollouts,
                     options=dict(method.options) if method.train == "sac" else
-                    {"setting": s.setting, **method.options})
+                    {"setting": s.setting, **method.options, **_config_overrides(s, method.policy)})
+
+
+def _config_overrides(s: ReproduceSettings, kind: str) -> dict[str, Any]:
+    """``{"config_overrides": …}`` for a learner of ``kind`` named in ``s.policy_set``, else nothing (the
+    trainer's options, and so a run's jobs, stay what they were without it)."""
+    overrides = s.policy_overrides().get(kind) if s.policy_set else None
+    return {"config_overrides": overrides} if overrides else {}
 
 
 def run_job(job: TrainJob) -> dict[str, Any]:
