@@ -192,12 +192,8 @@ def test_denoisers_keep_the_chunk_shape_and_use_time_and_features(horizon):
         assert torch.allclose(out[1:2], net(x[1:2], t[1:2], f[1:2]), atol=1e-5)  # rows are independent
 
 
-def test_train_cli_on_a_store_resumes_the_ema(tmp_path):
-    import json
-
-    from typer.testing import CliRunner
-
-    from doughlab.cli.main import app
+def _train_args(tmp_path) -> tuple[list[str], object]:
+    """``doughlab train diffusion`` arguments (without the budget) on a fresh 3-episode synthetic store, and --out."""
     from doughlab.data import DemoStore
     from doughlab.data.synthetic import synthetic_episode, synthetic_jobs
 
@@ -207,8 +203,18 @@ def test_train_cli_on_a_store_resumes_the_ema(tmp_path):
             r = synthetic_episode(job)
             s.append_episode(job.key, r.arrays, r.meta)
     out = tmp_path / "run"
-    args = ["train", "diffusion", "--data", str(store), "--out", str(out), "--batch-size", "8", "--ckpt-every", "2",
-            "--encoder", "pointnet", "--preset", "tiny", "--val-fraction", "0.34"]
+    return ["train", "diffusion", "--data", str(store), "--out", str(out), "--batch-size", "8", "--ckpt-every", "2",
+            "--encoder", "pointnet", "--preset", "tiny", "--val-fraction", "0.34"], out
+
+
+def test_train_cli_on_a_store_resumes_the_ema(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from doughlab.cli.main import app
+
+    args, out = _train_args(tmp_path)
     res = CliRunner().invoke(app, [*args, "--steps", "4"])
     assert res.exit_code == 0, res.output
     assert int(load_policy(out / "last").ema_updates) == 4
@@ -298,17 +304,9 @@ def test_train_from_store_sets_config_fields_and_refuses_to_resume_with_others(t
     from typer.testing import CliRunner
 
     from doughlab.cli.main import app
-    from doughlab.data import DemoStore
-    from doughlab.data.synthetic import synthetic_episode, synthetic_jobs
 
-    store = tmp_path / "store"
-    with DemoStore(store, mode="w") as s:
-        for job in synthetic_jobs(3, seed=1, steps=(5, 8), n_points=48, n_goal=24):
-            r = synthetic_episode(job)
-            s.append_episode(job.key, r.arrays, r.meta)
-    out = tmp_path / "run"
-    args = ["train", "diffusion", "--data", str(store), "--out", str(out), "--batch-size", "8", "--ckpt-every", "2",
-            "--encoder", "pointnet", "--preset", "tiny", "--val-fraction", "0.34", "--steps", "2"]
+    args, out = _train_args(tmp_path)
+    args = [*args, "--steps", "2"]
     res = CliRunner().invoke(app, [*args, "--policy-set", "noise_draws=3", "--policy-set", "time_dim=8"])
     assert res.exit_code == 0, res.output
     trained = load_policy(out / "last")
