@@ -124,7 +124,7 @@ class ReproduceSettings:
         (:class:`SettingsError` naming the entry: a malformed one, an unknown kind or field, a rejected value)."""
         from doughlab.errors import DoughlabError
         from doughlab.policies.base import override_config
-        from doughlab.policies.overrides import parse_overrides
+        from doughlab.policies.overrides import parse_overrides, setting_keys
         from doughlab.policies.presets import KINDS, default_config
 
         out: dict[str, dict[str, Any]] = {}
@@ -134,7 +134,7 @@ class ReproduceSettings:
                 if not sep or kind not in KINDS:
                     raise SettingsError(f"an entry is KIND:key=value with KIND one of {list(KINDS)}")
                 change = parse_overrides([item])
-                if any(k == "setting" or k.startswith("setting.") for k in change):
+                if setting_keys(change):
                     raise SettingsError("the setting is the reproduce setting `setting`, not a policy_set key")
                 override_config(default_config(kind, self.preset, self.encoder), change, kind)
             except (DoughlabError, ValueError) as e:

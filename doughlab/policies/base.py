@@ -132,17 +132,26 @@ def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     return cls(**kwargs)
 
 
+def config_with_overrides(cls: type, data: dict[str, Any], overrides: dict[str, Any] | None, kind: str = "policy",
+                          where: str | None = None) -> Any:
+    """The config dataclass ``cls`` built from its dict ``data`` with the dotted ``overrides`` set
+    (:func:`doughlab.policies.overrides.apply_overrides`). An unknown key, or a value the config rejects on
+    construction, raises :class:`OverrideError` with one line, prefixed by ``where`` (default: ``kind``)."""
+    if not overrides:
+        return config_from_dict(cls, data)
+    changed = apply_overrides(data, overrides, cls, kind)
+    try:
+        return config_from_dict(cls, changed)
+    except (TypeError, ValueError) as e:
+        raise OverrideError(f"{where or kind}: overrides {overrides} rejected: {e}") from e
+
+
 def override_config(config: Any, overrides: dict[str, Any] | None, kind: str = "policy") -> Any:
     """A copy of the config dataclass ``config`` with the dotted ``overrides`` set (``{"noise_draws": 8,
-    "dfo.n_samples": 4096}``, :func:`doughlab.policies.overrides.apply_overrides`). An unknown key, or a value the
-    config rejects on construction, raises :class:`OverrideError` with one line."""
+    "dfo.n_samples": 4096}``; :func:`config_with_overrides`)."""
     if not overrides:
         return config
-    changed = apply_overrides(dataclasses.asdict(config), overrides, type(config), kind)
-    try:
-        return config_from_dict(type(config), changed)
-    except (TypeError, ValueError) as e:
-        raise OverrideError(f"{kind} overrides {overrides} rejected: {e}") from e
+    return config_with_overrides(type(config), dataclasses.asdict(config), overrides, kind)
 
 
 def _to_tuple(value: Any) -> Any:
@@ -330,14 +339,7 @@ def load_policy(directory: str | Path, kind: str | None = None, map_location: st
             raise CheckpointError(f"{d} is incomplete: {name} not found")
     spec = ObsSpec(**meta["obs_spec"])
     normalizer = Normalizer(json.loads((d / "normalization.json").read_text()))
-    if overrides:
-        changed = apply_overrides(meta["config"], overrides, cls.config_cls, meta["kind"])
-        try:
-            config = config_from_dict(cls.config_cls, changed)
-        except (TypeError, ValueError) as e:
-            raise OverrideError(f"{d}: overrides {overrides} rejected: {e}") from e
-    else:
-        config = config_from_dict(cls.config_cls, meta["config"])
+    config = config_with_overrides(cls.config_cls, meta["config"], overrides, meta["kind"], where=str(d))
     policy = cls(spec, int(meta["action_dim"]), normalizer, config)
     state = load_file(str(d / "model.safetensors"))
     try:

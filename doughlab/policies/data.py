@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from doughlab.policies.base import CheckpointError, Policy, load_policy, override_config, read_checkpoint_meta
+from doughlab.policies.overrides import setting_keys
 from doughlab.policies.presets import default_config
 from doughlab.policies.runner import rollout_scores
 from doughlab.policies.setting import SETTINGS, Setting
@@ -119,7 +120,7 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         from doughlab.policies.setting import get_setting
 
         setting = get_setting(setting or "single-frame")
-    if any(k == "setting" or k.startswith("setting.") for k in config_overrides or {}):
+    if setting_keys(config_overrides):
         raise TrainDataError("the observation/action setting is not a config override: use setting= "
                              "(doughlab train --setting, --obs-frames, …)")
     out = Path(out)

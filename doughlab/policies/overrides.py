@@ -64,3 +64,9 @@ def apply_overrides(config: dict[str, Any], overrides: dict[str, Any] | None, cl
                 node = node.setdefault(part, {})
                 node_cls = hint
     return out
+
+
+def setting_keys(overrides: dict[str, Any] | None) -> list[str]:
+    """The keys of ``overrides`` that name the observation/action setting (``setting``, ``setting.…``): a
+    setting is chosen by its own options, never as a config override."""
+    return [k for k in overrides or {} if k == "setting" or k.startswith("setting.")]

@@ -294,6 +294,12 @@ def test_noise_draws_is_the_loss_of_k_noised_copies_of_each_sample():
     rep, _ = one.loss(obs.repeat_interleave(4, 0), act.repeat_interleave(4, 0),
                       generator=torch.Generator().manual_seed(3))
     assert torch.allclose(k4, rep, rtol=1e-6)
+    for policy, loss in ((many, k4), (one, rep)):
+        policy.zero_grad()
+        loss.backward()
+    for (name, p), q in zip(many.named_parameters(), one.parameters(), strict=True):
+        if p.grad is not None or q.grad is not None:
+            assert torch.allclose(p.grad, q.grad, rtol=1e-4, atol=1e-7), name
     k1, _ = one.loss(obs, act, generator=torch.Generator().manual_seed(3))
     assert not torch.allclose(k4, k1)  # other draws: not the same estimate
     with pytest.raises(ValueError, match="noise_draws"):
