@@ -140,9 +140,9 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
         train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         check_dataset(train_set, policy.spec, policy.action_dim, "training")
     else:
+        config = override_config(default_config(kind, preset, encoder), config_overrides, kind)  # before any I/O
         train_set, val_set, info = load_demo_splits(data, val_fraction, cfg.seed, setting, episodes)
         torch.manual_seed(cfg.seed)  # the initial weights
-        config = override_config(default_config(kind, preset, encoder), config_overrides, kind)
         policy = build_policy(kind, train_set, preset, encoder, config=config, setting=setting, **overrides)
     metric, rollout_configs = None, _task_configs(info["val_configs"])[:max(0, val_rollouts)]
     if rollout_configs:
