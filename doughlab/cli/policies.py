@@ -116,6 +116,10 @@ def toy_cmd(
                                                   "draws for each comma-separated N (rows diffusion@mode<N>)"),
     diffusion_noise_draws: int = typer.Option(1, help="diffusion: noised copies of each training sample per step, "
                                                       "each its own noise and timestep (1: Chi et al.)"),
+    diffusion_mean_shift: int = typer.Option(0, help="diffusion: mean-shift iterations from the mode of the draws "
+                                                     "(also rows diffusion@meanshift<N> for --diffusion-modes)"),
+    diffusion_mean_shift_bandwidth: float = typer.Option(0.03, help="diffusion: mean-shift kernel bandwidth "
+                                                                    "(RMS, normalized action units)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
     """Train every policy on one toy task and report test errors (JSON) and the fitted functions (plot)."""
@@ -129,7 +133,9 @@ def toy_cmd(
         s = ToySettings(steps=steps, dim=dim, seed=seed, n_train=n_train, n_test=n_test, methods=chosen,
                         langevin_noise=langevin_noise, diffusion_steps=diffusion_steps,
                         diffusion_samples=diffusion_samples, diffusion_spacing=diffusion_spacing,
-                        diffusion_modes=_draw_counts(diffusion_modes), diffusion_noise_draws=diffusion_noise_draws)
+                        diffusion_modes=_draw_counts(diffusion_modes), diffusion_noise_draws=diffusion_noise_draws,
+                        diffusion_mean_shift=diffusion_mean_shift,
+                        diffusion_mean_shift_bandwidth=diffusion_mean_shift_bandwidth)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     study = run_study(task.value, s)

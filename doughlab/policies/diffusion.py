@@ -53,7 +53,9 @@ class DiffusionConfig:
     ``setting.chunk``; the denoiser works on the whole flat chunk). ``samples``: chunks drawn per observation
     (1: one draw, as Chi et al.; N > 1: the draw of highest Gaussian-kernel density among the N, bandwidth
     ``mode_bandwidth`` in RMS normalized-action units; an inference setting, overridable when a checkpoint is
-    loaded). ``noise_draws``: noised copies of each training sample per step, each with its own ε and t (the
+    loaded). ``mean_shift_steps``: with N > 1, that many mean-shift iterations from the mode (the
+    Gaussian-kernel weighted mean of the N draws, bandwidth ``mean_shift_bandwidth``; 0: the mode itself; inference
+    only). ``noise_draws``: noised copies of each training sample per step, each with its own ε and t (the
     encoder runs once per sample; 1: Chi et al.; K > 1 averages K draws of the DDPM loss per sample, as IBC's
     loss sees many negatives per sample).
     """
@@ -78,6 +80,8 @@ class DiffusionConfig:
     noise_draws: int = 1
     samples: int = 1
     mode_bandwidth: float = 0.1
+    mean_shift_steps: int = 0
+    mean_shift_bandwidth: float = 0.03
 
     def __post_init__(self) -> None:
         if self.denoiser not in DENOISERS:
@@ -108,6 +112,9 @@ class DiffusionConfig:
             raise ValueError(f"noise_draws must be ≥ 1, got {self.noise_draws}")
         if self.samples < 1 or not self.mode_bandwidth > 0:
             raise ValueError(f"need samples ≥ 1 and mode_bandwidth > 0; got {self.samples}, {self.mode_bandwidth}")
+        if self.mean_shift_steps < 0 or not self.mean_shift_bandwidth > 0:
+            raise ValueError(f"need mean_shift_steps ≥ 0 and mean_shift_bandwidth > 0; got "
+                             f"{self.mean_shift_steps}, {self.mean_shift_bandwidth}")
         if self.unet_min_horizon < 1 or self.time_dim < 4 or self.time_dim % 2:
             raise ValueError(f"need unet_min_horizon ≥ 1 and an even time_dim ≥ 4; got "
                              f"{self.unet_min_horizon}, {self.time_dim}")
@@ -198,13 +205,17 @@ class DiffusionPolicy(Policy):
 
     def _act(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Normalized chunks ``(B, H·A)`` given features ``(B, F)``: one DDIM sample from Gaussian noise, or with
-        ``samples`` = N > 1 the :func:`kde_mode` of N samples."""
+        ``samples`` = N > 1 the :func:`kde_mode` of N samples (refined by :func:`mean_shift` when
+        ``mean_shift_steps`` > 0)."""
         N = self.config.samples
         if N == 1:
             return self._sample(feats, generator)
         B = feats.shape[0]
         candidates = self._sample(feats.repeat_interleave(N, dim=0), generator).reshape(B, N, -1)
-        return kde_mode(candidates, self.config.mode_bandwidth)
+        mode = kde_mode(candidates, self.config.mode_bandwidth)
+        if self.config.mean_shift_steps:
+            mode = mean_shift(mode, candidates, self.config.mean_shift_bandwidth, self.config.mean_shift_steps)
+        return mode
 
     def _sample(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """DDIM sample of normalized chunks ``(B, H·A)`` from Gaussian noise given features ``(B, F)``."""
@@ -228,3 +239,18 @@ def kde_mode(candidates: Tensor, bandwidth: float) -> Tensor:
     density = torch.exp(-r2 / (2.0 * bandwidth ** 2)).sum(dim=-1)  # (B, N)
     best = density.argmax(dim=1)
     return candidates[torch.arange(candidates.shape[0], device=candidates.device), best]
+
+
+def mean_shift(start: Tensor, candidates: Tensor, bandwidth: float, steps: int) -> Tensor:
+    """``steps`` mean-shift iterations from ``start (B, D)`` over ``candidates (B, N, D)`` → ``(B, D)``.
+
+    m ← Σ_j w_j a_j / Σ_j w_j, w_j = exp(−r²_j / (2h²)), r_j the RMS distance ‖m − a_j‖ / √D, h = ``bandwidth``:
+    the local mean of the draws around the mode, which averages out the spread of the draws of one group (a
+    softmax over j, so far-away draws underflow to weight 0 without a division by zero)."""
+    D = candidates.shape[-1]
+    m = start
+    for _ in range(steps):
+        r2 = (candidates - m[:, None, :]).square().sum(-1) / D  # (B, N)
+        w = torch.softmax(-r2 / (2.0 * bandwidth ** 2), dim=1)
+        m = (w[..., None] * candidates).sum(1)
+    return m

@@ -62,6 +62,10 @@ class ToySettings:
     # the same trained diffusion weights also predict with the mode of N draws for each N here (rows
     # ``diffusion@mode<N>``): one training, several samplers
     diffusion_modes: tuple[int, ...] = ()
+    # mean-shift iterations from the mode (DiffusionConfig.mean_shift_steps): with > 0, also a row
+    # ``diffusion@meanshift<N>`` per N of ``diffusion_modes``, and the base row when diffusion_samples > 1
+    diffusion_mean_shift: int = 0
+    diffusion_mean_shift_bandwidth: float = 0.03
     # noised copies of each training sample per step (DiffusionConfig.noise_draws; 1: Chi et al.)
     diffusion_noise_draws: int = 1
     n_train: int | None = None
@@ -78,7 +82,9 @@ class ToySettings:
         if unknown:
             raise ValueError(f"unknown toy method(s) {unknown}; choose from {list(KINDS)}")
         DiffusionConfig(inference_steps=self.diffusion_steps, samples=self.diffusion_samples,
-                        timestep_spacing=self.diffusion_spacing, noise_draws=self.diffusion_noise_draws)
+                        timestep_spacing=self.diffusion_spacing, noise_draws=self.diffusion_noise_draws,
+                        mean_shift_steps=self.diffusion_mean_shift,
+                        mean_shift_bandwidth=self.diffusion_mean_shift_bandwidth)
 
 
 def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
@@ -93,7 +99,8 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
     elif kind == "diffusion":
         cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps,
                                   samples=s.diffusion_samples, timestep_spacing=s.diffusion_spacing,
-                                  noise_draws=s.diffusion_noise_draws)
+                                  noise_draws=s.diffusion_noise_draws, mean_shift_steps=s.diffusion_mean_shift,
+                                  mean_shift_bandwidth=s.diffusion_mean_shift_bandwidth)
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,
@@ -122,7 +129,8 @@ def run_study(task: str, settings: ToySettings | None = None, out_dir: str | Pat
     Returns ``{"task", "settings", "results": {method: metrics}, "predictions": {method: (n_test, A)}}``;
     metrics hold ``test_mse`` (error to the nearest valid action), ``near_discontinuity_mse`` (step,
     particle), ``mode_hit_rate``, ``train_seconds``, ``predict_seconds`` (all test inputs at once); with
-    ``settings.diffusion_modes`` also a ``diffusion@mode<N>`` entry per N (the same weights, the mode of N draws).
+    ``settings.diffusion_modes`` also a ``diffusion@mode<N>`` entry per N (the same weights, the mode of N draws),
+    and with ``settings.diffusion_mean_shift`` a ``diffusion@meanshift<N>`` entry (the mode refined by mean shift).
     """
     s = settings or ToySettings()
     data = make_task(task, s.n_train, s.n_test, s.seed, s.dim)
@@ -133,8 +141,11 @@ def run_study(task: str, settings: ToySettings | None = None, out_dir: str | Pat
         seconds = time.perf_counter() - t0
         variants = [(kind, policy.config)]
         if kind == "diffusion":
-            variants += [(f"diffusion@mode{n}", dataclasses.replace(policy.config, samples=n))
+            variants += [(f"diffusion@mode{n}", dataclasses.replace(policy.config, samples=n, mean_shift_steps=0))
                          for n in s.diffusion_modes]
+            if s.diffusion_mean_shift:
+                variants += [(f"diffusion@meanshift{n}", dataclasses.replace(policy.config, samples=n))
+                             for n in s.diffusion_modes]
         for name, cfg in variants:
             policy.config = cfg
             t1 = time.perf_counter()

@@ -18,7 +18,7 @@ from doughlab.policies import (
     load_policy,
     train,
 )
-from doughlab.policies.diffusion import kde_mode
+from doughlab.policies.diffusion import kde_mode, mean_shift
 from doughlab.policies.overrides import OverrideError, apply_overrides, parse_overrides
 
 
@@ -148,7 +148,8 @@ def test_chunked_config_trains_and_predicts_flat_chunks(tmp_path):
 @pytest.mark.parametrize("bad", [dict(denoiser="transformer"), dict(inference_steps=0), dict(inference_steps=200),
                                  dict(ema_decay=1.0), dict(unet_channels=(12,)), dict(unet_kernel=4),
                                  dict(beta_schedule="cosine"), dict(prediction="v"), dict(samples=0),
-                                 dict(mode_bandwidth=0.0), dict(timestep_spacing="uniform")])
+                                 dict(mode_bandwidth=0.0), dict(timestep_spacing="uniform"),
+                                 dict(mean_shift_steps=-1), dict(mean_shift_bandwidth=0.0)])
 def test_bad_configs_fail_clearly(bad):
     with pytest.raises(ValueError):
         DiffusionConfig(**bad)
@@ -235,6 +236,33 @@ def test_kde_mode_picks_a_member_of_the_largest_cluster():
     assert abs(float(m[0, 0]) - 0.5) <= 0.011 and abs(float(m[1, 0]) + 0.1) <= 0.021
     # the RMS distance makes the bandwidth independent of the chunk's size: tiling a chunk 8× keeps the choice
     assert torch.equal(kde_mode(c.repeat(1, 1, 8), 0.1), m.repeat(1, 8))
+
+
+def test_mean_shift_moves_the_mode_to_its_own_cluster_mean_not_the_global_one():
+    # batch 0: a cluster of four draws around +0.5 (mean 0.5025) and one of two around −0.5 (mean −0.5),
+    # started at a draw of the first; batch 1: the same in 3-D chunks, started in the smaller cluster
+    c = torch.tensor([[[0.47], [0.52], [0.50], [0.52], [-0.49], [-0.51]]])
+    m = mean_shift(c[:, 0], c, bandwidth=0.05, steps=20)
+    assert abs(float(m[0, 0]) - 0.5025) < 0.002  # near its cluster's mean (the global one is 0.168)
+    assert torch.allclose(mean_shift(m, c, 0.05, steps=1), m, atol=1e-5)  # a fixed point: converged
+    c3 = c.repeat(1, 1, 3)
+    m3 = mean_shift(c3[:, 4], c3, bandwidth=0.05, steps=20)
+    assert torch.allclose(m3, torch.full((1, 3), -0.5), atol=1e-4)
+    assert torch.equal(mean_shift(c[:, 1], c, 0.05, steps=0), c[:, 1])  # 0 steps: the start itself
+    # a huge bandwidth weighs every draw alike: the global mean
+    assert abs(float(mean_shift(c[:, 0], c, bandwidth=100.0, steps=1)[0, 0]) - float(c.mean())) < 1e-4
+
+
+def test_mean_shift_is_an_inference_override_that_refines_the_mode(fitted, tmp_path):
+    policy, _, _ = fitted
+    policy.save(tmp_path / "ckpt")
+    x = torch.linspace(-1, 1, 200)[:, None]
+    moded = load_policy(tmp_path / "ckpt", overrides={"samples": 16})
+    shifted = load_policy(tmp_path / "ckpt", overrides={"samples": 16, "mean_shift_steps": 10})
+    a = moded.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    b = shifted.predict(x, generator=torch.Generator().manual_seed(1))[:, 0]
+    assert not torch.equal(a, b) and float((a - b).abs().max()) < 0.1  # moved, but within its own cluster
+    assert torch.equal((a > 0), (b > 0))  # the same side (mode) for every input
 
 
 def test_mode_of_several_draws_lands_on_a_mode_more_often_than_one_draw(fitted, tmp_path):

@@ -1,5 +1,6 @@
 """Toy studies: implicit policies keep discontinuities sharp and pick a mode; MSE BC smears and averages."""
 
+import dataclasses
 import json
 
 import pytest
@@ -92,6 +93,19 @@ def test_diffusion_modes_reuse_one_training_and_change_only_the_sampler():
     assert mode["predict_seconds"] > 0
 
 
+def test_mean_shift_rows_share_the_training_and_refine_the_mode_rows():
+    s = ToySettings(steps=60, hidden=(32, 32), n_test=300, methods=("diffusion",), diffusion_steps=4,
+                    diffusion_modes=(8,), diffusion_mean_shift=5)
+    r = run_study("step", s)
+    assert set(r["results"]) == {"diffusion", "diffusion@mode8", "diffusion@meanshift8"}
+    mode, shifted = r["predictions"]["diffusion@mode8"], r["predictions"]["diffusion@meanshift8"]
+    assert r["results"]["diffusion@meanshift8"]["final_loss"] == r["results"]["diffusion"]["final_loss"]
+    assert not torch.equal(mode, shifted) and float((mode - shifted).abs().max()) < 0.5
+    # the one-draw row is not affected by the mean-shift setting (it needs N > 1 draws)
+    plain = run_study("step", dataclasses.replace(s, diffusion_mean_shift=0, diffusion_modes=()))
+    assert torch.equal(plain["predictions"]["diffusion"], r["predictions"]["diffusion"])
+
+
 def test_toy_cli_refuses_a_bad_draw_count(tmp_path):
     res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
                                    "--diffusion-modes", "16,x"])
@@ -101,6 +115,9 @@ def test_toy_cli_refuses_a_bad_draw_count(tmp_path):
                                    "--diffusion-spacing", "uniform"])
     assert res.exit_code == 2 and "timestep_spacing must be one of" in res.output and "'uniform'" in res.output
     assert not (tmp_path / "s.json").exists()
+    res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
+                                   "--diffusion-mean-shift", "-2"])
+    assert res.exit_code == 2 and "need mean_shift_steps ≥ 0" in res.output
     res = CliRunner().invoke(app, ["toy", "--task", "step", "--json", str(tmp_path / "s.json"),
                                    "--methods", "bc,ibc-mcmc"])
     assert res.exit_code == 2 and "unknown toy method(s) ['ibc-mcmc']" in res.output
