@@ -239,8 +239,8 @@ def test_kde_mode_picks_a_member_of_the_largest_cluster():
 
 
 def test_mean_shift_moves_the_mode_to_its_own_cluster_mean_not_the_global_one():
-    # batch 0: a cluster of four draws around +0.5 (mean 0.5025) and one of two around −0.5 (mean −0.5),
-    # started at a draw of the first; batch 1: the same in 3-D chunks, started in the smaller cluster
+    # a cluster of four draws around +0.5 (mean 0.5025) and one of two around −0.5 (mean −0.5), started at a draw
+    # of the first; then the same draws as 3-D chunks, started in the smaller cluster
     c = torch.tensor([[[0.47], [0.52], [0.50], [0.52], [-0.49], [-0.51]]])
     m = mean_shift(c[:, 0], c, bandwidth=0.05, steps=20)
     assert abs(float(m[0, 0]) - 0.5025) < 0.002  # near its cluster's mean (the global one is 0.168)
