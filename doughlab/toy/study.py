@@ -81,10 +81,14 @@ class ToySettings:
         unknown = [m for m in self.methods if m not in KINDS]
         if unknown:
             raise ValueError(f"unknown toy method(s) {unknown}; choose from {list(KINDS)}")
-        DiffusionConfig(inference_steps=self.diffusion_steps, samples=self.diffusion_samples,
-                        timestep_spacing=self.diffusion_spacing, noise_draws=self.diffusion_noise_draws,
-                        mean_shift_steps=self.diffusion_mean_shift,
-                        mean_shift_bandwidth=self.diffusion_mean_shift_bandwidth)
+        DiffusionConfig(**self.diffusion_fields())
+
+    def diffusion_fields(self) -> dict[str, Any]:
+        """The :class:`DiffusionConfig` fields these settings set (the MLP widths apart)."""
+        return dict(inference_steps=self.diffusion_steps, samples=self.diffusion_samples,
+                    timestep_spacing=self.diffusion_spacing, noise_draws=self.diffusion_noise_draws,
+                    mean_shift_steps=self.diffusion_mean_shift,
+                    mean_shift_bandwidth=self.diffusion_mean_shift_bandwidth)
 
 
 def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
@@ -97,10 +101,7 @@ def toy_policy(kind: str, data: ToyData, s: ToySettings) -> Policy:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.dfo_negatives,
                                   dfo=DFOConfig(n_samples=s.dfo_samples, n_iters=s.dfo_iters))
     elif kind == "diffusion":
-        cfg = dataclasses.replace(cfg, hidden=s.hidden, inference_steps=s.diffusion_steps,
-                                  samples=s.diffusion_samples, timestep_spacing=s.diffusion_spacing,
-                                  noise_draws=s.diffusion_noise_draws, mean_shift_steps=s.diffusion_mean_shift,
-                                  mean_shift_bandwidth=s.diffusion_mean_shift_bandwidth)
+        cfg = dataclasses.replace(cfg, hidden=s.hidden, **s.diffusion_fields())
     else:
         cfg = dataclasses.replace(cfg, energy=EnergyConfig(s.hidden), n_negatives=s.langevin_negatives,
                                   inference_samples=s.langevin_chains,
