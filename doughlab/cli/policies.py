@@ -39,7 +39,7 @@ def train_cmd(
     chunk: int = typer.Option(None, "--chunk", help="override: actions predicted per query H"),
     execute: int = typer.Option(None, "--execute", help="override: actions executed before re-planning K"),
     tool_features: str = typer.Option(None, "--tool-features", help="override: quat | pose"),
-    frame: str = typer.Option(None, "--frame", help="override: world | goal"),
+    frame: str = typer.Option(None, "--frame", help="override: world | goal | tool"),
     centroids: bool = typer.Option(None, "--centroids/--no-centroids",
                                    help="override: the clouds' centroids join the tool vector"),
     steps: int = typer.Option(5000, help="optimizer steps (ignored with --epochs)"),

@@ -11,7 +11,7 @@ from typing import Any
 from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
 from doughlab.io import json_roundtrip
-from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS
+from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, SettingError, parse_setting
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
 EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
@@ -38,7 +38,8 @@ class ReproduceSettings:
     train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
     plateau_patience > 0: stop after that many validations without improvement; val_rollouts: validation
     configurations rolled out closed loop to choose the checkpoint by normalized EMD (0: by action MSE);
-    setting: the learners' observation/action setting (:data:`doughlab.policies.setting.SETTINGS`; every
+    setting: the learners' observation/action setting (a name of :data:`doughlab.policies.setting.SETTINGS`,
+    optionally with field overrides, ``history:frame=tool``; :func:`doughlab.policies.setting.parse_setting`; every
     learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
     demo_batch: demonstrations optimised together in one batched simulation (a GPU's setting; on a CPU it
     changes nothing measurable); sac_steps: SAC environment steps (None: :func:`doughlab.rl.sac_budget`);
@@ -94,7 +95,8 @@ class ReproduceSettings:
                   ("plateau_patience", self.plateau_patience >= 0, "must be ≥ 0"),
                   ("val_rollouts", self.val_rollouts >= 0, "must be ≥ 0"),
                   ("demo_batch", self.demo_batch >= 1, "must be ≥ 1"),
-                  ("setting", self.setting in SETTINGS, f"must be one of {sorted(SETTINGS)}"),
+                  ("setting", _parses_as_setting(self.setting),
+                   f"must be one of {sorted(SETTINGS)}, optionally with overrides (NAME:field=value,...)"),
                   ("batch_size", self.batch_size >= 1, "must be ≥ 1"),
                   ("val_fraction", 0.0 <= self.val_fraction < 1.0, "must be in [0, 1)"),
                   ("heldout_configs", 1 <= self.heldout_configs, "must be ≥ 1"),
@@ -232,6 +234,14 @@ def with_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
     a run made before a setting existed ran with that setting's default."""
     defaults = {f.name: f.default for f in fields(ReproduceSettings) if f.default is not dataclasses.MISSING}
     return {**json_roundtrip(defaults), **recorded}
+
+
+def _parses_as_setting(text: str) -> bool:
+    try:
+        parse_setting(text)
+    except (SettingError, ValueError):
+        return False
+    return True
 
 
 def reproduce_settings(preset: str, overrides: dict[str, Any] | None = None) -> ReproduceSettings:

@@ -117,9 +117,9 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
     if val_rollouts < 0:
         raise TrainDataError(f"val_rollouts must be ≥ 0, got {val_rollouts}")
     if isinstance(setting, str) or setting is None:
-        from doughlab.policies.setting import get_setting
+        from doughlab.policies.setting import parse_setting
 
-        setting = get_setting(setting or "single-frame")
+        setting = parse_setting(setting or "single-frame")
     if setting_keys(config_overrides):
         raise TrainDataError("the observation/action setting is not a config override: use setting= "
                              "(doughlab train --setting, --obs-frames, …)")

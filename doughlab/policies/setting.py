@@ -15,8 +15,11 @@ Fields: ``obs_frames`` k ≥ 1 (frames ending at the current step), ``prev_actio
 the current step), ``chunk`` H ≥ 1 (actions predicted from the current step), ``execute`` K, 1 ≤ K ≤ H (actions
 executed before re-planning), ``tool_features`` ``quat`` (centre (3) + quaternion xyzw (4)) or ``pose`` (centre
 (3) + cos/sin of the yaw (2); the roll about the capsule's own axis is left out: the capsule is symmetric about
-it), ``frame`` ``world`` or ``goal`` (clouds and tool centre relative to the goal cloud's horizontal centre, so
-one frame is shared by configurations that differ by a horizontal translation; heights stay above the floor),
+it), ``frame`` ``world``, ``goal`` (clouds and tool centre relative to the goal cloud's horizontal centre, so
+one frame is shared by configurations that differ by a horizontal translation; heights stay above the floor) or
+``tool`` (relative to the current roller: origin on the floor under its centre, x along its axis, so the frame
+the actions act in — roll along the heading, yaw, vertical — and one frame for configurations that differ by a
+horizontal translation and a turn; the earlier frames' tool poses are expressed in it),
 ``centroids`` (the mean of each observed cloud and of the goal cloud, normalized, join the tool vector: where the
 dough is against the goal and the roller, which the max-pooled PointNet++ features of centred neighbourhoods
 carry only weakly; README "Observation and action settings").
@@ -30,7 +33,7 @@ from typing import Any
 
 TOOL_FEATURES = {"quat": 7, "pose": 5}
 """Width of one frame's tool features."""
-FRAMES = ("world", "goal")
+FRAMES = ("world", "goal", "tool")
 
 
 class SettingError(ValueError):

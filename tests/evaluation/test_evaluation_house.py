@@ -204,3 +204,22 @@ def test_policy_set_reaches_every_row_of_its_kind_and_bad_entries_are_refused(tm
                       ("ibc-dfo:setting.chunk=2", "not a policy_set key")):
         with pytest.raises(SettingsError, match=f"policy_set entry '{bad}'.*{says}"):
             reproduce_settings("tiny", {"policy_set": bad})
+
+
+def test_the_study_setting_takes_field_overrides_and_its_jobs_train_with_them(tmp_path):
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import SettingsError, reproduce_settings
+    from doughlab.evaluation.stages.train import pending_jobs
+    from doughlab.policies.setting import parse_setting
+
+    settings = reproduce_settings("tiny", {"methods": "bc,bc@single-frame", "setting": "history:frame=tool"})
+    ctx = RunContext(out=tmp_path, settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings={})
+    jobs = {j.method: dict(j.options) for j in pending_jobs(ctx)}
+    assert jobs["bc"]["setting"] == "history:frame=tool" and jobs["bc@single-frame"]["setting"] == "single-frame"
+    s = parse_setting(jobs["bc"]["setting"])
+    assert s.frame == "tool" and s.obs_frames == 2 and s.name == "history+frame=tool"
+    for bad in ("history:frame=sideways", "nope", "history:chunk"):
+        with pytest.raises(SettingsError, match="reproduce setting setting = .*NAME:field=value"):
+            reproduce_settings("tiny", {"setting": bad})

@@ -141,6 +141,46 @@ def test_goal_frame_is_translation_invariant_and_pose_features():
     assert torch.allclose(a["tool"][..., 1], obs["tool"][..., 1])
 
 
+def _turned(obs, angle, shift):
+    """The whole scene turned by ``angle`` about +y (through the origin), then shifted horizontally."""
+    c, s = math.cos(angle), math.sin(angle)
+    R = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # yaw by angle: e_x -> (c, 0, -s)
+    qy = axis_angle_quat(1, torch.tensor(angle)).expand_as(obs["tool"][..., 3:])
+    return {**obs, "points": obs["points"] @ R.T + shift, "goal": obs["goal"] @ R.T + shift,
+            "tool": torch.cat([obs["tool"][..., :3] @ R.T + shift, quat_mul(qy, obs["tool"][..., 3:])], -1)}
+
+
+@pytest.mark.parametrize("features", ["pose", "quat"])
+def test_tool_frame_is_invariant_to_a_turn_and_a_shift_of_the_scene(features):
+    setting = Setting(name="t", obs_frames=2, prev_actions=2, tool_features=features, frame="tool")
+    obs, yaw = _window()
+    a = geometry(as_batch(obs, setting, 3)[0], setting)
+    b = geometry(as_batch(_turned(obs, 0.9, torch.tensor([0.11, 0.0, -0.07])), setting, 3)[0], setting)
+    for key in ("points", "goal", "tool"):
+        assert torch.allclose(a[key], b[key], atol=1e-5), key
+    # the current roller sits at the origin (its height kept), its axis along +x
+    cur = a["tool"][:, -1]
+    assert torch.allclose(cur[:, [0, 2]], torch.zeros(2, 2), atol=1e-6)
+    assert torch.allclose(cur[:, 1], obs["tool"][:, -1, 1])
+    if features == "pose":
+        assert torch.allclose(cur[:, 3:], torch.tensor([[1.0, 0.0]] * 2), atol=1e-5)
+        # the earlier frame keeps its yaw relative to the current one
+        d = yaw[:, 0] - yaw[:, 1]
+        assert torch.allclose(a["tool"][:, 0, 3], torch.cos(d), atol=1e-5)
+        assert torch.allclose(a["tool"][:, 0, 4], torch.sin(d), atol=1e-5)
+    else:  # the current quaternion is a pure roll about +x
+        assert torch.allclose(yaw_from_quat(cur[:, 3:]), torch.zeros(2), atol=1e-5)
+        assert torch.allclose(cur[:, 3:].norm(dim=-1), torch.ones(2), atol=1e-5)
+    # distances within the scene are kept (a rigid motion)
+    assert torch.allclose(torch.cdist(a["points"][:, 0], a["goal"]), torch.cdist(obs["points"][:, 0], obs["goal"]),
+                          atol=1e-5)
+    # the goal frame is not turn-invariant: the test can tell the two apart
+    g = Setting(name="g", obs_frames=2, prev_actions=2, tool_features=features, frame="goal")
+    ga = geometry(as_batch(obs, g, 3)[0], g)
+    gb = geometry(as_batch(_turned(obs, 0.9, torch.tensor([0.11, 0.0, -0.07])), g, 3)[0], g)
+    assert not torch.allclose(ga["points"], gb["points"], atol=1e-3)
+
+
 def test_centroids_join_the_tool_vector():
     # the normalized centroids of each observed frame and of the goal are appended after the previous actions
     setting = Setting(name="c", obs_frames=2, prev_actions=1, tool_features="pose", frame="goal", centroids=True)

@@ -96,7 +96,7 @@ def _learning_curves(ctx: RunContext) -> dict[str, dict[str, dict[str, list]]]:
 
 def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
     """``results.json``'s ``_meta``: what the numbers are of (seeds, data, budget, setting) and what they cost."""
-    from doughlab.policies.setting import SETTINGS
+    from doughlab.policies.setting import parse_setting
 
     s = ctx.settings
     stages: dict[str, float] = {}
@@ -106,7 +106,7 @@ def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
     return {"preset": s.preset, "seeds": len(ctx.seeds), "demo_episodes": demos.get("episodes"),
             "demo_configs": demos.get("configs"), "train_steps": None if s.train_epochs else s.train_steps,
             "train_epochs": s.train_epochs or None, "batch_size": s.batch_size,
-            "setting": SETTINGS[s.setting].to_dict(), "paper_setting": "single-frame",
+            "setting": parse_setting(s.setting).to_dict(), "paper_setting": "single-frame",
             "wall_time_s": round(sum(stages.values()), 1), "stage_times_s": stages,
             "invocations": len(ctx.timings["runs"]), "score_ceiling": _score_ceiling(ctx)}
 
