@@ -33,7 +33,8 @@ def train_cmd(
     data: Path = typer.Option(..., "--data", help="demonstration store (doughlab demos ...)"),
     out: Path = typer.Option(..., "--out", help="run directory: best/, last/, train_log.json, tb/"),
     setting: str = typer.Option("single-frame", "--setting",
-                                help="observation/action setting: single-frame (the paper) | history | chunked"),
+                                help="observation/action setting: single-frame (the paper) | history | "
+                                "tool-frame (the study's default) | chunked"),
     obs_frames: int = typer.Option(None, "--obs-frames", help="override: observation frames k"),
     prev_actions: int = typer.Option(None, "--prev-actions", help="override: previous actions p in the input"),
     chunk: int = typer.Option(None, "--chunk", help="override: actions predicted per query H"),

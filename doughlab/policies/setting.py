@@ -7,7 +7,9 @@ A :class:`Setting` is part of every learner's config (saved in its checkpoint; a
 - ``single-frame`` — the paper: one frame, no previous action, one action per step, the tool as raw position
   + quaternion, world coordinates (exactly the inputs of a policy trained before settings existed);
 - ``history`` — two frames, the previous action, ``pose`` tool features, ``goal`` frame, the clouds' centroids,
-  one action per step (the study's default, :data:`DEFAULT_SETTING`);
+  one action per step (the study's default until 2026-12-22; ``docs/quick``, ``docs/quick-1218``);
+- ``tool-frame`` — ``history`` in the ``tool`` frame (the study's default, :data:`DEFAULT_SETTING`; why:
+  ``docs/pilots/tool_frame_quick.md``);
 - ``chunked`` — ``history`` predicting 8 actions and executing 4 (diffusion_policy's 16/8, halved for 24-step
   episodes). Why: README "Observation and action settings", ``docs/settings/study.json``.
 
@@ -102,13 +104,18 @@ SETTINGS: dict[str, Setting] = {
     # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
     "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
                        frame="goal", centroids=True),
+    # docs/pilots/tool_frame_quick.md: every learner gained held-out over ``history`` (+0.09 to +0.22, 3 seeds)
+    "tool-frame": Setting(name="tool-frame", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
+                          frame="tool", centroids=True),
     "chunked": Setting(name="chunked", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
                        frame="goal", centroids=True),
 }
-DEFAULT_SETTING = "history"
-"""The study's default (the paper-faithful one is ``single-frame``). With the quick encoder's tool skip, BC in
-``history`` scored 0.42 held-out against 0.26 in ``single-frame`` on the same demonstrations and budget
-(``docs/pilots/bc_quick.json``); the study runs both for every learner (README "Encoder at quick")."""
+DEFAULT_SETTING = "tool-frame"
+"""The study's default (the paper-faithful one is ``single-frame``; the study runs both for every learner). At
+``quick``, 3 seeds, on the same demonstrations and budget, every learner scored higher held-out in ``tool-frame``
+than in ``history`` (BC 0.37 → 0.58, Gaussian BC 0.41 → 0.54, IBC-DFO 0.42 → 0.63, IBC-Langevin 0.40 → 0.55,
+diffusion 0.41 → 0.50; ``docs/pilots/tool_frame_quick.md``), and ``history`` above ``single-frame``
+(``docs/quick-1218``)."""
 
 
 def get_setting(name: str | Setting = "single-frame", **overrides: Any) -> Setting:

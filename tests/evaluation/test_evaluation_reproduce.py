@@ -22,6 +22,7 @@ import pytest
 from PIL import Image
 
 from doughlab.evaluation.reproduce import LABELS, METHODS
+from doughlab.policies import DEFAULT_SETTING
 
 TEST_SETTINGS = ["demo_episodes=4", "train_steps=60", "heldout_configs=3", "train_configs=3", "sac_steps=250",
                  "expert_iterations=4", "videos=1", "contact_configs=2"]
@@ -117,7 +118,7 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert res["scripted"]["heldout_mean"] > 0.1
     meta = res["_meta"]
     assert meta["seeds"] == 1 and meta["demo_episodes"] == 4 and meta["demo_configs"] == 4  # coverage first
-    assert meta["setting"]["name"] == "history" and meta["paper_setting"] == "single-frame"
+    assert meta["setting"]["name"] == DEFAULT_SETTING and meta["paper_setting"] == "single-frame"
     assert meta["wall_time_s"] > 0 and set(meta["stage_times_s"]) >= {"demos", "train", "evaluate"}
     assert {"bc@single-frame", "ibc-langevin@single-frame", "diffusion"} <= set(METHODS)
     run = json.loads((out / "run.json").read_text())

@@ -45,7 +45,7 @@ def test_single_frame_is_the_paper_and_overrides_are_named():
     assert s.chunk == 16 and s.execute == 8 and s.name == "history+chunk=16,execute=8"
     assert get_setting("history", chunk=SETTINGS["history"].chunk) is SETTINGS["history"]
     assert parse_setting("history:chunk=1,execute=1") == get_setting("history", chunk=1, execute=1)
-    for bad in (dict(execute=4, chunk=2), dict(obs_frames=0), dict(tool_features="euler"), dict(frame="tool")):
+    for bad in (dict(execute=4, chunk=2), dict(obs_frames=0), dict(tool_features="euler"), dict(frame="body")):
         with pytest.raises(SettingError):
             Setting(**bad)
     with pytest.raises(SettingError, match="unknown setting"):
