@@ -55,21 +55,6 @@ def tool_features(tool: Tensor, kind: str) -> Tensor:
     raise WindowError(f"unknown tool features {kind!r}")
 
 
-def rotate_yaw(v: Tensor, angle: Tensor) -> Tensor:
-    """Vectors ``v (..., 3)`` turned about +y by ``-angle`` (rad, broadcast over ``v``'s leading dims): the inverse
-    of a yaw by ``angle``, so a capsule axis at yaw θ = ``angle`` maps to +x."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    x, y, z = v.unbind(-1)
-    return torch.stack([c * x - s * z, y, s * x + c * z], dim=-1)
-
-
-def unyaw_quat(q: Tensor, angle: Tensor) -> Tensor:
-    """Quaternions ``q (..., 4)`` xyzw with a yaw of ``-angle`` applied before them (world side): q_y(−angle) ⊗ q."""
-    s, c = torch.sin(-0.5 * angle), torch.cos(-0.5 * angle)  # q_y = (0, s, 0, c)
-    x, y, z, w = q.unbind(-1)
-    return torch.stack([c * x + s * z, c * y + s * w, c * z - s * x, c * w - s * y], dim=-1)
-
-
 def goal_center(goal: Tensor) -> Tensor:
     """Horizontal centre ``(B, 3)`` (y = 0) of goal clouds ``(B, M, 3)``: the origin of the ``goal`` frame."""
     c = goal.mean(dim=-2)
@@ -130,13 +115,18 @@ def geometry(batch: dict[str, Tensor], setting: Setting) -> dict[str, Tensor]:
         tool = torch.cat([tool[..., :3] - c[:, None, :], tool[..., 3:]], dim=-1)
     elif setting.frame == "tool":
         # origin on the floor under the current roller centre, x along its axis: the actions' own frame
+        from doughlab.sim.tools import axis_angle_quat, quat_mul, quat_rotate
+
         cur = tool[:, -1]  # (B, 7)
         c = torch.stack([cur[:, 0], torch.zeros_like(cur[:, 1]), cur[:, 2]], dim=-1)
-        yaw = yaw_from_quat(cur[:, 3:7])  # (B,)
-        points = rotate_yaw(points - c[:, None, None, :], yaw[:, None, None])
-        goal = rotate_yaw(goal - c[:, None, :], yaw[:, None])
-        tool = torch.cat([rotate_yaw(tool[..., :3] - c[:, None, :], yaw[:, None]),
-                          unyaw_quat(tool[..., 3:7], yaw[:, None])], dim=-1)
+        unyaw = axis_angle_quat(1, -yaw_from_quat(cur[:, 3:7]))  # (B, 4): the inverse of the current yaw
+
+        def to_tool(v: Tensor) -> Tensor:  # world positions (B, ..., 3) → the tool frame
+            q = unyaw.view(-1, *[1] * (v.dim() - 2), 4).expand(*v.shape[:-1], 4)
+            return quat_rotate(q, v - c.view(-1, *[1] * (v.dim() - 2), 3))
+
+        points, goal = to_tool(points), to_tool(goal)
+        tool = torch.cat([to_tool(tool[..., :3]), quat_mul(unyaw[:, None, :], tool[..., 3:7])], dim=-1)
     out = {"points": points, "goal": goal, "tool": tool_features(tool, setting.tool_features)}
     if "prev_action" in batch:
         out["prev_action"] = batch["prev_action"]
