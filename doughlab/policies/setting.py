@@ -98,17 +98,16 @@ class Setting:
         return dataclasses.asdict(self)
 
 
+_HISTORY = Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
+                   frame="goal", centroids=True)
 SETTINGS: dict[str, Setting] = {
     "single-frame": Setting(),
     # README "Observation and action settings" / docs/settings/study.json: with 8-action chunks (``chunked``)
     # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
-    "history": Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
-                       frame="goal", centroids=True),
+    "history": _HISTORY,
     # docs/pilots/tool_frame_quick.md: every learner gained held-out over ``history`` (+0.09 to +0.22, 3 seeds)
-    "tool-frame": Setting(name="tool-frame", obs_frames=2, prev_actions=1, chunk=1, execute=1, tool_features="pose",
-                          frame="tool", centroids=True),
-    "chunked": Setting(name="chunked", obs_frames=2, prev_actions=1, chunk=8, execute=4, tool_features="pose",
-                       frame="goal", centroids=True),
+    "tool-frame": dataclasses.replace(_HISTORY, name="tool-frame", frame="tool"),
+    "chunked": dataclasses.replace(_HISTORY, name="chunked", chunk=8, execute=4),
 }
 DEFAULT_SETTING = "tool-frame"
 """The study's default (the paper-faithful one is ``single-frame``; the study runs both for every learner). At
