@@ -11,7 +11,7 @@ from typing import Any
 from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
 from doughlab.io import json_roundtrip
-from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, SettingError, parse_setting
+from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, parse_setting
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
 EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
@@ -239,7 +239,7 @@ def with_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
 def _parses_as_setting(text: str) -> bool:
     try:
         parse_setting(text)
-    except (SettingError, ValueError):
+    except ValueError:  # SettingError is one
         return False
     return True
 
