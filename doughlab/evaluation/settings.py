@@ -215,7 +215,7 @@ REPRODUCE_PRESETS: dict[str, ReproduceSettings] = {
     # the CPU default (issue: the learners learn): the paper's 150 demonstrations, every training configuration
     # once and 25 again (with other sampling seeds), 24 epochs with closed-loop checkpoint choice and a plateau
     # stop — 4× the first study's 6, which left IBC-Langevin untrained and gained BC nothing (README "Training
-    # budget"); the 20-iteration expert's demonstrations 5 at a time in one batched simulation (docs/quick was
+    # budget"); the 20-iteration expert's demonstrations 5 at a time in one batched simulation (docs/quick-1217 was
     # made so); hours on 2 cores, resumable.
     "quick": ReproduceSettings(preset="quick", demo_episodes=150, demo_batch=5, train_steps=400, train_epochs=24.0,
                                plateau_patience=4, batch_size=32, sac_steps=2000, val_rollouts=3, heldout_configs=10,

@@ -7,7 +7,7 @@ A :class:`Setting` is part of every learner's config (saved in its checkpoint; a
 - ``single-frame`` — the paper: one frame, no previous action, one action per step, the tool as raw position
   + quaternion, world coordinates (exactly the inputs of a policy trained before settings existed);
 - ``history`` — two frames, the previous action, ``pose`` tool features, ``goal`` frame, the clouds' centroids,
-  one action per step (the study's default until 2026-12-22; ``docs/quick``, ``docs/quick-1218``);
+  one action per step (the study's default until 2026-12-22; ``docs/quick-1217``, ``docs/quick-1218``);
 - ``tool-frame`` — ``history`` in the ``tool`` frame (the study's default, :data:`DEFAULT_SETTING`; why:
   ``docs/pilots/tool_frame_quick.md``);
 - ``chunked`` — ``history`` predicting 8 actions and executing 4 (diffusion_policy's 16/8, halved for 24-step
