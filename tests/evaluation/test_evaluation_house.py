@@ -108,8 +108,10 @@ def test_no_module_imports_the_orchestrator_or_report_imports_run_state():
                                                    "doughlab.evaluation.methods", "doughlab.evaluation.settings"))}
 
 
-def test_no_module_in_the_package_is_over_400_lines():
-    long = {str(p.relative_to(PKG)): n for p in PKG.rglob("*.py") if (n := len(p.read_text().splitlines())) > 410}
+def test_no_module_in_the_package_or_its_tests_is_over_400_lines():
+    root = PKG.parent
+    files = [*PKG.rglob("*.py"), *(root / "tests").rglob("*.py")]
+    long = {str(p.relative_to(root)): n for p in files if (n := len(p.read_text().splitlines())) > 410}
     assert not long
 
 
