@@ -102,19 +102,18 @@ _HISTORY = Setting(name="history", obs_frames=2, prev_actions=1, chunk=1, execut
                    frame="goal", centroids=True)
 SETTINGS: dict[str, Setting] = {
     "single-frame": Setting(),
+    "history": _HISTORY,
+    "tool-frame": dataclasses.replace(_HISTORY, name="tool-frame", frame="tool"),
     # README "Observation and action settings" / docs/settings/study.json: with 8-action chunks (``chunked``)
     # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
-    "history": _HISTORY,
-    # docs/pilots/tool_frame_quick.md: every learner gained held-out over ``history`` (+0.09 to +0.22, 3 seeds)
-    "tool-frame": dataclasses.replace(_HISTORY, name="tool-frame", frame="tool"),
     "chunked": dataclasses.replace(_HISTORY, name="chunked", chunk=8, execute=4),
 }
 DEFAULT_SETTING = "tool-frame"
 """The study's default (the paper-faithful one is ``single-frame``; the study runs both for every learner). At
 ``quick``, 3 seeds, on the same demonstrations and budget, every learner scored higher held-out in ``tool-frame``
-than in ``history`` (BC 0.37 → 0.58, Gaussian BC 0.41 → 0.54, IBC-DFO 0.42 → 0.63, IBC-Langevin 0.40 → 0.55,
-diffusion 0.41 → 0.50; ``docs/pilots/tool_frame_quick.md``), and ``history`` above ``single-frame``
-(``docs/quick-1218``)."""
+than in ``history``: by +0.09 to +0.22 in the pilot (``docs/pilots/tool_frame_quick.md``) and by +0.06 to +0.21
+in the full study at this default (``docs/quick/compare_1218.md``); ``history`` is above ``single-frame``
+(``docs/quick-1218``). Which learner leads did not replicate between the two (README "Results")."""
 
 
 def get_setting(name: str | Setting = "single-frame", **overrides: Any) -> Setting:
