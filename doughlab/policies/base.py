@@ -23,6 +23,8 @@ import dataclasses
 import importlib
 import json
 import typing
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -32,6 +34,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from doughlab.policies import ema as weight_ema
 from doughlab.policies import processing
 from doughlab.policies.encoders import GROUP_PREFIX, EncoderConfig, PointCloudEncoder, VectorEncoder
 from doughlab.policies.normalizer import Normalizer
@@ -213,7 +216,36 @@ class Policy(nn.Module):
         raise NotImplementedError
 
     def on_train_step(self) -> None:
-        """Called by the trainer after every optimizer step (no-op; e.g. an EMA of the weights)."""
+        """Called by the trainer after every optimizer step: updates the EMA of the weights, if any."""
+        if self.has_ema:
+            weight_ema.update(self._weighted_modules(), self.ema, int(self.ema_updates), self.config.ema_decay)
+            self.ema_updates += 1
+
+    # -- EMA of the weights (``policies.ema``) ----------------------------------------------------------
+    def _init_ema(self) -> None:
+        """Subclasses call this last in ``__init__``: with ``config.ema_decay`` > 0 an averaged copy of every
+        submodule with weights (``ema.<name>.*`` in the state dict) and its update count ``ema_updates``."""
+        decay = getattr(self.config, "ema_decay", 0.0)
+        weight_ema.check_decay(decay)
+        if decay > 0:
+            self.ema = weight_ema.averaged_copy(self._weighted_modules())
+            self.register_buffer("ema_updates", torch.zeros((), dtype=torch.int64))
+
+    @property
+    def has_ema(self) -> bool:
+        return "ema" in self._modules
+
+    def _weighted_modules(self) -> dict[str, nn.Module]:
+        return {n: m for n, m in self.named_children() if n != "ema" and next(m.parameters(), None) is not None}
+
+    @contextmanager
+    def ema_weights(self) -> Iterator[Policy]:
+        """Within the block the policy holds the EMA weights (swapped, not copied); the raw ones without an EMA."""
+        if not self.has_ema:
+            yield self
+            return
+        with weight_ema.swapped(self._weighted_modules(), self.ema):
+            yield self
 
     # -- shared machinery -------------------------------------------------------------------------------
     @property
@@ -266,12 +298,14 @@ class Policy(nn.Module):
 
     @torch.no_grad()
     def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor | np.ndarray:
-        """Flat action chunks ``(B, H·A)`` for an observation batch (numpy in → numpy out). Sets eval mode."""
+        """Flat action chunks ``(B, H·A)`` for an observation batch (numpy in → numpy out), with the EMA weights
+        where the policy keeps them. Sets eval mode."""
         if self.training:  # ``eval()`` walks every submodule: ≈ 1 ms a call at quick, so only when needed
             self.eval()
         is_numpy = not isinstance(obs.get("tool") if isinstance(obs, dict) else obs, Tensor)
         x, batched = self.prepare_obs(obs)
-        a = self.normalizer.unnormalize_action(self._act(self.encoder(x), generator))
+        with self.ema_weights():
+            a = self.normalizer.unnormalize_action(self._act(self.encoder(x), generator))
         a = a if batched else a[0]
         return a.cpu().numpy() if is_numpy else a
 
@@ -342,6 +376,8 @@ def load_policy(directory: str | Path, kind: str | None = None, map_location: st
     config = config_with_overrides(cls.config_cls, meta["config"], overrides, meta["kind"], where=str(d))
     policy = cls(spec, int(meta["action_dim"]), normalizer, config)
     state = load_file(str(d / "model.safetensors"))
+    if not policy.has_ema:  # an average saved by a policy whose config turns it off (ema_decay 0) is not used
+        state = {k: v for k, v in state.items() if not (k.startswith("ema.") or k == "ema_updates")}
     try:
         policy.load_state_dict(state)
     except RuntimeError as e:

@@ -15,16 +15,13 @@ density among them (:func:`kde_mode`): the mode of the sampled distribution rath
 Schedules come from ``diffusers`` (DDPMScheduler for training, DDIMScheduler for sampling; it is
 imported when a policy is built, not with :mod:`doughlab.policies`: importing it takes seconds).
 
-An exponential moving average of the encoder and denoiser weights (the ``ema.`` entries of the state
-dict, saved with the checkpoint) is updated by :meth:`DiffusionPolicy.on_train_step` after every optimizer
-step with decay min(``ema_decay``, (1+n)/(10+n)) after n updates; :meth:`predict` uses the EMA weights.
+An exponential moving average of the encoder and denoiser weights (``ema_decay``, :mod:`doughlab.policies.ema`:
+the ``ema.`` entries of the state dict, saved with the checkpoint; diffusion_policy's EMA model) is updated after
+every optimizer step; :meth:`predict` uses it. Every policy kind can keep one; only diffusion does by default.
 """
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -32,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from doughlab.policies.base import Obs, Policy, register
+from doughlab.policies.ema import check_decay
 from doughlab.policies.encoders import ACTIVATIONS, EncoderConfig
 from doughlab.policies.setting import Setting
 from doughlab.policies.temporal_unet import MLPDenoiser, TemporalUNet
@@ -106,8 +104,7 @@ class DiffusionConfig:
         if not 1 <= self.inference_steps <= self.train_timesteps:
             raise ValueError(f"inference_steps must be in [1, train_timesteps={self.train_timesteps}], "
                              f"got {self.inference_steps}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        check_decay(self.ema_decay)
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be ≥ 1, got {self.noise_draws}")
         if self.samples < 1 or not self.mode_bandwidth > 0:
@@ -151,10 +148,8 @@ class DiffusionPolicy(Policy):
         else:
             self.denoiser = MLPDenoiser(action_dim, self.feature_dim, tuple(config.hidden), config.time_dim,
                                         config.activation)
-        self.ema = copy.deepcopy(nn.ModuleDict({"encoder": self.encoder, "denoiser": self.denoiser}))
-        self.ema.requires_grad_(False)
-        self.register_buffer("ema_updates", torch.zeros((), dtype=torch.int64))
         self.train_scheduler, self.sampler = _schedulers(config)
+        self._init_ema()
 
     # -- training -------------------------------------------------------------------------------------
     def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
@@ -171,38 +166,7 @@ class DiffusionPolicy(Policy):
         loss = F.mse_loss(self.denoiser(noisy, t, feats), target)
         return loss, {f"{self.config.prediction}_mse": loss.item()}
 
-    def _raw_and_ema(self) -> Iterator[tuple[Tensor, Tensor]]:
-        raw = [*self.encoder.parameters(), *self.denoiser.parameters()]
-        ema = [*self.ema["encoder"].parameters(), *self.ema["denoiser"].parameters()]
-        return zip(raw, ema, strict=True)
-
-    @torch.no_grad()
-    def on_train_step(self) -> None:
-        """EMA update: ema ← decay·ema + (1−decay)·raw, decay = min(ema_decay, (1+n)/(10+n))."""
-        n = int(self.ema_updates)
-        decay = min(self.config.ema_decay, (1 + n) / (10 + n))
-        for p, e in self._raw_and_ema():
-            e.lerp_(p, 1.0 - decay)
-        self.ema_updates += 1
-
-    @contextmanager
-    def ema_weights(self):
-        """Within the block the encoder and denoiser hold the EMA weights (tensors swapped, not copied)."""
-        pairs = list(self._raw_and_ema())
-        for p, e in pairs:
-            p.data, e.data = e.data, p.data
-        try:
-            yield self
-        finally:
-            for p, e in pairs:
-                p.data, e.data = e.data, p.data
-
     # -- inference -----------------------------------------------------------------------------------
-    def predict(self, obs: Obs, generator: torch.Generator | None = None) -> Tensor:
-        """As :meth:`Policy.predict` (chunks ``(B, H·A)``), with the EMA weights."""
-        with self.ema_weights():
-            return super().predict(obs, generator)
-
     def _act(self, feats: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Normalized chunks ``(B, H·A)`` given features ``(B, F)``: one DDIM sample from Gaussian noise, or with
         ``samples`` = N > 1 the :func:`kde_mode` of N samples (refined by :func:`mean_shift` when

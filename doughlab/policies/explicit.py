@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from doughlab.policies.base import Obs, Policy, register
+from doughlab.policies.ema import check_decay
 from doughlab.policies.encoders import EncoderConfig, mlp
 from doughlab.policies.setting import Setting
 
@@ -32,6 +33,10 @@ class BCConfig:
     # Gaussian head only: log σ is clamped to this range (normalized action units)
     min_log_std: float = -7.0
     max_log_std: float = 1.0
+    ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
+
+    def __post_init__(self) -> None:
+        check_decay(self.ema_decay)
 
 
 @register
@@ -45,6 +50,7 @@ class BCPolicy(Policy):
     def __init__(self, spec, action_dim, normalizer, config: BCConfig):
         super().__init__(spec, action_dim, normalizer, config)
         self.head = mlp([self.feature_dim, *config.hidden, self.n_outputs_per_dim * action_dim], config.activation)
+        self._init_ema()
 
     def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
         x, _ = self.prepare_obs(obs)

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from doughlab.policies.base import Obs, Policy, register
+from doughlab.policies.ema import check_decay
 from doughlab.policies.encoders import EncoderConfig, activation_module, mlp
 from doughlab.policies.samplers import (
     DFOConfig,
@@ -80,6 +81,7 @@ class ImplicitPolicy(Policy):
     def __init__(self, spec, action_dim, normalizer, config):
         super().__init__(spec, action_dim, normalizer, config)
         self.energy = EnergyMLP(self.feature_dim, action_dim, tuple(config.energy.hidden), config.energy.activation)
+        self._init_ema()
 
     def energy_fn(self, feats: Tensor):
         """Closure ``actions (B,K,A) → energies (B,K)`` for features ``(B, F)`` (encoded once)."""
@@ -120,6 +122,10 @@ class DFOPolicyConfig:
     n_negatives: int = 256
     temperature: float = 1.0
     dfo: DFOConfig = field(default_factory=DFOConfig)
+    ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
+
+    def __post_init__(self) -> None:
+        check_decay(self.ema_decay)
 
 
 @register
@@ -167,6 +173,10 @@ class LangevinPolicyConfig:
     grad_margin: float = 1.0
     replay_size: int = 10000  # 0 disables the replay buffer
     replay_fraction: float = 0.5  # share of training chains started from the buffer
+    ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
+
+    def __post_init__(self) -> None:
+        check_decay(self.ema_decay)
 
 
 @register
