@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from doughlab.policies import ArrayDataset, build_policy, default_config, load_policy
-from doughlab.policies.ema import check_decay
 from doughlab.policies.base import override_config
+from doughlab.policies.ema import check_decay
 from doughlab.policies.overrides import OverrideError
 from doughlab.policies.presets import KINDS
 
