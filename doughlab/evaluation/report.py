@@ -216,8 +216,9 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
     parts.append("<h2>Settings</h2>")
     parts.append(_table_html(("setting", "value"), [(k, v) for k, v in s.items()]))
     parts.append(_table_html(("expert setting", "value"), list(meta["expert_settings"].items())))
-    parts.append(f"<p>Demonstrations: {meta['demos'].get('episodes')} episodes, {meta['demos'].get('steps')} steps. "
-                 f"SAC environment steps: {meta.get('sac_steps')}.</p>")
+    sac = "" if meta.get("sac_steps") is None else f" SAC environment steps: {meta['sac_steps']}."
+    parts.append(f"<p>Demonstrations: {meta['demos'].get('episodes')} episodes, {meta['demos'].get('steps')} steps."
+                 f"{sac}</p>")
     tr_rows = []
     for m, seeds in meta["train"].items():
         for sd, d in seeds.items():

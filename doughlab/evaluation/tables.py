@@ -139,6 +139,7 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
     seeds = meta["seeds"]
     total = sum(run.get("total_s", 0.0) for run in meta["timings"]["runs"])
     mach = meta["machine"]
+    sac = "" if meta.get("sac_steps") is None else f"; SAC: {meta['sac_steps']} environment steps"  # none without SAC
     notes = [
         "",
         f"Normalized EMD (1 = target reached, 0 = dough left alone), preset **{s['preset']}**, "
@@ -157,8 +158,7 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
         "",
         f"Demonstrations: {meta['demos'].get('episodes')} (expert score "
         f"{_pm(meta['demos'].get('expert_score_mean'), meta['demos'].get('expert_score_std'))}); BC/IBC "
-        f"training: {_budget(s)}, batch {s['batch_size']}; SAC: "
-        f"{meta.get('sac_steps', '–')} environment steps. Machine: {mach.get('cpu', '?')}, "
+        f"training: {_budget(s)}, batch {s['batch_size']}{sac}. Machine: {mach.get('cpu', '?')}, "
         f"{mach.get('cores_available', mach.get('cpu_count'))} cores, {s['workers']} workers; wall time "
         f"{total / 60:.1f} min over {len(meta['timings']['runs'])} invocation(s).",
     ]

@@ -85,7 +85,8 @@ def test_two_parts_give_the_table_of_the_whole(tmp_path, whole):
     assert [p["seeds"] for p in run["merged_from"]] == [[0, 1], [2]] and len(run["timings"]["runs"]) == 2
     assert set(run["train"]["bc"]) == {"seed0", "seed1", "seed2"}
     assert set(read_json(out / "training_logs.json")["ibc-dfo"]) == {"0", "1", "2"}
-    assert "3 training seed(s)" in (out / "results.md").read_text()
+    md = (out / "results.md").read_text()
+    assert "3 training seed(s)" in md and "SAC" not in md  # a study without SAC says nothing of its steps
     for name in ("heatmap.png", "heatmap_all.png", "learning_curves.png", "report.html", "results.csv"):
         assert (out / name).stat().st_size > 0, name
     from doughlab.evaluation.publish import publish

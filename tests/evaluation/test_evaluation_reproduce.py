@@ -130,6 +130,7 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert 0.5 < ceiling["heldout"] < 1 and 0.5 < ceiling["train"] < 1 and ceiling["draws"] == 4
     assert ceiling["heldout"] == pytest.approx(score_ceiling(held, "tiny", 4)["mean"], abs=1e-4)
     assert f"scores {ceiling['heldout']:.2f} on these held-out configurations" in md
+    assert f"; SAC: {run['sac_steps']} environment steps." in md
     assert run["machine"]["cpu_count"] >= 1 and run["settings"]["demo_episodes"] == 4
     pairs = {(c["a"], c["b"], c["split"]): c for c in res["_comparisons"]}
     lang_bc = pairs[("ibc-langevin", "bc", "heldout")]
