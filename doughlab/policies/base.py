@@ -224,10 +224,9 @@ class Policy(nn.Module):
     # -- EMA of the weights (``policies.ema``) ----------------------------------------------------------
     def _init_ema(self) -> None:
         """Subclasses call this last in ``__init__``: with ``config.ema_decay`` > 0 an averaged copy of every
-        submodule with weights (``ema.<name>.*`` in the state dict) and its update count ``ema_updates``."""
-        decay = getattr(self.config, "ema_decay", 0.0)
-        weight_ema.check_decay(decay)
-        if decay > 0:
+        submodule with weights (``ema.<name>.*`` in the state dict) and its update count ``ema_updates``. The
+        config checked ``ema_decay`` on construction (``policies.ema.check_decay``)."""
+        if getattr(self.config, "ema_decay", 0.0) > 0:
             self.ema = weight_ema.averaged_copy(self._weighted_modules())
             self.register_buffer("ema_updates", torch.zeros((), dtype=torch.int64))
 
