@@ -29,6 +29,8 @@ from doughlab.policies.ema import check_decay
 from doughlab.policies.encoders import EncoderConfig, activation_module, mlp
 from doughlab.policies.samplers import (
     DFOConfig,
+    EnergyFn,
+    GradFn,
     LangevinConfig,
     dfo_optimize,
     gradient_penalty,
@@ -66,6 +68,30 @@ class EnergyMLP(nn.Module):
     def forward(self, feats: Tensor, actions: Tensor) -> Tensor:
         return self.energy(self.project(feats), actions)
 
+    @property
+    def has_grad_by_hand(self) -> bool:
+        """True when every layer after the first is a Linear or a ReLU: :meth:`energy_grad` applies."""
+        return all(isinstance(m, (nn.Linear, nn.ReLU)) for m in self.rest) and self.rest[-1].out_features == 1
+
+    @torch.no_grad()
+    def energy_grad(self, proj: Tensor, actions: Tensor) -> Tensor:
+        """∇ₐE ``(B, K, A)`` of the candidates ``actions (B, K, A)`` given ``proj (B, H₀)``, by hand (ReLU MLPs).
+
+        The backward pass autograd would run — ∇ through each Linear is g·W, through each ReLU
+        ``threshold_backward`` on its output — without recording a graph or computing the energies'
+        last layer: the same arithmetic in the same order, so the same values to the bit (test), at a
+        fraction of the overhead on small chains (Langevin: 30–60 steps per action)."""
+        *body, last = self.rest
+        h = proj.unsqueeze(1) + self.first_a(actions)
+        relu_out = []
+        for m in body:
+            h = m(h)
+            relu_out.append(h if isinstance(m, nn.ReLU) else None)
+        g = last.weight.expand(*h.shape[:-1], -1)  # ∂E/∂h of the last hidden layer, (B, K, H)
+        for m, out in zip(reversed(body), reversed(relu_out), strict=True):
+            g = g @ m.weight if out is None else torch.ops.aten.threshold_backward(g, out, 0)
+        return g @ self.first_a.weight
+
 
 @dataclass
 class EnergyConfig:
@@ -85,17 +111,24 @@ class ImplicitPolicy(Policy):
 
     def energy_fn(self, feats: Tensor):
         """Closure ``actions (B,K,A) → energies (B,K)`` for features ``(B, F)`` (encoded once)."""
-        proj = self.energy.project(feats)
-        return lambda actions: self.energy.energy(proj, actions)
+        return self.energy_fns(feats)[0]
 
-    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
+    def energy_fns(self, feats: Tensor) -> tuple[EnergyFn, GradFn | None]:
+        """The closures ``actions (B,K,A) →`` energies ``(B,K)`` and ``→`` ∇ₐE ``(B,K,A)`` by hand (None where
+        the energy MLP is not a ReLU one: autograd then) for features ``(B, F)``, projected once."""
+        proj = self.energy.project(feats)
+        grad_fn = (lambda actions: self.energy.energy_grad(proj, actions)) if self.energy.has_grad_by_hand else None
+        return (lambda actions: self.energy.energy(proj, actions)), grad_fn
+
+    def negatives(self, feats: Tensor, generator) -> Tensor:
+        """Negative actions ``(B, N, A)`` for the detached features ``feats (B, F)``."""
         raise NotImplementedError
 
     def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
         x, _ = self.prepare_obs(obs)
         pos = self.prepare_action(action).unsqueeze(1)  # (B, 1, A)
         feats = self.encoder(x)
-        negs = self.negatives(self.energy_fn(feats.detach()), pos.shape[0], generator)  # (B, N, A)
+        negs = self.negatives(feats.detach(), generator)  # (B, N, A)
         e_fn = self.energy_fn(feats)
         candidates = torch.cat([pos, negs], dim=1)  # (B, 1+N, A), the expert action first
         energies = e_fn(candidates)
@@ -135,8 +168,8 @@ class DFOPolicy(ImplicitPolicy):
     kind = "ibc-dfo"
     config_cls = DFOPolicyConfig
 
-    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
-        return uniform_actions(batch, self.config.n_negatives, self.action_dim, generator, self.device)
+    def negatives(self, feats: Tensor, generator) -> Tensor:
+        return uniform_actions(feats.shape[0], self.config.n_negatives, self.action_dim, generator, self.device)
 
     def _act(self, feats: Tensor, generator=None) -> Tensor:
         out = []
@@ -192,15 +225,16 @@ class LangevinPolicy(ImplicitPolicy):
         self.register_buffer("replay", torch.zeros(config.replay_size, action_dim), persistent=False)
         self.replay_count = 0
 
-    def negatives(self, energy_fn, batch: int, generator) -> Tensor:
-        cfg = self.config
+    def negatives(self, feats: Tensor, generator) -> Tensor:
+        cfg, batch = self.config, feats.shape[0]
         init = uniform_actions(batch, cfg.n_negatives, self.action_dim, generator, self.device)
         filled = min(self.replay_count, cfg.replay_size)
         if filled > 0 and cfg.replay_fraction > 0:
             use = torch.rand(batch, cfg.n_negatives, generator=generator, device=self.device) < cfg.replay_fraction
             pick = torch.randint(filled, (batch, cfg.n_negatives), generator=generator, device=self.device)
             init = torch.where(use.unsqueeze(-1), self.replay[pick], init)
-        negs = langevin_sample(energy_fn, init, cfg.langevin, generator=generator)
+        energy_fn, grad_fn = self.energy_fns(feats)
+        negs = langevin_sample(energy_fn, init, cfg.langevin, generator=generator, grad_fn=grad_fn)
         self._push_replay(negs.reshape(-1, self.action_dim))
         return negs
 
@@ -227,8 +261,8 @@ class LangevinPolicy(ImplicitPolicy):
         out = []
         for f in feats.split(max(1, CANDIDATE_BUDGET // cfg.inference_samples)):
             init = uniform_actions(f.shape[0], cfg.inference_samples, self.action_dim, generator, f.device)
-            e_fn = self.energy_fn(f)
-            final = langevin_sample(e_fn, init, cfg.langevin, n_steps=steps, generator=generator)
+            e_fn, grad_fn = self.energy_fns(f)
+            final = langevin_sample(e_fn, init, cfg.langevin, n_steps=steps, generator=generator, grad_fn=grad_fn)
             with torch.no_grad():
                 e = e_fn(final)
             out.append(torch.gather(final, 1, e.argmin(-1)[:, None, None].expand(-1, 1, self.action_dim))[:, 0])

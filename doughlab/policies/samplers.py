@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 EnergyFn = Callable[[Tensor], Tensor]
+GradFn = Callable[[Tensor], Tensor]  # actions (B, K, A) → ∇ₐE (B, K, A), e.g. ``EnergyMLP.energy_grad`` by hand
 
 
 def uniform_actions(batch: int, n: int, action_dim: int, generator: torch.Generator | None = None,
@@ -165,10 +166,12 @@ def energy_gradient(energy_fn: EnergyFn, a: Tensor, create_graph: bool = False) 
 
 
 def langevin_sample(energy_fn: EnergyFn, init: Tensor, cfg: LangevinConfig, n_steps: int | None = None,
-                    generator: torch.Generator | None = None) -> Tensor:
+                    generator: torch.Generator | None = None, grad_fn: GradFn | None = None) -> Tensor:
     """Run Langevin chains from ``init (B,K,A)`` for ``n_steps`` (default ``cfg.n_steps``) → ``(B,K,A)``.
 
-    Chains are detached from the energy's parameters (no gradient flows through the sampler).
+    Chains are detached from the energy's parameters (no gradient flows through the sampler). ``grad_fn``
+    gives ∇ₐE directly (the same values as autograd's, without building a graph); None: autograd on
+    ``energy_fn``.
     """
     n = cfg.n_steps if n_steps is None else n_steps
     if cfg.noise_mode not in ("paper", "true"):
@@ -177,7 +180,7 @@ def langevin_sample(energy_fn: EnergyFn, init: Tensor, cfg: LangevinConfig, n_st
     g_scale = cfg.gradient_scale
     for k in range(n):
         lam = polynomial_schedule(k, n, cfg.step_init, cfg.step_final, cfg.step_power)
-        _, grad = energy_gradient(energy_fn, a)
+        grad = energy_gradient(energy_fn, a)[1] if grad_fn is None else grad_fn(a)
         noise = _randn_like(a, generator) * cfg.noise_scale
         if cfg.noise_mode == "paper":
             delta = lam * (g_scale * grad + noise)

@@ -5,11 +5,12 @@ import math
 import pytest
 import torch
 
-from doughlab.policies.implicit import info_nce_loss
+from doughlab.policies.implicit import EnergyMLP, info_nce_loss
 from doughlab.policies.samplers import (
     DFOConfig,
     LangevinConfig,
     dfo_optimize,
+    energy_gradient,
     fit_gmm,
     gradient_penalty,
     langevin_sample,
@@ -118,3 +119,55 @@ def test_gradient_penalty_zero_for_lipschitz_one_positive_otherwise():
     assert steep.item() == pytest.approx(4.0)
     steep.backward()  # differentiable w.r.t. the energy's parameters
     assert w.grad is not None and w.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("hidden", [(16,), (32, 16, 8)])
+def test_energy_gradient_by_hand_equals_autograd_to_the_bit(hidden):
+    torch.manual_seed(0)
+    net = EnergyMLP(feature_dim=10, action_dim=3, hidden=hidden, activation="relu")
+    proj = net.project(torch.randn(4, 10))
+    a = torch.rand(4, 7, 3) * 2 - 1
+    a[0, 0] = 0.0  # some pre-activations at exactly 0 too: ReLU's gradient there is 0 in both
+    assert net.has_grad_by_hand
+    _, auto = energy_gradient(lambda x: net.energy(proj, x), a)
+    hand = net.energy_grad(proj, a)
+    assert hand.shape == (4, 7, 3) and auto.abs().sum() > 0
+    assert torch.equal(hand, auto)
+    # the same chains, step for step, with the hand gradient as with autograd
+    cfg = LangevinConfig(n_steps=12)
+    chains = [langevin_sample(lambda x: net.energy(proj, x), a, cfg, generator=torch.Generator().manual_seed(1),
+                              grad_fn=g) for g in (None, lambda x: net.energy_grad(proj, x))]
+    assert torch.equal(*chains) and not torch.equal(chains[0], a)
+
+
+def _langevin_policy(activation: str):
+    from doughlab.policies import make_policy
+    from doughlab.policies.base import Normalizer, ObsSpec
+    from doughlab.policies.implicit import EnergyConfig
+
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.rand(16, 4, generator=g), torch.rand(16, 2, generator=g) * 2 - 1
+    torch.manual_seed(0)
+    policy = make_policy("ibc-langevin", ObsSpec("vector", dim=4), 2, Normalizer.compute(act, obs), preset="tiny",
+                         energy=EnergyConfig((8, 8), activation))
+    return policy, obs, act
+
+
+@pytest.mark.parametrize("activation", ["relu", "silu"])
+def test_langevin_policy_same_with_and_without_the_hand_gradient(activation, monkeypatch):
+    """The hand gradient is used for ReLU energies only, and changes no number: training negatives and loss,
+    inference actions."""
+    policy, obs, act = _langevin_policy(activation)
+    assert policy.energy.has_grad_by_hand == (activation == "relu")
+    assert (policy.energy_fns(obs[:3])[1] is None) == (activation == "silu")
+
+    def run():
+        policy.replay.zero_()
+        policy.replay_count = 0  # the replay buffer starts empty both times
+        loss, _ = policy.loss(obs, act, torch.Generator().manual_seed(2))
+        return loss.detach(), policy.predict(obs[:5], generator=torch.Generator().manual_seed(3))
+
+    by_default = run()
+    monkeypatch.setattr(type(policy.energy), "has_grad_by_hand", property(lambda self: False))
+    with_autograd = run()
+    assert torch.equal(by_default[0], with_autograd[0]) and torch.equal(by_default[1], with_autograd[1])
