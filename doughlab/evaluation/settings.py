@@ -57,7 +57,10 @@ class ReproduceSettings:
     training: the budget's end or the plateau stop), the ablation that asks what the checkpoint choice is worth;
     policy_set: policy config overrides, each ``KIND:key=value`` (``diffusion:noise_draws=8``; a dotted key for a
     nested config, ``ibc-dfo:dfo.n_samples=4096``; the value as JSON, without commas), applied to every row of that
-    policy kind in both settings (the ablation of one hyper-parameter; :func:`doughlab.policies.base.override_config`).
+    policy kind in both settings (the ablation of one hyper-parameter; :func:`doughlab.policies.base.override_config`);
+    eval_policy_set: the same kind of entries applied only when the evaluation loads a checkpoint (an inference
+    budget, ``ibc-dfo:dfo.n_samples=16384``: the trained weights evaluated another way; point a second ``OUT`` at the
+    first one's ``demos/`` and ``train/``, as for ``eval_checkpoint``).
     """
 
     preset: str
@@ -86,6 +89,7 @@ class ReproduceSettings:
     methods: tuple[str, ...] = tuple(REGISTRY)
     eval_checkpoint: str = "best"
     policy_set: tuple[str, ...] = ()
+    eval_policy_set: tuple[str, ...] = ()
 
     def validate(self) -> ReproduceSettings:
         get_preset(self.preset)
@@ -117,30 +121,32 @@ class ReproduceSettings:
         for name, ok, why in checks:
             if not ok:
                 raise SettingsError(f"reproduce setting {name} = {getattr(self, name)!r}: {why}")
-        if self.policy_set:
-            self.policy_overrides()
+        for name in ("policy_set", "eval_policy_set"):
+            if getattr(self, name):
+                self.policy_overrides(name)
         return self
 
-    def policy_overrides(self) -> dict[str, dict[str, Any]]:
-        """``policy_set`` as ``{kind: {key: value}}``, each checked against that kind's config at this preset
-        (:class:`SettingsError` naming the entry: a malformed one, an unknown kind or field, a rejected value)."""
+    def policy_overrides(self, name: str = "policy_set") -> dict[str, dict[str, Any]]:
+        """``policy_set`` (or ``eval_policy_set``: ``name``) as ``{kind: {key: value}}``, each checked against that
+        kind's config at this preset (:class:`SettingsError` naming the entry: a malformed one, an unknown kind or
+        field, a rejected value)."""
         from doughlab.errors import DoughlabError
         from doughlab.policies.base import override_config
         from doughlab.policies.overrides import parse_overrides, setting_keys
         from doughlab.policies.presets import KINDS, default_config
 
         out: dict[str, dict[str, Any]] = {}
-        for entry in self.policy_set:
+        for entry in getattr(self, name):
             kind, sep, item = entry.partition(":")
             try:
                 if not sep or kind not in KINDS:
                     raise SettingsError(f"an entry is KIND:key=value with KIND one of {list(KINDS)}")
                 change = parse_overrides([item])
                 if setting_keys(change):
-                    raise SettingsError("the setting is the reproduce setting `setting`, not a policy_set key")
+                    raise SettingsError(f"the setting is the reproduce setting `setting`, not a {name} key")
                 override_config(default_config(kind, self.preset, self.encoder), change, kind)
             except (DoughlabError, ValueError) as e:
-                raise SettingsError(f"reproduce setting policy_set entry {entry!r}: {e}") from None
+                raise SettingsError(f"reproduce setting {name} entry {entry!r}: {e}") from None
             out.setdefault(kind, {}).update(change)
         return out
 

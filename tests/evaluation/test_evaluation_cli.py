@@ -105,3 +105,37 @@ def test_eval_checkpoint_last_evaluates_the_final_weights_and_old_runs_resume(tm
     with pytest.raises(ReproduceError, match=r"eval_checkpoint: 'best' → 'last'"):
         reproduce(run, preset="tiny", overrides={"demo_episodes": 4, "eval_checkpoint": "last"}, stages=(),
                   progress=False)
+
+
+def test_eval_policy_set_loads_every_checkpoint_of_its_kind_with_the_overrides(tmp_path):
+    from doughlab.bench.policies import synthetic_clouds
+    from doughlab.evaluation.agents import PolicyAgent
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.evaluate import eval_specs
+    from doughlab.io import write_json
+    from doughlab.policies import build_policy
+
+    settings = reproduce_settings("tiny", {"methods": "bc,ibc-dfo,ibc-dfo@single-frame",
+                                           "eval_policy_set": "ibc-dfo:dfo.n_samples=96,ibc-dfo:dfo.n_iters=2"})
+    assert settings.policy_overrides("eval_policy_set") == {"ibc-dfo": {"dfo.n_samples": 96, "dfo.n_iters": 2}}
+    assert settings.policy_overrides() == {}  # training is untouched
+    ctx = RunContext(out=tmp_path, settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings={})
+    write_json(tmp_path / "eval_configs.json", {"heldout": ["heldout-00"], "train": ["train-000"],
+                                                "train_demonstrated": []})
+    data = synthetic_clouds(8)
+    for method, kind in (("bc", "bc"), ("ibc-dfo", "ibc-dfo"), ("ibc-dfo@single-frame", "ibc-dfo")):
+        write_json(ctx.done_marker(method, 0), {"checkpoint": "best"})
+        build_policy(kind, data, preset="tiny").save(ctx.train_dir(method, 0) / "best")
+    specs = {(sp.meta["method"], sp.split): sp for sp in eval_specs(ctx)}
+    assert len(specs) == 6 and specs[("bc", "heldout")].agent.overrides is None
+    for method in ("ibc-dfo", "ibc-dfo@single-frame"):
+        agent = specs[(method, "train")].agent
+        assert agent.overrides == {"dfo.n_samples": 96, "dfo.n_iters": 2} and agent.label == method
+        loaded = PolicyAgent(agent)
+        assert (loaded.policy.config.dfo.n_samples, loaded.policy.config.dfo.n_iters) == (96, 2)
+    for bad, says in (("ibc-dfo:nope=1", "no field 'nope'"), ("ibc-dfo:setting.chunk=2", "not a eval_policy_set key")):
+        with pytest.raises(SettingsError, match=f"eval_policy_set entry '{bad}'.*{says}"):
+            reproduce_settings("tiny", {"eval_policy_set": bad})

@@ -15,6 +15,7 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
 
     s = ctx.settings
     cfgs = ctx.eval_configs()
+    overrides = s.policy_overrides("eval_policy_set") if s.eval_policy_set else {}
     specs = []
     for m in ctx.methods():
         seeds = ctx.method_seeds(m.name)
@@ -27,7 +28,7 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
                 ckpt = ctx.checkpoint_of(m.name, sd)
                 if ckpt is None:
                     raise ReproduceError(f"{m.name} seed {sd} is not trained (no {ctx.done_marker(m.name, sd)})")
-                agent = agent_spec(ckpt, label=m.name)
+                agent = agent_spec(ckpt, label=m.name, overrides=overrides.get(m.policy))
             for split in SPLITS:
                 names = list(cfgs[split])
                 if m.agent == "expert" and split == "train" and s.expert_train == "demonstrated":
