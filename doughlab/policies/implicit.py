@@ -13,7 +13,8 @@ Training: InfoNCE — softmax cross-entropy that picks the expert action among N
 - ``ibc-langevin`` (:class:`LangevinPolicy`): negatives = final states of Langevin chains started from
   uniform noise or, for a fraction ``replay_fraction``, from a replay buffer of past chain states (seed);
   gradient penalty on the final states; inference = Langevin with ``inference_steps_factor``× the
-  training steps from uniform noise, then the lowest-energy chain.
+  training steps from uniform noise, then the lowest-energy chain. The chains' ∇ₐE of a ReLU energy is
+  computed by hand (:meth:`EnergyMLP.energy_grad`, equal to autograd's), other activations by autograd.
 """
 
 from __future__ import annotations
