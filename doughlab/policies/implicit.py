@@ -71,8 +71,9 @@ class EnergyMLP(nn.Module):
 
     @property
     def has_grad_by_hand(self) -> bool:
-        """True when every layer after the first is a Linear or a ReLU: :meth:`energy_grad` applies."""
-        return all(isinstance(m, (nn.Linear, nn.ReLU)) for m in self.rest) and self.rest[-1].out_features == 1
+        """True when every layer after the first is a Linear or a ReLU (the last one is the scalar ``Linear(·, 1)`` by
+        construction): :meth:`energy_grad` applies."""
+        return all(isinstance(m, (nn.Linear, nn.ReLU)) for m in self.rest)
 
     @torch.no_grad()
     def energy_grad(self, proj: Tensor, actions: Tensor) -> Tensor:
