@@ -88,7 +88,7 @@ def _flops(policy, data: ArrayDataset, batch_size: int) -> tuple[float, float]:
 
 
 def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, foreach=True)  # as doughlab.policies.train
     gen = torch.Generator().manual_seed(0)
     policy.train()
 

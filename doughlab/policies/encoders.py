@@ -21,9 +21,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
+
+from doughlab.policies.point_ops import ball_query, farthest_point_sample, gather_points, pool_then_activate
 
 
 @dataclass
@@ -77,94 +78,6 @@ def mlp(sizes: list[int] | tuple[int, ...], activation: str = "relu", last_activ
     return nn.Sequential(*layers)
 
 
-# ----------------------------------------------------------------------------------------------------
-# PointNet++ building blocks
-# ----------------------------------------------------------------------------------------------------
-def farthest_point_sample(xyz: Tensor, n_samples: int) -> Tensor:
-    """Indices ``(B, S)`` of ``S = min(n_samples, N)`` farthest-point-sampled points of ``xyz (B, N, 3)``.
-
-    Deterministic: starts from point 0, then repeatedly takes the point farthest (squared distance,
-    float32) from those chosen, the lowest index on ties. On the CPU each cloud goes through ``fpsample``'s
-    native vanilla FPS (the same algorithm, ~5× faster than a torch loop over centroids); on other devices
-    a torch loop over the centroids, all clouds at once.
-    """
-    B, N, _ = xyz.shape
-    S = min(n_samples, N)
-    if xyz.device.type == "cpu" and S >= 1:
-        import fpsample
-
-        pts = xyz.detach().to(torch.float32).numpy()
-        out = np.empty((B, S), dtype=np.int64)
-        for b in range(B):
-            out[b] = fpsample.fps_sampling(pts[b], S, start_idx=0)
-        return torch.from_numpy(out)
-    return _farthest_point_sample_torch(xyz, S)
-
-
-def _farthest_point_sample_torch(xyz: Tensor, S: int) -> Tensor:
-    B, N, _ = xyz.shape
-    idx = torch.zeros(B, S, dtype=torch.long, device=xyz.device)
-    dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
-    farthest = torch.zeros(B, dtype=torch.long, device=xyz.device)
-    rows = torch.arange(B, device=xyz.device)
-    for i in range(S):
-        idx[:, i] = farthest
-        centroid = xyz[rows, farthest].unsqueeze(1)  # (B, 1, 3)
-        torch.minimum(dist, (xyz - centroid).square().sum(-1), out=dist)
-        farthest = dist.argmax(-1)
-    return idx
-
-
-def ball_query(xyz: Tensor, centroids: Tensor, radius: float, k: int) -> Tensor:
-    """Indices ``(B, S, k)`` of up to ``k`` points of ``xyz (B,N,3)`` within ``radius`` of each centroid.
-
-    PointNet++ semantics: the first ``k`` in-radius points in index order; slots left over repeat the
-    first one found (a centroid taken from ``xyz`` always finds itself); a centroid with no point in range
-    gets its nearest point in every slot. The fast matmul ``cdist`` only proposes candidates (with a
-    float-rounding margin); membership is decided by the exact squared distance Σ(c − x)² of each
-    candidate, and the slots come from the candidates' order, so no ``(B, S, N)`` sort.
-    """
-    B, N, _ = xyz.shape
-    S = centroids.shape[1]
-    k = min(k, N)
-    r2 = float(radius) * float(radius)
-    approx = torch.cdist(centroids, xyz).square_()  # (B, S, N); may use |c|² + |x|² − 2c·x
-    scale = float(xyz.square().sum(-1).amax() + centroids.square().sum(-1).amax()) if N and S else 0.0
-    margin = 64 * torch.finfo(approx.dtype).eps * (scale + r2)
-    b, s, n = (approx <= r2 + margin).nonzero(as_tuple=True)  # row-major: n ascending within a (b, s) row
-    exact = (xyz[b, n] - centroids[b, s]).square().sum(-1)
-    inside = exact <= r2
-    b, s, n = b[inside], s[inside], n[inside]
-    row = b * S + s
-    count = torch.bincount(row, minlength=B * S)
-    rank = torch.arange(len(row), device=xyz.device) - (count.cumsum(0) - count)[row]
-    keep = rank < k
-    idx = torch.full((B * S, k), N, dtype=torch.long, device=xyz.device)
-    idx[row[keep], rank[keep]] = n[keep]
-    idx = idx.view(B, S, k)
-    first = idx[..., :1]
-    empty = (count == 0).view(B, S, 1)
-    if bool(empty.any()):
-        first = torch.where(empty, approx.argmin(-1, keepdim=True), first)
-    return torch.where(idx == N, first, idx)
-
-
-def max_pool(x: Tensor, dim: int) -> Tensor:
-    """Max over ``dim`` (PointNet's symmetric pooling). ``max`` rather than ``amax``: the same values, but the
-    backward pass routes each gradient to one arg-max through the saved indices instead of building an
-    equality mask over the whole input (≈ 40% of a PointNet++ training step on the CPU). On exact ties
-    (padded ball-query slots repeat one point) the gradient reaches that point once either way."""
-    return x.max(dim=dim).values
-
-
-def gather_points(x: Tensor, idx: Tensor) -> Tensor:
-    """``x (B, N, C)`` gathered at ``idx (B, *I)`` → ``(B, *I, C)``."""
-    B, C = x.shape[0], x.shape[-1]
-    flat = idx.reshape(B, -1)
-    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, C))
-    return out.reshape(*idx.shape, C)
-
-
 class SetAbstraction(nn.Module):
     """One PointNet++ set-abstraction level: FPS → ball query → shared MLP on [rel xyz, feat] → max."""
 
@@ -199,7 +112,7 @@ class SetAbstraction(nn.Module):
             per_point = per_point + feats @ first.weight[:, 3:].T
         per_centroid = centroids @ w_xyz.T - first.bias
         hidden = gather_points(per_point, nidx) - per_centroid.unsqueeze(2)  # (B, S, k, C1)
-        return centroids, max_pool(self.mlp[1:](hidden), dim=2)
+        return centroids, pool_then_activate(list(self.mlp)[1:], hidden, dim=2)
 
 
 class PointNet2Branch(nn.Module):
@@ -238,7 +151,7 @@ class PointNet2Branch(nn.Module):
         feats = None
         for i, level in enumerate(self.levels):
             xyz, feats = level(xyz, feats, None if groups is None else groups[i])
-        return max_pool(self.global_mlp(torch.cat([xyz, feats], dim=-1)), dim=1)  # group all
+        return pool_then_activate(self.global_mlp, torch.cat([xyz, feats], dim=-1), dim=1)  # group all
 
 
 class GroupingCache:

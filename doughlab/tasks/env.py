@@ -31,7 +31,7 @@ from gymnasium import spaces
 from doughlab.tasks.camera import Camera, partial_point_cloud, particle_spacing
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, configs_for_split, load_config
 from doughlab.tasks.losses import TorchTarget, roller_spec, state_loss
-from doughlab.tasks.metric import emd, subsample_indices
+from doughlab.tasks.metric import emd, initial_emd, subsample_indices
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.render import render_frame
 from doughlab.tasks.rollout import check_actions, initial_tool_pose
@@ -149,7 +149,7 @@ class RollDoughEnv(gym.Env):
     def _emd_info(self, x: torch.Tensor) -> dict[str, float]:
         p, seed = self.preset, self.config.seed
         if self._d0 is None:
-            self._d0 = emd(self._x0, self.target_np, p.emd_samples, seed)
+            self._d0 = initial_emd(self._x0, self.target_np, p.emd_samples, seed)
         d = emd(x.detach().cpu().numpy(), self.target_np, p.emd_samples, seed)
         return {"emd": d, "emd_initial": self._d0, "normalized_emd": (self._d0 - d) / self._d0}
 

@@ -11,6 +11,9 @@ negative when the dough ends farther from the target than it started.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
+
 import numpy as np
 import ot
 from scipy.spatial.distance import cdist
@@ -47,6 +50,26 @@ def emd(p, q, n_samples: int = DEFAULT_EMD_SAMPLES, seed: int = 0) -> float:
     cost = cdist(a[ia], b[ib])
     w = np.full(k, 1.0 / k)
     return float(ot.emd2(w, w, cost, numItermax=1_000_000))
+
+
+_INITIAL_EMD: OrderedDict[tuple, float] = OrderedDict()
+INITIAL_EMD_ENTRIES = 1024
+
+
+def initial_emd(p, q, n_samples: int = DEFAULT_EMD_SAMPLES, seed: int = 0) -> float:
+    """:func:`emd`, remembered per process by the clouds' exact bytes (the last :data:`INITIAL_EMD_ENTRIES`): for
+    D(P₀, P_g), which every env built on a configuration asks for again — each closed-loop validation of a
+    training run, each evaluation — at ≈ 0.14 s a call at ``quick``."""
+    a, b = _as_cloud(p, "p"), _as_cloud(q, "q")
+    key = (a.shape, b.shape, hashlib.blake2b(a.tobytes() + b.tobytes(), digest_size=16).digest(), int(n_samples),
+           int(seed))
+    if key in _INITIAL_EMD:
+        _INITIAL_EMD.move_to_end(key)
+        return _INITIAL_EMD[key]
+    d = _INITIAL_EMD[key] = emd(a, b, n_samples, seed)
+    while len(_INITIAL_EMD) > INITIAL_EMD_ENTRIES:
+        _INITIAL_EMD.popitem(last=False)
+    return d
 
 
 def normalized_emd(initial, final, target, n_samples: int = DEFAULT_EMD_SAMPLES, seed: int = 0,

@@ -35,7 +35,7 @@ from doughlab.tasks.camera import Camera, partial_point_cloud, particle_spacing
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS, TaskConfig, configs_for_split, load_config
 from doughlab.tasks.env import check_reward, env_spaces
 from doughlab.tasks.losses import TorchTarget, roller_spec, state_loss
-from doughlab.tasks.metric import emd, subsample_indices
+from doughlab.tasks.metric import emd, initial_emd, subsample_indices
 from doughlab.tasks.presets import Preset, get_preset
 from doughlab.tasks.rollout import check_actions, initial_tool_pose
 from doughlab.tasks.scene import dough_particles
@@ -102,7 +102,6 @@ class RollDoughVectorEnv(VectorEnv):
         self._spacing = np.zeros(B)
         self._d0: list[float | None] = [None] * B
         self._targets: dict[str, TorchTarget] = {}
-        self._initial_emd: dict[str, float] = {}
         self._mass = self._sdf = None  # stacked per-scene target grids (B, nx, ny, nz)
         self._autoreset = np.zeros(B, dtype=bool)
         self._last_obs: dict[int, dict[str, np.ndarray]] = {}
@@ -158,10 +157,7 @@ class RollDoughVectorEnv(VectorEnv):
         p, seed = self.preset, self.scene_configs[i].seed
         with self._timed("emd"):
             if self._d0[i] is None:  # D(P_0, P_g) depends on the configuration only: once per configuration
-                name = self.scene_configs[i].name
-                if name not in self._initial_emd:
-                    self._initial_emd[name] = emd(self._x0[i], self._target_np[i], p.emd_samples, seed)
-                self._d0[i] = self._initial_emd[name]
+                self._d0[i] = initial_emd(self._x0[i], self._target_np[i], p.emd_samples, seed)
             d = emd(x, self._target_np[i], p.emd_samples, seed)
         return {"emd": d, "emd_initial": self._d0[i], "normalized_emd": (self._d0[i] - d) / self._d0[i]}
 

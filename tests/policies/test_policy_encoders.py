@@ -2,13 +2,8 @@
 
 import torch
 
-from doughlab.policies.encoders import (
-    EncoderConfig,
-    PointCloudEncoder,
-    ball_query,
-    farthest_point_sample,
-    gather_points,
-)
+from doughlab.policies.encoders import EncoderConfig, PointCloudEncoder
+from doughlab.policies.point_ops import ball_query, farthest_point_sample, gather_points
 from doughlab.policies.presets import encoder_config
 
 
@@ -187,3 +182,58 @@ def test_stored_groupings_are_used_and_give_the_same_features():
     # the stored indices are what the encoder uses: other neighbours, other features
     wrong = {**groups, "group/points/0/neighbors": torch.zeros_like(n0)}
     assert not torch.allclose(enc({**obs, **wrong}), enc(obs))
+
+
+def _with_ties(shape, dim, seed):
+    """A ReLU-like input with exact ties along ``dim`` (slot 3 repeats slot 1, as padded ball-query slots do)
+    and rows that are all zero."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.relu(torch.randn(shape, generator=g))
+    x.select(dim, 3).copy_(x.select(dim, 1))
+    x.select(dim - 1, 0).zero_()
+    return x
+
+
+def test_max_pool_is_torch_max_to_the_bit_values_and_gradients():
+    from doughlab.policies.point_ops import LOOP_MAX_NUMEL, max_pool
+
+    for shape, dim in (((4, 64, 8, 64), 2), ((4, 256, 72), 1), ((2, 4, 8, 16), 2)):  # the last below the size line
+        x = _with_ties(shape, dim, 0).requires_grad_(True)
+        assert (x.numel() >= LOOP_MAX_NUMEL) == (shape[0] == 4)
+        grad = torch.randn([s for i, s in enumerate(shape) if i != dim], generator=torch.Generator().manual_seed(1))
+        ours, ref = max_pool(x, dim), x.max(dim=dim).values
+        assert torch.equal(ours, ref)
+        g_ours, = torch.autograd.grad(ours, x, grad)
+        g_ref, = torch.autograd.grad(ref, x, grad)
+        assert torch.equal(g_ours, g_ref)  # to the first arg-max on ties, once
+        assert int((g_ours != 0).sum(dim=dim).max()) == 1
+        with torch.no_grad():
+            assert torch.equal(max_pool(x, dim), ref)
+
+
+def test_pool_then_activate_moves_the_last_relu_after_the_max_without_changing_a_bit():
+    from doughlab.policies.encoders import mlp
+    from doughlab.policies.point_ops import max_pool, pool_then_activate
+
+    torch.manual_seed(3)
+    layers = mlp([16, 32, 64], last_activation=True)
+    x = torch.randn(4, 64, 8, 16, requires_grad=True)
+    ours, ref = pool_then_activate(list(layers), x, 2), max_pool(layers(x), 2)
+    assert torch.equal(ours, ref) and bool((ref == 0).any())  # some maxima are ≤ 0 before the ReLU
+    grads = [torch.autograd.grad(y.square().sum(), [x, *layers.parameters()]) for y in (ours, ref)]
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
+    silu = mlp([16, 8], activation="silu", last_activation=True)  # not monotone: pooled after it, as written
+    assert torch.equal(pool_then_activate(list(silu), x, 2), max_pool(silu(x), 2))
+
+
+def test_gather_points_is_torch_gather_to_the_bit_values_and_gradients():
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(3, 50, 5, generator=g, requires_grad=True)
+    idx = torch.randint(0, 50, (3, 7, 6), generator=g)  # repeats: the backward sums them
+    ours = gather_points(x, idx)
+    ref = torch.gather(x, 1, idx.reshape(3, -1, 1).expand(-1, -1, 5)).reshape(3, 7, 6, 5)
+    assert torch.equal(ours, ref)
+    w = torch.randn(ref.shape, generator=g)
+    assert torch.equal(torch.autograd.grad(ours, x, w)[0], torch.autograd.grad(ref, x, w)[0])
+    assert torch.equal(gather_points(x, idx[:, :, 0]), ref[:, :, 0])

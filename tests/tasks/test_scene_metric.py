@@ -83,3 +83,21 @@ def test_normalized_emd_noop_zero_perfect_one():
     assert 0.2 < normalized_emd(p0, halfway, pg) < 0.8
     far = p0 + np.array([1.0, 0.0, 0.0])
     assert normalized_emd(p0, far, pg) < 0
+
+
+def test_initial_emd_is_emd_remembered_by_the_clouds_bytes():
+    from doughlab.tasks import metric
+
+    rng = np.random.default_rng(0)
+    p, q = rng.normal(size=(300, 3)), rng.normal(size=(300, 3)) + 0.5
+    metric._INITIAL_EMD.clear()
+    d = metric.initial_emd(p, q, 128, seed=2)
+    assert d == emd(p, q, 128, seed=2) and len(metric._INITIAL_EMD) == 1
+    assert metric.initial_emd(p.copy(), q.copy(), 128, seed=2) == d and len(metric._INITIAL_EMD) == 1  # a hit
+    moved = p.copy()
+    moved[0, 0] += 1e-9  # other bytes: computed anew
+    assert metric.initial_emd(moved, q, 128, seed=2) == emd(moved, q, 128, seed=2)
+    assert metric.initial_emd(p, q, 128, seed=3) == emd(p, q, 128, seed=3)
+    assert len(metric._INITIAL_EMD) == 3
+    with pytest.raises(ValueError, match="NaN"):
+        metric.initial_emd(np.full((10, 3), np.nan), q)
