@@ -155,5 +155,5 @@ def gather_points(x: Tensor, idx: Tensor) -> Tensor:
     flattened ``(B·N, C)`` (≈ 4× faster forward and backward on the CPU than ``gather`` with the index expanded
     over C; the same values and gradients)."""
     B, N, C = x.shape
-    rows = idx.reshape(B, -1) + torch.arange(0, B * N, N, device=x.device).unsqueeze(1)
+    rows = idx.reshape(B, -1) + torch.arange(B, device=x.device).unsqueeze(1) * N
     return x.reshape(B * N, C).index_select(0, rows.reshape(-1)).reshape(*idx.shape, C)
