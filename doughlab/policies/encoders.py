@@ -10,9 +10,10 @@ Every encoder maps a *normalized* observation batch to a feature batch ``(B, out
 
 PointNet++ (Qi et al. 2017) set abstraction = farthest-point sampling of centroids, ball query of up to
 ``k`` neighbours within a radius, a shared MLP on ``[relative xyz, features]`` and a max over the
-neighbours; a final "group all" layer pools everything into one vector. The grouping (FPS and ball-query
-indices) depends on the cloud only: :meth:`PointNet2Branch.group` computes it, ``forward(xyz, groups)``
-reuses it; by default it is computed on every call. :meth:`PointCloudEncoder.group` gives a whole
+neighbours (these operations: :mod:`doughlab.policies.point_ops`); a final "group all" layer pools
+everything into one vector. The grouping (FPS and ball-query indices) depends on the cloud only:
+:meth:`PointNet2Branch.group` computes it, ``forward(xyz, groups)`` reuses it; by default it is computed on
+every call. :meth:`PointCloudEncoder.group` gives a whole
 observation's grouping as ``group/…`` index tensors that a dataset can store beside each observation and pass
 back in with its batches (``policies.batches.with_groupings``): training then never recomputes it.
 """
