@@ -37,6 +37,11 @@ def evaluate_cmd(
                                          help="checkpoints only: replace a config field when loading, e.g. "
                                               "--policy-set samples=16 (diffusion: mode of 16 draws) or "
                                               "--policy-set dfo.n_samples=4096; repeatable"),
+    execute: int = typer.Option(None, help="checkpoints only: actions executed before re-planning (1 ≤ K ≤ the "
+                                           "chunk H; default: the setting's K)"),
+    ensemble: float = typer.Option(None, help="checkpoints only: ACT's temporal ensembling with coefficient m ≥ 0 "
+                                              "(query every step, average the chunks covering it, weight exp(−m·i), "
+                                              "i = 0 the oldest; ACT: 0.01)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ) -> None:
     """Roll a policy on each configuration of a split: per-configuration normalized EMD, mean ± std,
@@ -49,7 +54,9 @@ def evaluate_cmd(
         overrides = parse_overrides(policy_set or [])
         summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
                            videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos,
-                           batch=batch, rollouts=rollouts, overrides=overrides or None)
+                           batch=batch, rollouts=rollouts, overrides=overrides or None,
+                           execution={k: v for k, v in (("execute", execute), ("ensemble", ensemble))
+                                      if v is not None} or None)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:

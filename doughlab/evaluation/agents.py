@@ -50,7 +50,8 @@ class AgentSpec:
     expert: expert settings (dict of :class:`doughlab.expert.ExpertSettings` fields; None = the preset's);
     plan_cache: demo store whose stored plans the expert may replay; label: display name; overrides: a
     checkpoint's config fields replaced when it is loaded (``load_policy(..., overrides=)``, e.g. a sampler's
-    ``{"samples": 16}``).
+    ``{"samples": 16}``); execution: how its runner executes the chunks
+    (:class:`doughlab.policies.runner.Execution` fields, e.g. ``{"ensemble": 0.01}``; None: the setting's).
     """
 
     kind: str
@@ -59,6 +60,7 @@ class AgentSpec:
     plan_cache: str | None = None
     label: str = ""
     overrides: dict | None = None
+    execution: dict | None = None
 
     @property
     def closed_loop(self) -> bool:
@@ -71,6 +73,8 @@ class AgentSpec:
             d["weights_sha256"] = _file_sha256(Path(self.path) / "model.safetensors")
             if self.overrides:
                 d["overrides"] = self.overrides
+            if self.execution:
+                d["execution"] = self.execution
         if self.kind == "expert":
             d["expert"] = self.expert
         return d
@@ -101,11 +105,15 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str | Path | None = None,
-               label: str | None = None, overrides: dict | None = None) -> AgentSpec:
-    """An :class:`AgentSpec` from a special name or a checkpoint path (``overrides``: checkpoints only)."""
+               label: str | None = None, overrides: dict | None = None,
+               execution: dict | None = None) -> AgentSpec:
+    """An :class:`AgentSpec` from a special name or a checkpoint path (``overrides``, ``execution``: checkpoints
+    only; both checked against the checkpoint before anything runs)."""
     name = str(policy)
     if overrides and name in SPECIAL_AGENTS:
         raise AgentError(f"policy overrides {overrides} apply to a checkpoint, not to {name!r}")
+    if execution and name in SPECIAL_AGENTS:
+        raise AgentError(f"an execution {execution} applies to a checkpoint, not to {name!r}")
     if name in SPECIAL_AGENTS:
         exp = None
         if name == "expert" and expert_settings is not None:
@@ -113,13 +121,31 @@ def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str 
         return AgentSpec(kind=name, expert=exp, plan_cache=str(plan_cache) if plan_cache and name == "expert"
                          else None, label=label or name)
     ckpt = resolve_checkpoint(name)
-    if overrides:
-        from doughlab.policies import load_policy
+    run = _execution(execution)
+    if overrides or not run.is_default:
+        from doughlab.policies import ExecutionError, load_policy
 
-        load_policy(ckpt, overrides=overrides)  # refuse a bad key or value before anything is written
-    suffix = "".join(f" [{k}={v}]" for k, v in (overrides or {}).items())
+        # refuse a bad key or value, or a chunk the execution cannot run, before anything is written
+        try:
+            run.check(load_policy(ckpt, overrides=overrides).setting)
+        except ExecutionError as e:
+            raise AgentError(f"{ckpt}: {e}") from None
+    suffix = "".join(f" [{k}={v}]" for k, v in (overrides or {}).items()) + run.label()
     return AgentSpec(kind="checkpoint", path=str(ckpt.resolve()), label=label or _checkpoint_kind(ckpt) + suffix,
-                     overrides=dict(overrides) if overrides else None)
+                     overrides=dict(overrides) if overrides else None, execution=run.to_dict() or None)
+
+
+def _execution(execution: dict | None):
+    """The runner's :class:`~doughlab.policies.runner.Execution` of an ``execution`` dict (None: the default);
+    a bad field or value is an :class:`AgentError`."""
+    from doughlab.policies.runner import Execution, ExecutionError
+
+    try:
+        return Execution(**(execution or {}))
+    except TypeError as e:
+        raise AgentError(f"bad execution {execution}: {e}") from None
+    except ExecutionError as e:
+        raise AgentError(str(e)) from None
 
 
 def _checkpoint_kind(ckpt: Path) -> str:
@@ -265,13 +291,16 @@ class PolicyAgent(Agent):
         self.policy = load_policy(spec.path, map_location="cpu", overrides=spec.overrides)
         self.policy.eval()
         self._torch = torch
-        self.runner = PolicyRunner(self.policy)
+        self.execution = _execution(spec.execution)
+        self.runner = PolicyRunner(self.policy, execution=self.execution)
         self.kind = kind
 
     def reset(self, config: TaskConfig, preset: Preset, seed: int) -> None:
         super().reset(config, preset, seed)
         self.runner.reset(self._torch.Generator().manual_seed(int(seed)))
         self.info.update(setting=self.policy.setting.name)
+        if not self.execution.is_default:
+            self.info.update(execution=self.execution.to_dict())
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         a = np.asarray(self.runner.act(obs), dtype=np.float64).reshape(-1)

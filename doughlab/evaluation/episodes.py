@@ -140,7 +140,7 @@ def run_episode_batch(jobs: tuple[EpisodeJob, ...]) -> list[dict[str, Any]]:
     obs, _ = env.reset(seed=[int(first.seed)] * B, options={"configs": cfgs})
     agent.prepare(p)
     agent.reset(cfgs[0], p, int(first.seed))
-    runner = PolicyRunner(agent.policy, torch.Generator().manual_seed(int(first.seed)))
+    runner = PolicyRunner(agent.policy, torch.Generator().manual_seed(int(first.seed)), agent.execution)
     act_s, clipped, steps = 0.0, np.zeros(B, int), np.zeros(B, int)
     errors: list[str | None] = [None] * B
     emds: list[Any] = [None] * B

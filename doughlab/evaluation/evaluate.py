@@ -283,7 +283,8 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
              workers: int | None = 2, executor: str = "local", address: str | None = None,
              expert_settings: Any = None, plan_cache: str | Path | None = None,
              on_record: Callable[[EvalSpec, dict, dict], None] | None = None, batch: int = 1,
-             rollouts: int = 1, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+             rollouts: int = 1, overrides: dict[str, Any] | None = None,
+             execution: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate one policy (checkpoint dir or ``expert``/``scripted``/``noop``/``oracle``) on a split.
 
     episodes: evaluate a spread of this many configurations (:mod:`doughlab.evaluation.subsets`; default
@@ -293,7 +294,8 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
     ``out/rollout-<r>/`` (one pool, each resumable; videos of the first only), combined by
     :func:`combine_rollouts` into ``out/rollouts.json``, which is returned. ``overrides``: a checkpoint's config
     fields replaced for this evaluation (``{"samples": 16}``; :mod:`doughlab.policies.overrides`), part of the
-    evaluation's identity (resuming with other overrides is refused).
+    evaluation's identity (resuming with other overrides is refused); ``execution``: how a checkpoint's chunks are
+    executed (``{"execute": 1}``, ``{"ensemble": 0.01}``; :class:`doughlab.policies.runner.Execution`), likewise.
     """
     if int(rollouts) != rollouts or rollouts < 1:
         raise ValueError(f"rollouts must be a positive integer, got {rollouts!r}")
@@ -307,7 +309,7 @@ def evaluate(policy: str | Path | AgentSpec, out: str | Path, preset: str = "qui
         held = "a single evaluation" if rollouts > 1 else "an evaluation of several rollouts"
         raise EvaluationError(f"{out} holds {held}; use another --out or the same --rollouts")
     spec_agent = (policy if isinstance(policy, AgentSpec)
-                  else agent_spec(policy, expert_settings, plan_cache, overrides=overrides))
+                  else agent_spec(policy, expert_settings, plan_cache, overrides=overrides, execution=execution))
     names = [c.name for c in resolve_configs(split, episodes, configs)]
     specs = [EvalSpec(out=out if rollouts == 1 else out / f"rollout-{r}", agent=spec_agent, preset=preset,
                       split=split, configs=names, seed=seed + r, videos=videos if r == 0 else 0)

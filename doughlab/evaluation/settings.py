@@ -60,7 +60,10 @@ class ReproduceSettings:
     policy kind in both settings (the ablation of one hyper-parameter; :func:`doughlab.policies.base.override_config`);
     eval_policy_set: the same kind of entries applied only when the evaluation loads a checkpoint (an inference
     budget, ``ibc-dfo:dfo.n_samples=16384``: the trained weights evaluated another way; point a second ``OUT`` at the
-    first one's ``demos/`` and ``train/``, as for ``eval_checkpoint``).
+    first one's ``demos/`` and ``train/``, as for ``eval_checkpoint``); eval_execute / eval_ensemble: how every
+    chunked learner (H > 1; rows with H = 1 run as trained) executes its chunks at evaluation — K actions before
+    re-planning, or ACT's temporal ensembling with coefficient m (:class:`doughlab.policies.runner.Execution`;
+    None: the setting's K).
     """
 
     preset: str
@@ -90,6 +93,8 @@ class ReproduceSettings:
     eval_checkpoint: str = "best"
     policy_set: tuple[str, ...] = ()
     eval_policy_set: tuple[str, ...] = ()
+    eval_execute: int | None = None
+    eval_ensemble: float | None = None
 
     def validate(self) -> ReproduceSettings:
         get_preset(self.preset)
@@ -118,6 +123,10 @@ class ReproduceSettings:
                   ("eval_checkpoint", self.eval_checkpoint in EVAL_CHECKPOINTS, f"must be one of {EVAL_CHECKPOINTS}"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
+        try:
+            self.execution()
+        except ValueError as e:
+            raise SettingsError(f"reproduce settings eval_execute / eval_ensemble: {e}") from None
         for name, ok, why in checks:
             if not ok:
                 raise SettingsError(f"reproduce setting {name} = {getattr(self, name)!r}: {why}")
@@ -125,6 +134,13 @@ class ReproduceSettings:
             if getattr(self, name):
                 self.policy_overrides(name)
         return self
+
+    def execution(self) -> dict[str, Any] | None:
+        """``eval_execute`` / ``eval_ensemble`` as an :class:`~doughlab.policies.runner.Execution` dict (None: the
+        settings' own); raises :class:`~doughlab.policies.runner.ExecutionError` for a bad pair."""
+        from doughlab.policies.runner import Execution
+
+        return Execution(execute=self.eval_execute, ensemble=self.eval_ensemble).to_dict() or None
 
     def policy_overrides(self, name: str = "policy_set") -> dict[str, dict[str, Any]]:
         """``policy_set`` (or ``eval_policy_set``: ``name``) as ``{kind: {key: value}}``, each checked against that

@@ -28,7 +28,7 @@ from doughlab.policies.implicit import (
     info_nce_loss,
 )
 from doughlab.policies.presets import KINDS, PRESETS, default_config, encoder_config, make_policy
-from doughlab.policies.runner import PolicyRunner, rollout_scores
+from doughlab.policies.runner import Execution, ExecutionError, PolicyRunner, rollout_scores
 from doughlab.policies.samplers import (
     DFOConfig,
     LangevinConfig,
@@ -41,7 +41,8 @@ from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, Setting, Settin
 from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, build_policy, train
 
 __all__ = [
-    "DEFAULT_SETTING", "SETTINGS", "PolicyRunner", "Setting", "SettingError", "get_setting", "rollout_scores",
+    "DEFAULT_SETTING", "SETTINGS", "Execution", "ExecutionError", "PolicyRunner", "Setting", "SettingError",
+    "get_setting", "rollout_scores",
     "KINDS", "PRESETS", "ArrayDataset", "BCConfig", "BCPolicy", "CheckpointError", "DFOConfig", "DFOPolicy",
     "DFOPolicyConfig", "DiffusionConfig", "DiffusionPolicy", "EncoderConfig", "EnergyConfig", "EnergyMLP",
     "GaussianBCPolicy", "LangevinConfig",

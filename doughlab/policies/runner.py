@@ -7,26 +7,84 @@ pads), the last p executed actions (zeros at the start) and a queue of planned a
 empty it predicts a chunk of H actions and queues the first K (``setting.execute``), so the policy is
 queried every K steps. :func:`rollout_scores` rolls a policy out on task configurations with it (the
 trainer's closed-loop validation).
+
+Two inference-time choices leave what the policy sees and was trained on alone (:class:`Execution`): another
+K (``execute``, 1 ≤ K ≤ H: e.g. a chunk-trained policy re-planned every step), and ACT's temporal ensembling
+(``ensemble`` m ≥ 0; Zhao et al. 2023): the policy is queried every step, and the action executed at step t is
+the weighted mean of the predictions for step t of every chunk still covering it (at most H), weight
+exp(−m·i) with i = 0 the oldest, normalized; m = 0 is the plain mean.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from doughlab.errors import DoughlabError
 from doughlab.policies.base import Policy
 from doughlab.policies.setting import Setting
+
+
+class ExecutionError(DoughlabError, ValueError):
+    """An inference-time execution that the policy's setting cannot run."""
+
+
+@dataclass(frozen=True)
+class Execution:
+    """How the runner executes a policy's chunks (see the module docstring).
+
+    execute: actions executed before re-planning (None: the setting's K); ensemble: ACT's temporal-ensembling
+    coefficient m ≥ 0 (None: off; on, the policy is queried every step and ``execute`` must be None or 1).
+    """
+
+    execute: int | None = None
+    ensemble: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.execute is not None and (isinstance(self.execute, bool) or not isinstance(self.execute, int)
+                                         or self.execute < 1):
+            raise ExecutionError(f"execute must be an integer ≥ 1, got {self.execute!r}")
+        if self.ensemble is not None:
+            if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, (int, float)) \
+                    or not np.isfinite(self.ensemble) or self.ensemble < 0:
+                raise ExecutionError(f"ensemble (temporal-ensembling coefficient) must be a number ≥ 0, "
+                                     f"got {self.ensemble!r}")
+            if self.execute not in (None, 1):
+                raise ExecutionError(f"temporal ensembling queries the policy every step; execute "
+                                     f"{self.execute} cannot go with it")
+
+    @property
+    def is_default(self) -> bool:
+        return self.execute is None and self.ensemble is None
+
+    def check(self, setting: Setting) -> None:
+        """Raise :class:`ExecutionError` when ``setting``'s chunk cannot be run this way."""
+        if self.execute is not None and self.execute > setting.chunk:
+            raise ExecutionError(f"execute {self.execute} exceeds the chunk H = {setting.chunk} of setting "
+                                 f"{setting.name!r}")
+
+    def label(self) -> str:
+        """``""`` for the default, else e.g. `` [execute=1]`` or `` [ensemble=0.01]``."""
+        return "".join(f" [{k}={v}]" for k, v in asdict(self).items() if v is not None)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
 
 
 class PolicyRunner:
     """Closed-loop state for one policy over B envs (see the module docstring)."""
 
-    def __init__(self, policy: Policy, generator: torch.Generator | None = None):
+    def __init__(self, policy: Policy, generator: torch.Generator | None = None,
+                 execution: Execution | None = None):
         self.policy = policy
         self.setting: Setting = policy.setting
+        self.execution = execution or Execution()
+        self.execution.check(self.setting)
+        self.execute = self.execution.execute or self.setting.execute
         self.generator = generator
         self.A = policy.env_action_dim
         self.replans = 0  # how many times the policy was queried since reset()
@@ -40,6 +98,7 @@ class PolicyRunner:
         self._tools: list[np.ndarray] = []
         self._prev: np.ndarray | None = None  # (B, p, A)
         self._queue: list[np.ndarray] = []  # each (B, A)
+        self._chunks: list[np.ndarray] = []  # temporal ensembling: the last ≤ H chunks (B, H, A), oldest first
         self.replans = 0
 
     def window(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -65,15 +124,31 @@ class PolicyRunner:
     def act_batch(self, obs: dict[str, Any]) -> np.ndarray:
         """Actions ``(B, A)`` for the raw observations of B envs at the current step."""
         win = self.window(obs)
-        if not self._queue:
-            chunk = self.policy.predict(win, generator=self.generator)
-            chunk = np.asarray(chunk, dtype=np.float64).reshape(len(win["goal"]), self.setting.chunk, self.A)
-            self._queue = [chunk[:, i] for i in range(self.setting.execute)]
-            self.replans += 1
-        a = self._queue.pop(0)
+        if self.execution.ensemble is not None:
+            a = self._ensembled(self._predict(win))
+        else:
+            if not self._queue:
+                chunk = self._predict(win)
+                self._queue = [chunk[:, i] for i in range(self.execute)]
+            a = self._queue.pop(0)
         if self.setting.prev_actions > 0:
             self._prev = np.concatenate([self._prev[:, 1:], a[:, None].astype(np.float32)], axis=1)
         return a
+
+    def _predict(self, win: dict[str, np.ndarray]) -> np.ndarray:
+        """The policy's chunk ``(B, H, A)`` for the window ``win`` (one query)."""
+        chunk = self.policy.predict(win, generator=self.generator)
+        self.replans += 1
+        return np.asarray(chunk, dtype=np.float64).reshape(len(win["goal"]), self.setting.chunk, self.A)
+
+    def _ensembled(self, chunk: np.ndarray) -> np.ndarray:
+        """ACT's temporal ensemble at this step: ``chunk`` joins the last H − 1 chunks; chunk j of n (oldest
+        first) predicted this step as its entry n − 1 − j, weighted exp(−m·j)."""
+        self._chunks = [*self._chunks[-(self.setting.chunk - 1):], chunk] if self.setting.chunk > 1 else [chunk]
+        n = len(self._chunks)
+        w = np.exp(-float(self.execution.ensemble) * np.arange(n))
+        preds = np.stack([c[:, n - 1 - j] for j, c in enumerate(self._chunks)])  # (n, B, A)
+        return np.tensordot(w / w.sum(), preds, axes=1)
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         """One env's action ``(A,)`` for its raw (unbatched) observation."""

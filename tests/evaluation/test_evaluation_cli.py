@@ -139,3 +139,32 @@ def test_eval_policy_set_loads_every_checkpoint_of_its_kind_with_the_overrides(t
     for bad, says in (("ibc-dfo:nope=1", "no field 'nope'"), ("ibc-dfo:setting.chunk=2", "not a eval_policy_set key")):
         with pytest.raises(SettingsError, match=f"eval_policy_set entry '{bad}'.*{says}"):
             reproduce_settings("tiny", {"eval_policy_set": bad})
+
+
+def test_eval_execution_applies_to_the_chunked_rows_only(tmp_path):
+    """``eval_ensemble`` / ``eval_execute``: every checkpoint with H > 1 is evaluated that way, an H = 1 row as it
+    was trained; a bad pair is one SettingsError."""
+    from doughlab.bench.policies import synthetic_clouds
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.evaluate import eval_specs
+    from doughlab.io import write_json
+    from doughlab.policies import Setting, build_policy
+
+    settings = reproduce_settings("tiny", {"methods": "bc,bc@single-frame", "eval_ensemble": "0.01"})
+    assert settings.execution() == {"ensemble": 0.01}
+    ctx = RunContext(out=tmp_path, settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path, 1, enabled=False), timings={})
+    write_json(tmp_path / "eval_configs.json", {"heldout": ["heldout-00"], "train": ["train-000"],
+                                                "train_demonstrated": []})
+    for method, chunk in (("bc", 4), ("bc@single-frame", 1)):
+        write_json(ctx.done_marker(method, 0), {"checkpoint": "best"})
+        setting = Setting(name=f"c{chunk}", chunk=chunk, execute=chunk)
+        build_policy("bc", synthetic_clouds(8, chunk=chunk), preset="tiny", setting=setting).save(
+            ctx.train_dir(method, 0) / "best")
+    specs = {(sp.meta["method"], sp.split): sp.agent for sp in eval_specs(ctx)}
+    assert specs[("bc", "heldout")].execution == {"ensemble": 0.01}
+    assert specs[("bc@single-frame", "heldout")].execution is None
+    with pytest.raises(SettingsError, match="execute 2 cannot go with it"):
+        reproduce_settings("tiny", {"eval_execute": "2", "eval_ensemble": "0.01"})

@@ -1,5 +1,5 @@
-"""Observation/action settings: windows and padding, tool features, goal frame, runner queue, checkpoints,
-configuration split, demo coverage, epoch budgets."""
+"""Observation/action settings: windows and padding, tool features, goal frame, checkpoints, configuration split,
+demo coverage, epoch budgets (the runner: ``test_policy_runner.py``)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from doughlab.data.synthetic import synthetic_episode, synthetic_jobs
 from doughlab.policies import (
     SETTINGS,
     ArrayDataset,
-    PolicyRunner,
     Setting,
     SettingError,
     TrainConfig,
@@ -236,75 +235,6 @@ def test_checkpoint_without_a_setting_loads_as_single_frame(tmp_path):
     assert loaded.setting == SETTINGS["single-frame"] and loaded.chunk == 1
     obs, _ = ds.take(torch.arange(3))
     assert torch.allclose(loaded.predict(obs), policy.predict(obs))
-
-
-# ----------------------------------------------------------------------------------------------------
-# runner
-# ----------------------------------------------------------------------------------------------------
-class _CountingPolicy:
-    """Stand-in policy: records the windows it sees, returns chunk h·10 + call number per action."""
-
-    def __init__(self, setting: Setting):
-        self.setting, self.env_action_dim, self.calls = setting, 3, []
-
-    def predict(self, win, generator=None):
-        self.calls.append({k: np.array(v) for k, v in win.items()})
-        n, B = len(self.calls), len(win["goal"])
-        chunk = np.stack([np.full((B, 3), 10 * h + n, float) for h in range(self.setting.chunk)], 1)
-        return chunk.reshape(B, -1)
-
-
-def test_runner_replans_every_execute_steps_and_feeds_history():
-    s = Setting(name="r", obs_frames=2, prev_actions=2, chunk=4, execute=3)
-    pol = _CountingPolicy(s)
-    runner = PolicyRunner(pol)
-    acts = []
-    for t in range(7):
-        obs = {"points": np.full((1, 5, 3), t, np.float32), "goal": np.zeros((1, 4, 3), np.float32),
-               "tool": np.full((1, 7), t, np.float32)}
-        acts.append(runner.act_batch(obs)[0, 0])
-    assert len(pol.calls) == 3 and runner.replans == 3  # steps 0, 3, 6
-    assert acts == [1, 11, 21, 2, 12, 22, 3]  # first K = 3 of each chunk, in order
-    first, second = pol.calls[0], pol.calls[1]
-    assert first["points"].shape == (1, 2, 5, 3) and (first["points"][0, :, 0, 0] == [0, 0]).all()  # padded
-    assert (first["prev_action"] == 0).all()
-    assert (second["points"][0, :, 0, 0] == [2, 3]).all()
-    assert second["prev_action"][0, :, 0].tolist() == [11, 21]  # the last two executed actions
-    runner.reset()
-    runner.act_batch({"points": np.zeros((1, 5, 3)), "goal": np.zeros((1, 4, 3)), "tool": np.zeros((1, 7))})
-    assert runner.replans == 1 and (pol.calls[-1]["prev_action"] == 0).all()
-
-
-class _FeedbackPolicy:
-    """Stand-in policy whose action depends on the observation (so a closed loop differs from replaying)."""
-
-    setting, env_action_dim, device = Setting(name="f"), 3, torch.device("cpu")
-
-    def predict(self, win, generator=None):
-        pts, tool = np.asarray(win["points"]), np.asarray(win["tool"])
-        d = pts.mean(1) - tool[:, :3]
-        return np.tanh(np.stack([8 * d[:, 0] + 0.5, 4 * d[:, 2], -0.6 + 0 * d[:, 1]], 1))
-
-
-def test_rollout_scores_batch_equals_single_env_episodes():
-    """The trainer's closed-loop validation: B configurations as the scenes of one batched simulator give each
-    configuration's single-env episode score exactly (scene i seeded seed + i)."""
-    from doughlab.policies import rollout_scores
-    from doughlab.tasks import RollDoughEnv, configs_for_split, get_preset
-
-    p, cfgs, seed = get_preset("tiny"), configs_for_split("train")[:2], 5
-    batched = rollout_scores(_FeedbackPolicy(), cfgs, "tiny", seed)
-    single = []
-    for i, cfg in enumerate(cfgs):
-        env, runner = RollDoughEnv(preset=p, config=cfg), PolicyRunner(_FeedbackPolicy())
-        obs, _ = env.reset(seed=seed + i)
-        for _ in range(p.horizon):
-            obs, _, terminated, truncated, info = env.step(np.clip(runner.act(obs), -1, 1))
-            if terminated or truncated:
-                break
-        single.append(float(info["normalized_emd"]))
-    assert batched == single
-    assert len(set(batched)) == 2 and all(-1 < x < 1 for x in batched)
 
 
 # ----------------------------------------------------------------------------------------------------

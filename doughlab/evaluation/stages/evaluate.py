@@ -4,6 +4,8 @@ resumable per configuration; :mod:`doughlab.evaluation.evaluate`)."""
 
 from __future__ import annotations
 
+import json
+
 from doughlab.evaluation.context import SPLITS, ReproduceError, RunContext
 from doughlab.evaluation.evaluate import EvalSpec, pending_configs, run_evaluations
 from doughlab.evaluation.progress import num
@@ -16,6 +18,7 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
     s = ctx.settings
     cfgs = ctx.eval_configs()
     overrides = s.policy_overrides("eval_policy_set") if s.eval_policy_set else {}
+    execution = s.execution()
     specs = []
     for m in ctx.methods():
         seeds = ctx.method_seeds(m.name)
@@ -28,7 +31,9 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
                 ckpt = ctx.checkpoint_of(m.name, sd)
                 if ckpt is None:
                     raise ReproduceError(f"{m.name} seed {sd} is not trained (no {ctx.done_marker(m.name, sd)})")
-                agent = agent_spec(ckpt, label=m.name, overrides=overrides.get(m.policy))
+                chunked = execution and _chunk(ckpt) > 1
+                agent = agent_spec(ckpt, label=m.name, overrides=overrides.get(m.policy),
+                                   execution=execution if chunked else None)
             for split in SPLITS:
                 names = list(cfgs[split])
                 if m.agent == "expert" and split == "train" and s.expert_train == "demonstrated":
@@ -38,6 +43,14 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
                                       videos=s.videos if (split == "heldout" and sd == seeds[0]) else 0,
                                       meta={"method": m.name}))
     return specs
+
+
+def _chunk(ckpt) -> int:
+    """The chunk H of a checkpoint's setting (1 where it has none: SAC, a checkpoint from before settings)."""
+    from doughlab.evaluation.agents import resolve_checkpoint
+
+    config = json.loads((resolve_checkpoint(ckpt) / "config.json").read_text()).get("config") or {}
+    return int((config.get("setting") or {}).get("chunk", 1))
 
 
 def run(ctx: RunContext) -> None:
