@@ -105,7 +105,8 @@ SETTINGS: dict[str, Setting] = {
     "history": _HISTORY,
     "tool-frame": dataclasses.replace(_HISTORY, name="tool-frame", frame="tool"),
     # README "Observation and action settings" / docs/settings/study.json: with 8-action chunks (``chunked``)
-    # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action
+    # IBC-DFO fell far below single-frame on the held-out configurations, so the default keeps one action; in the
+    # tool frame at the study's budget no learner gained from them either (docs/pilots/chunk_quick.md)
     "chunked": dataclasses.replace(_HISTORY, name="chunked", chunk=8, execute=4),
 }
 DEFAULT_SETTING = "tool-frame"
