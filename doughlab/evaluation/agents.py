@@ -130,7 +130,7 @@ def agent_spec(policy: str | Path, expert_settings: Any = None, plan_cache: str 
             run.check(load_policy(ckpt, overrides=overrides).setting)
         except ExecutionError as e:
             raise AgentError(f"{ckpt}: {e}") from None
-    suffix = "".join(f" [{k}={v}]" for k, v in (overrides or {}).items()) + run.label()
+    suffix = "".join(f" [{k}={v}]" for k, v in {**(overrides or {}), **run.to_dict()}.items())
     return AgentSpec(kind="checkpoint", path=str(ckpt.resolve()), label=label or _checkpoint_kind(ckpt) + suffix,
                      overrides=dict(overrides) if overrides else None, execution=run.to_dict() or None)
 

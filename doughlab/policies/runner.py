@@ -67,10 +67,6 @@ class Execution:
             raise ExecutionError(f"execute {self.execute} exceeds the chunk H = {setting.chunk} of setting "
                                  f"{setting.name!r}")
 
-    def label(self) -> str:
-        """``""`` for the default, else e.g. `` [execute=1]`` or `` [ensemble=0.01]``."""
-        return "".join(f" [{k}={v}]" for k, v in asdict(self).items() if v is not None)
-
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
 
@@ -144,7 +140,7 @@ class PolicyRunner:
     def _ensembled(self, chunk: np.ndarray) -> np.ndarray:
         """ACT's temporal ensemble at this step: ``chunk`` joins the last H − 1 chunks; chunk j of n (oldest
         first) predicted this step as its entry n − 1 − j, weighted exp(−m·j)."""
-        self._chunks = [*self._chunks[-(self.setting.chunk - 1):], chunk] if self.setting.chunk > 1 else [chunk]
+        self._chunks = [*self._chunks, chunk][-self.setting.chunk:]
         n = len(self._chunks)
         w = np.exp(-float(self.execution.ensemble) * np.arange(n))
         preds = np.stack([c[:, n - 1 - j] for j, c in enumerate(self._chunks)])  # (n, B, A)

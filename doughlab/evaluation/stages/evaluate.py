@@ -48,9 +48,10 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
 def _chunk(ckpt) -> int:
     """The chunk H of a checkpoint's setting (1 where it has none: SAC, a checkpoint from before settings)."""
     from doughlab.evaluation.agents import resolve_checkpoint
+    from doughlab.policies.setting import setting_from_dict
 
     config = json.loads((resolve_checkpoint(ckpt) / "config.json").read_text()).get("config") or {}
-    return int((config.get("setting") or {}).get("chunk", 1))
+    return setting_from_dict(config.get("setting")).chunk
 
 
 def run(ctx: RunContext) -> None:
