@@ -186,3 +186,35 @@ def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
             d = row["expert_score_vs_base"]
             flat["expert − base [95 % CI]"] = f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]"
         print_table(f"doughlab bench departures: {name}", flat)
+
+
+@app.command("workers")
+def workers(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
+            counts: str = typer.Option("1,2", "--workers", help="comma-separated worker counts to compare"),
+            seeds: int = typer.Option(2, min=1, help="training seeds of the small study"),
+            methods: str = typer.Option("bc,ibc-dfo,scripted", help="comma-separated methods of the small study"),
+            demos: int = typer.Option(4, help="demonstrations (one per job)"),
+            train_steps: int = typer.Option(150, help="gradient steps per training run"),
+            heldout: int = typer.Option(4, help="held-out configurations evaluated"),
+            train_configs: int = typer.Option(2, help="training configurations evaluated"),
+            out: Path = typer.Option(Path("runs/bench-workers"), help="where the runs go (OUT/w<N>, from scratch)"),
+            keep: bool = typer.Option(False, help="keep the run directories"),
+            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """Speed-up of `doughlab reproduce` per stage from the first worker count to the others (same small study)."""
+    from doughlab.bench.workers import run_workers_bench, write_result
+
+    try:
+        chosen = tuple(int(w) for w in counts.split(","))
+    except ValueError:
+        typer.echo(f"error: --workers must be comma-separated integers, got {counts!r}", err=True)
+        raise typer.Exit(2) from None
+    names = tuple(m.strip() for m in methods.split(","))
+    result = write_result(run_workers_bench(out, preset.value, chosen, seeds, names, demos, train_steps, heldout,
+                                            train_configs, keep), json_path)
+    for name, run in result["runs"].items():
+        flat = {f"{k} s": v for k, v in run["stages_s"].items()}
+        flat.update({f"speed-up {k}": v for k, v in run["speedup"].items()})
+        flat.update({"efficiency": run["efficiency"],
+                     **{f"job slowdown {k}": v for k, v in run["job_slowdown"].items()}})
+        print_table(f"doughlab bench workers: {name} ({preset.value})", flat)
+    Console().print(f"largest difference of a score mean between worker counts: {result['max_score_difference']:.3g}")
