@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Any
 
@@ -53,9 +52,8 @@ def run_workers_bench(out: str | Path, preset: str = "quick", workers: tuple[int
         run_dir = out / f"w{n}"
         if run_dir.exists():
             shutil.rmtree(run_dir)  # a speed-up is measured from scratch, never on a resumed run
-        t0 = time.perf_counter()
         reproduce(run_dir, preset, seeds=seeds, overrides={**overrides, "workers": n}, progress=False)
-        runs[n] = _measure(run_dir, time.perf_counter() - t0)
+        runs[n] = _measure(run_dir)
         if not keep:
             shutil.rmtree(run_dir)
     base = runs[counts[0]]
@@ -74,7 +72,7 @@ def run_workers_bench(out: str | Path, preset: str = "quick", workers: tuple[int
             "max_score_difference": max(diffs, default=0.0)}
 
 
-def _measure(run_dir: Path, wall_s: float) -> dict[str, Any]:
+def _measure(run_dir: Path) -> dict[str, Any]:
     """Stage times, job seconds and score means of one finished run."""
     timing = read_json(run_dir / "timings.json")["runs"][-1]
     run = read_json(run_dir / "run.json", default={})
@@ -86,7 +84,7 @@ def _measure(run_dir: Path, wall_s: float) -> dict[str, Any]:
     scores = {f"{m}/{split}": float(r[f"{split}_mean"]) for m, r in results.items() if not m.startswith("_")
               for split in ("heldout", "train") if isinstance(r, dict) and r.get(f"{split}_mean") is not None}
     return {"stages_s": {k: float(v) for k, v in timing["stages"].items() if k in STAGE_NAMES},
-            "total_s": float(timing["total_s"]), "wall_s": wall_s,
+            "total_s": float(timing["total_s"]),
             "job_seconds": {k: sum(v) for k, v in jobs.items()},
             "job_mean_s": {k: sum(v) / len(v) for k, v in jobs.items() if v}, "scores": scores}
 
