@@ -1,4 +1,4 @@
-"""``doughlab demos ...``: demonstration datasets (``info``; ``generate`` and ``view`` join this group)."""
+"""``doughlab demos ...``: demonstration datasets (``info``, ``generate``, ``relabel``, ``view``)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import typer
 from doughlab.cli.errors import ErrorHandlingGroup
 from doughlab.cli.options import PRESET_HELP, Preset
 
-app = typer.Typer(help="Demonstration datasets: generate, inspect, view.", no_args_is_help=True,
+app = typer.Typer(help="Demonstration datasets: generate, relabel, inspect, view.", no_args_is_help=True,
                   cls=ErrorHandlingGroup)
 
 
 @app.callback()
 def _group() -> None:
-    """Demonstration datasets: generate, inspect, view."""
+    """Demonstration datasets: generate, relabel, inspect, view."""
 
 
 def _fmt(x: float | None, digits: int = 3) -> str:
@@ -104,6 +104,52 @@ def generate(
     if summary.get("failed"):
         typer.echo(f"failed episodes: {summary['failed']}", err=True)
         raise typer.Exit(1)
+
+
+@app.command("relabel")
+def relabel(
+    data: Path = typer.Argument(..., help="demo store to start from (its episodes are copied first)"),
+    policy: Path = typer.Option(..., help="policy checkpoint directory (e.g. RUN/train/bc/seed0/best)"),
+    out: Path = typer.Option(..., help="new store: DATA's episodes + the expert's re-plans (resumed if it exists)"),
+    from_steps: str = typer.Option(None, help="lo:hi, the step the expert re-plans from, drawn per configuration "
+                                              "(default: T//6:T−T//6 of the horizon T, 4:20 at quick)"),
+    configs: int = typer.Option(None, help="relabel the first N configurations in name order (default: all)"),
+    seed: int = typer.Option(0, help="seed of the step draws and the policy's rollouts"),
+    workers: int = typer.Option(None, help="parallel workers (default: all cores)"),
+    executor: str = typer.Option("local", help="local | ray"),
+    address: str = typer.Option(None, help="Ray cluster address (ray executor)"),
+    iterations: int = typer.Option(None, help="expert Adam iterations (default: the preset's)"),
+    lr: float = typer.Option(None, help="expert learning rate (default: the preset's)"),
+    batch: int = typer.Option(5, help="re-plans optimised together in one batched simulation per task"),
+) -> None:
+    """DAgger-style relabelling: roll the policy out on DATA's configurations; the expert keeps the policy's first
+    t actions and re-plans the rest; the re-plans (labelled from t on) join DATA's episodes in OUT."""
+    from doughlab.data import DemoStore
+    from doughlab.expert import expert_settings
+    from doughlab.policies.relabel import RelabelError, relabel_store
+
+    steps = None
+    if from_steps is not None:
+        try:
+            lo, hi = (int(x) for x in from_steps.split(":"))
+        except ValueError:
+            raise RelabelError(f"--from-steps must be lo:hi (two integers), got {from_steps!r}") from None
+        steps = (lo, hi)
+    if configs is not None and configs < 1:
+        raise RelabelError(f"--configs must be ≥ 1, got {configs}")
+    preset = "quick"
+    if data.exists():
+        with DemoStore(data, mode="r") as st:
+            preset = str(st.meta(0).get("preset") or "quick") if st.n_episodes else preset
+    try:
+        settings = expert_settings(preset, iterations=iterations, lr=lr)
+    except ValueError as e:
+        raise RelabelError(str(e)) from None
+    summary = relabel_store(data, policy, out, from_steps=steps, configs=configs, seed=seed, settings=settings,
+                            workers=workers, executor=executor, address=address, batch=batch)
+    typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "copied", "relabelled", "written",
+                                                    "skipped", "policy_score_mean", "relabel_score_mean",
+                                                    "not_relabelled", "wall_s")}, indent=2))
 
 
 @app.command("view")

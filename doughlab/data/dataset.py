@@ -4,6 +4,10 @@ Windows (diffusion_policy's sequence sampler idea), per sample at step t of an e
 ending at t (before the episode's start the first one is repeated), the p actions executed before t (zeros
 before the start) and the H actions from t on (after the end the last one is repeated). With k = 1, p = 0,
 H = 1 a sample is exactly one stored step.
+
+A store whose episodes hold ``labelled`` (T,) (``doughlab demos relabel``: the expert re-planned from a policy's
+state) gives samples only at the labelled steps; the steps before still fill the windows' history (the frames
+and actions the policy saw and took).
 """
 
 from __future__ import annotations
@@ -88,7 +92,7 @@ class DemoDataset(Dataset):
                     raise DatasetError(f"{path}: empty episode selection")
                 if len(set(idx)) != len(idx):
                     raise DatasetError(f"{path}: episode selection has duplicates")
-            names = (*OBS_KEYS, "action")
+            names = (*OBS_KEYS, "action", *(["labelled"] if "labelled" in store.array_names else []))
             if idx == list(range(store.n_episodes)):  # everything: one bulk read per array
                 full = {n: store.read_steps(n) for n in (store.array_names if verify else names)}
                 bounds = [store.episode_range(i) for i in idx]
@@ -112,6 +116,15 @@ class DemoDataset(Dataset):
         self.episode_index = torch.repeat_interleave(torch.tensor(idx), torch.tensor(lengths))
         self.step_index = torch.cat([torch.arange(t) for t in lengths])
         acts = full["action"]
+        if "labelled" in full:  # samples at the expert-labelled steps only (module docstring)
+            keep = np.asarray(full["labelled"]) > 0.5
+            if not keep.any():
+                raise DatasetError(f"{path}: the chosen episodes have no labelled step")
+            mask = torch.from_numpy(keep)
+            self.obs = {k: v[mask] for k, v in self.obs.items()}
+            self.actions, self.step_actions = self.actions[mask], self.step_actions[mask]
+            self.episode_index, self.step_index = self.episode_index[mask], self.step_index[mask]
+            acts = acts[keep]
         self.action_low = acts.min(axis=0).astype(np.float32)
         self.action_high = acts.max(axis=0).astype(np.float32)
         self.obs_shapes = {k: tuple(v.shape[1:]) for k, v in self.obs.items()}

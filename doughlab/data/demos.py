@@ -22,7 +22,7 @@ import numpy as np
 
 from doughlab.data.generate import EpisodeResult, Job, generate_episodes, job_fingerprint
 from doughlab.expert import DemoSpec, ExpertSettings, expert_settings, make_demo, make_demos
-from doughlab.expert.demo import replay
+from doughlab.expert.demo import mark_relabelled, replay
 from doughlab.expert.optimize import initial_actions
 from doughlab.parallel import make_executor
 from doughlab.tasks import configs_for_split, get_preset, load_config
@@ -40,15 +40,22 @@ def demo_jobs(preset: str, split: str = "train", episodes: int = 150, seed: int 
     for i in range(episodes):
         cfg = configs[config_order(len(configs), i, seed)]
         spec = DemoSpec(preset=p.name, config=cfg.to_dict(), seed=seed * 100_003 + i, settings=settings)
-        jobs.append(Job(key=f"ep_{i:05d}", args=spec,
-                        fingerprint=job_fingerprint({"preset": p.summary(), "spec": _spec_dict(spec)})))
+        jobs.append(Job(key=f"ep_{i:05d}", args=spec, fingerprint=demo_fingerprint(p, spec)))
     return jobs
 
 
+def demo_fingerprint(preset, spec: DemoSpec) -> str:
+    """The fingerprint of a demonstration's job: the preset's summary and the spec (:func:`_spec_dict`)."""
+    return job_fingerprint({"preset": get_preset(preset).summary(), "spec": _spec_dict(spec)})
+
+
 def _spec_dict(spec: DemoSpec) -> dict:
-    """The spec as hashed into an episode's fingerprint: ``emd_weight`` and ``softness`` only when set, so the
-    stores made before they existed keep their fingerprints."""
+    """The spec as hashed into an episode's fingerprint: ``emd_weight``, ``softness`` and a relabelling spec's
+    ``init_actions`` / ``fixed_steps`` only when set, so the stores made before they existed keep their
+    fingerprints."""
     d = asdict(spec)
+    if not spec.relabels:
+        del d["init_actions"], d["fixed_steps"]
     if not spec.settings.emd_weight:
         del d["settings"]["emd_weight"]
     if spec.settings.softness is None:
@@ -77,7 +84,7 @@ def demo_episode(job: Job) -> EpisodeResult:
 
 def demo_batch(jobs: list[Job]) -> list[EpisodeResult]:
     """Worker side: B demonstrations optimised together in one batched simulation."""
-    if jobs[0].args.settings.iterations == 0:  # warm-start plans: nothing to optimise
+    if jobs[0].args.settings.iterations == 0:  # warm-start (or given) plans: nothing to optimise
         return [demo_episode(job) for job in jobs]
     return [EpisodeResult(arrays=a, meta=m) for a, m in make_demos([job.args for job in jobs])]
 
@@ -89,14 +96,14 @@ def _warm_start_demo(spec: DemoSpec) -> tuple[dict, dict]:
     torch.set_num_threads(1)
     cfg, p = load_config(spec.config), get_preset(spec.preset)
     t0 = time.perf_counter()
-    plan = initial_actions(cfg, p, spec.settings.init).astype(np.float32)
-    arrays, info, _ = replay(cfg, plan, spec.preset, seed=spec.seed)
+    plan = (np.asarray(spec.init_actions) if spec.relabels else initial_actions(cfg, p, spec.settings.init))
+    arrays, info, _ = replay(cfg, plan.astype(np.float32), spec.preset, seed=spec.seed)
     score = float(info["normalized_emd"])
     meta = {"config": cfg.to_dict(), "config_name": cfg.name, "seed": spec.seed, "preset": spec.preset,
             "expert_score": score, "init_score": score, "loss_curve": [], "best_loss": None, "best_iteration": 0,
             "score_curve": [], "settings": asdict(spec.settings),
             "optimize_seconds": round(time.perf_counter() - t0, 3)}
-    return arrays, meta
+    return mark_relabelled(spec, arrays, meta)
 
 
 def generate_demos(out: str | os.PathLike, preset: str = "quick", split: str = "train", episodes: int = 150,

@@ -225,7 +225,8 @@ def config_key(config: TaskConfig | dict) -> str:
 
 def load_plan_cache(store_path: str | Path, preset: str, settings: dict) -> dict[str, np.ndarray]:
     """Stored expert plans of a demo store made with ``preset`` and the same expert settings (every field:
-    iterations, lr, init, selection, ...): ``{config_key: actions (T,3)}``."""
+    iterations, lr, init, selection, ...): ``{config_key: actions (T,3)}``. A relabelled episode (``doughlab demos
+    relabel``: a policy's first steps, then the expert's re-plan) is not an expert plan and is skipped."""
     from doughlab.data import DemoStore
 
     out: dict[str, np.ndarray] = {}
@@ -233,7 +234,8 @@ def load_plan_cache(store_path: str | Path, preset: str, settings: dict) -> dict
     with DemoStore(store_path, mode="r") as store:
         for i in range(store.n_episodes):
             meta = store.meta(i)
-            if meta.get("preset") != preset or meta.get("settings") != want or "config" not in meta:
+            if meta.get("preset") != preset or meta.get("settings") != want or "config" not in meta \
+                    or "relabel" in meta:
                 continue
             key = config_key(meta["config"])
             if key not in out:

@@ -135,11 +135,22 @@ def _clip_per_scene(grad: torch.Tensor, max_norm: float) -> None:
     grad.mul_((max_norm / (norm + 1e-6)).clamp(max=1.0)[:, None, None])
 
 
+def _frozen_mask(fixed_steps: Sequence[int] | None, B: int, T: int) -> torch.Tensor | None:
+    """(B, T) bool: the steps each scene keeps as given (None when none is kept)."""
+    if fixed_steps is None:
+        return None
+    fixed = np.asarray(fixed_steps)
+    if fixed.shape != (B,) or not np.issubdtype(fixed.dtype, np.integer) or (fixed < 0).any() or (fixed >= T).any():
+        raise ValueError(f"fixed_steps must be {B} integers in [0, {T - 1}], got {list(fixed_steps)}")
+    return torch.as_tensor(np.arange(T)[None] < fixed[:, None]) if fixed.any() else None
+
+
 def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Preset = "quick",
                    settings: ExpertSettings | None = None, device: str | None = "cpu",
                    final_score: bool = True,
                    callback: Callable[[int, np.ndarray, np.ndarray | None], None] | None = None,
-                   timings: dict[str, float] | None = None) -> list[ExpertResult]:
+                   timings: dict[str, float] | None = None, init_actions: np.ndarray | None = None,
+                   fixed_steps: Sequence[int] | None = None) -> list[ExpertResult]:
     """Optimise the action sequences of B configurations at once; one :class:`ExpertResult` per configuration.
 
     The same algorithm as :func:`~doughlab.expert.optimize_actions`, per scene: Adam, clip to [−1, 1],
@@ -147,6 +158,10 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
     ``callback(iteration, losses (B,), scores (B,) or None)`` is called after every iteration's bookkeeping.
     ``timings``: a dict that gets the batch's seconds by phase: ``setup`` (building the simulators),
     ``forward`` (simulation), ``loss``, ``backward`` (loss + simulation adjoints), ``score`` (env scoring).
+    ``init_actions`` (B,T,3): the plans to start from (default: each configuration's ``settings.init`` plan);
+    ``fixed_steps`` (B,): scene b keeps its first ``fixed_steps[b]`` actions as given and optimises the rest
+    (their gradient is zeroed before Adam, whose update of a never-nonzero gradient is exactly 0) — the expert
+    re-planning from a state another plan reached (``doughlab demos relabel``).
     """
     tm = timings if timings is not None else {}
     p = get_preset(preset)
@@ -156,7 +171,12 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
     t0 = time.perf_counter()
     rollout = BatchRollout(configs, s.loss_preset(p), device=device)
     cfgs, B = rollout.configs, rollout.B
-    a0 = np.stack([initial_actions(c, p, s.init) for c in cfgs])  # (B,T,3)
+    if init_actions is None:
+        a0 = np.stack([initial_actions(c, p, s.init) for c in cfgs])  # (B,T,3)
+    else:
+        a0 = np.clip(np.asarray(init_actions, dtype=np.float64), -1.0, 1.0)
+        rollout._check(a0)
+    frozen = _frozen_mask(fixed_steps, B, p.horizon)
     scorer = BatchScorer(cfgs, p, device=device)
     actions = torch.tensor(a0, dtype=rollout.dtype, requires_grad=True)
     opt = torch.optim.Adam([actions], lr=s.lr)
@@ -204,6 +224,8 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
         if not finite.all():
             raise FloatingPointError(f"expert gradient is not finite at iteration {it} for "
                                      f"{cfgs[int((~finite).nonzero()[0, 0])].name}")
+        if frozen is not None:
+            actions.grad[frozen] = 0.0
         if s.grad_clip:
             _clip_per_scene(actions.grad, s.grad_clip)
         opt.step()

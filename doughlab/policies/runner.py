@@ -160,26 +160,38 @@ def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick"
     single env's episode), and the policy sees one batch per step. Actions are clipped to [−1, 1]; an episode whose
     simulation fails scores −1. Inference is seeded by ``seed``; ``obs_transform`` (optional) maps each batched raw
     observation before the runner sees it (e.g. subsampling the clouds)."""
+    return [float(x) for x in closed_loop(policy, configs, preset, seed, obs_transform)[1]]
+
+
+def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", seed: int = 0,
+                obs_transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The episodes of :func:`rollout_scores`, with what was done: ``actions (B, T, A)`` float32 as executed
+    (clipped; zeros after an episode ended), ``scores (B,)`` and ``steps (B,)`` (steps each episode ran)."""
     from doughlab.tasks import get_preset, load_config
     from doughlab.tasks.vector_env import RollDoughVectorEnv
 
     p = get_preset(preset)
     cfgs = [load_config(c) for c in configs]
+    done = np.zeros((len(cfgs), p.horizon, policy.env_action_dim), np.float32)
     if not cfgs:
-        return []
+        return done, np.zeros(0), np.zeros(0, int)
     env = RollDoughVectorEnv(len(cfgs), preset=p)
     obs, _ = env.reset(seed=[seed + i for i in range(len(cfgs))], options={"configs": cfgs})
     gen = torch.Generator(device=policy.device).manual_seed(seed)
     runner = PolicyRunner(policy, gen)
     scores = np.full(len(cfgs), np.nan)
+    steps = np.zeros(len(cfgs), int)
     live = np.ones(len(cfgs), bool)
-    for _ in range(p.horizon):
+    for t in range(p.horizon):
         batch = obs_transform(obs) if obs_transform is not None else obs
-        actions = np.clip(runner.act_batch(batch), -1.0, 1.0)
-        obs, _, terminated, truncated, info = env.step(np.where(live[:, None], actions, 0.0))
+        actions = np.where(live[:, None], np.clip(runner.act_batch(batch), -1.0, 1.0), 0.0)
+        done[:, t] = actions
+        steps += live
+        obs, _, terminated, truncated, info = env.step(actions)
         for i in np.flatnonzero(live & (terminated | truncated)):
             scores[i] = -1.0 if terminated[i] else float(info["normalized_emd"][i])
             live[i] = False
         if not live.any():
             break
-    return [float(x) for x in scores]
+    return done, scores, steps

@@ -82,3 +82,27 @@ def test_bad_batch_input_is_refused():
         optimize_batch([], "tiny", SETTINGS)
     with pytest.raises(ValueError, match="actions must have shape"):
         BatchScorer(CFGS[:2], "tiny").scores(np.zeros((3, 10, 3)))
+
+
+def test_a_fixed_prefix_is_kept_and_the_rest_re_planned_from_the_given_plan():
+    """``init_actions`` + ``fixed_steps`` (``doughlab demos relabel``): each scene's first steps stay the given plan
+    to the bit, the rest moves, and the best plan scores at least the given one (it is among the scored)."""
+    rng = np.random.default_rng(3)
+    given = np.clip(np.stack([scripted_actions(c, "tiny") for c in CFGS[:2]])
+                    + rng.normal(0, 0.3, (2, 10, 3)), -1, 1).astype(np.float32)
+    fixed = [4, 7]
+    rs = optimize_batch(CFGS[:2], "tiny", SETTINGS, init_actions=given, fixed_steps=fixed)
+    for b, (r, t) in enumerate(zip(rs, fixed, strict=True)):
+        assert r.init_score == pytest.approx(env_score(CFGS[b], given[b], "tiny"), abs=1e-9)
+        assert r.score >= r.init_score
+        assert r.best_iteration > 0  # it found a better plan than the given one ...
+        assert np.array_equal(r.actions[:t], given[b, :t])  # ... without touching the kept steps
+        assert np.abs(r.actions[t:] - given[b, t:]).max() > 1e-3
+    # no fixed steps and the scripted plans given: the default run, to the bit
+    scripted = np.stack([scripted_actions(c, "tiny") for c in CFGS[:2]])
+    a = optimize_batch(CFGS[:2], "tiny", SETTINGS, init_actions=scripted, fixed_steps=[0, 0])
+    b = optimize_batch(CFGS[:2], "tiny", SETTINGS)
+    assert all(np.array_equal(x.actions, y.actions) and x.loss_curve == y.loss_curve for x, y in zip(a, b, strict=True))
+    for bad in ([10, 0], [-1, 0], [1]):
+        with pytest.raises(ValueError, match="fixed_steps must be 2 integers"):
+            optimize_batch(CFGS[:2], "tiny", SETTINGS, init_actions=given, fixed_steps=bad)
