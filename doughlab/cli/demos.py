@@ -124,8 +124,6 @@ def relabel(
 ) -> None:
     """DAgger-style relabelling: roll the policy out on DATA's configurations; the expert keeps the policy's first
     t actions and re-plans the rest; the re-plans (labelled from t on) join DATA's episodes in OUT."""
-    from doughlab.data import DemoStore
-    from doughlab.expert import expert_settings
     from doughlab.policies.relabel import RelabelError, relabel_store
 
     steps = None
@@ -137,16 +135,9 @@ def relabel(
         steps = (lo, hi)
     if configs is not None and configs < 1:
         raise RelabelError(f"--configs must be ≥ 1, got {configs}")
-    preset = "quick"
-    if data.exists():
-        with DemoStore(data, mode="r") as st:
-            preset = str(st.meta(0).get("preset") or "quick") if st.n_episodes else preset
-    try:
-        settings = expert_settings(preset, iterations=iterations, lr=lr)
-    except ValueError as e:
-        raise RelabelError(str(e)) from None
-    summary = relabel_store(data, policy, out, from_steps=steps, configs=configs, seed=seed, settings=settings,
-                            workers=workers, executor=executor, address=address, batch=batch)
+    summary = relabel_store(data, policy, out, from_steps=steps, configs=configs, seed=seed, workers=workers,
+                            executor=executor, address=address, batch=batch,
+                            expert_overrides={"iterations": iterations, "lr": lr})
     typer.echo(json.dumps({k: summary[k] for k in ("store", "episodes", "steps", "copied", "relabelled", "written",
                                                     "skipped", "policy_score_mean", "relabel_score_mean",
                                                     "not_relabelled", "wall_s")}, indent=2))

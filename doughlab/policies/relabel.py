@@ -65,14 +65,16 @@ def copy_labelled(source, dest) -> int:
 def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: str | os.PathLike, *,
                   from_steps: tuple[int, int] | None = None, configs: int | None = None, seed: int = 0,
                   settings=None, workers: int | None = None, executor: str = "local", address: str | None = None,
-                  batch: int = 5, rollout_batch: int = 25, progress: bool = True) -> dict[str, Any]:
+                  batch: int = 5, rollout_batch: int = 25, progress: bool = True,
+                  expert_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write (or resume) at ``out`` the store ``data`` plus the expert's re-plans from the states the policy at
     ``policy_path`` (a checkpoint directory) reached (module docstring).
 
     ``from_steps``: inclusive bounds of the step t the expert re-plans from (1 ≤ lo ≤ hi < horizon T; default
     ``(T // 6, T − T // 6)``, at least 1: 4…20 at ``quick``);
     ``configs``: relabel only the first that many configurations in name order (None: all of the store's);
-    ``seed``: the draws of t and the rollouts' seeds; ``settings``: the expert's (default: the preset's);
+    ``seed``: the draws of t and the rollouts' seeds; ``settings``: the expert's (default: the store's preset's,
+    with ``expert_overrides`` such as ``{"iterations": 30}``; None values ignored);
     ``batch``: re-plans optimised together per task; ``rollout_batch``: policy episodes stepped together.
     Returns the generation summary plus ``copied``, ``relabelled`` (configurations stored), ``policy_score_mean``
     (the policy's episodes, replayed: the re-plans' ``init_score``) and ``relabel_score_mean`` (the re-plans) over
@@ -120,16 +122,21 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
         policy = load_policy(policy_path)
     except Exception as e:  # noqa: BLE001 - a missing or corrupt checkpoint: one line
         raise RelabelError(f"cannot load the policy at {policy_path}: {e}") from e
-    settings = settings or expert_settings(preset)
+    if settings is None:
+        try:
+            settings = expert_settings(preset, **(expert_overrides or {}))
+        except (TypeError, ValueError) as e:
+            raise RelabelError(f"expert settings: {e}") from None
     steps_at = from_step_draws(len(names), (lo, hi), seed)
     keys = [f"relabel_{i:05d}" for i in range(len(names))]
 
-    inputs = {"source": str(data), "policy": str(policy_path), "policy_digest": checkpoint_digest(policy_path),
-              "from_steps": [lo, hi], "configs": configs, "seed": seed, "settings": asdict(settings)}
+    inputs = json.loads(json.dumps({"source": str(data.resolve()), "policy": str(Path(policy_path).resolve()),
+                                    "policy_digest": checkpoint_digest(policy_path), "from_steps": [lo, hi],
+                                    "configs": configs, "seed": seed, "settings": asdict(settings)}))
     with DemoStore(out, mode="a") as dest:
         had = dest.attrs.get("relabel")
-        if had is not None and had != json.loads(json.dumps(inputs)):
-            changed = sorted(k for k in inputs if had.get(k) != json.loads(json.dumps(inputs[k])))
+        if had is not None and had != inputs:
+            changed = sorted(k for k in inputs if had.get(k) != inputs[k])
             raise RelabelError(f"{out} was relabelled with other inputs ({', '.join(changed)} differ); use a new "
                                "--out or the same inputs to resume")
         dest.update_attrs(relabel=inputs)
@@ -150,10 +157,10 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
                 plans[i] = acts[j]
     jobs = []
     for i, name in enumerate(names):
-        if i not in plans and keys[i] not in stored:
-            continue
         if keys[i] in stored:
             jobs.append(Job(key=keys[i]))  # already written: skipped by generate_episodes
+            continue
+        if i not in plans:  # the policy's simulation failed
             continue
         spec = DemoSpec(preset=preset.name, config=by_name[name], seed=10_000_000 + seed * 100_003 + i,
                         settings=settings, init_actions=tuple(map(tuple, plans[i].tolist())),
