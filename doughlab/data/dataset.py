@@ -67,7 +67,7 @@ class DemoDataset(Dataset):
     Attributes: ``obs`` (dict of (S, ...) windows), ``actions`` (S, H·A), ``step_actions`` (S, A) the stored
     actions, ``episode_index`` (S,) store index of each sample's episode, ``step_index`` (S,) step within its
     episode, ``episode_keys``, ``episode_configs`` (configuration name per chosen episode), ``action_low/high``
-    (A,) float32 numpy min/max of the chosen episodes' actions, ``obs_shapes``.
+    (A,) float32 numpy min/max of the chosen episodes' (labelled) actions, ``obs_shapes``.
     """
 
     def __init__(self, path: str | os.PathLike, episodes: Sequence[int | str] | None = None,

@@ -25,7 +25,8 @@ from doughlab.tasks import get_preset, load_config
 
 @dataclass(frozen=True)
 class DemoSpec:
-    """Everything that determines one demonstration: preset name, configuration (dict), seed, settings."""
+    """Everything that determines one demonstration: preset name, configuration (dict), seed, settings; for a
+    relabelling spec also the given plan ``init_actions`` (T rows of A) and the kept steps ``fixed_steps``."""
 
     preset: str
     config: dict
