@@ -84,8 +84,8 @@ def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint
 
 
 def _fingerprint_changes_only_when_set(changed: ExpertSettings) -> None:
-    """Stores made before ``emd_weight`` and ``softness`` existed keep their fingerprints; ``changed``, which sets
-    one of them, makes another store."""
+    """Stores made before ``emd_weight``, ``softness`` and the relabelling fields (``init_actions``,
+    ``fixed_steps``) existed keep their fingerprints; ``changed``, which sets one of them, makes another store."""
     from dataclasses import asdict
 
     from doughlab.data.demos import demo_jobs
@@ -93,7 +93,7 @@ def _fingerprint_changes_only_when_set(changed: ExpertSettings) -> None:
 
     old_style = demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1))[0]
     spec = asdict(old_style.args)
-    del spec["settings"]["emd_weight"], spec["settings"]["softness"]
+    del spec["settings"]["emd_weight"], spec["settings"]["softness"], spec["init_actions"], spec["fixed_steps"]
     assert old_style.fingerprint == job_fingerprint({"preset": get_preset("tiny").summary(), "spec": spec})
     assert demo_jobs("tiny", episodes=1, settings=changed)[0].fingerprint != old_style.fingerprint
 
