@@ -133,8 +133,6 @@ def relabel(
         except ValueError:
             raise RelabelError(f"--from-steps must be lo:hi (two integers), got {from_steps!r}") from None
         steps = (lo, hi)
-    if configs is not None and configs < 1:
-        raise RelabelError(f"--configs must be ≥ 1, got {configs}")
     summary = relabel_store(data, policy, out, from_steps=steps, configs=configs, seed=seed, workers=workers,
                             executor=executor, address=address, batch=batch,
                             expert_overrides={"iterations": iterations, "lr": lr})

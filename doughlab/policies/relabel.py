@@ -106,16 +106,17 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
     preset = get_preset(str(metas[0].get("preset") or "quick"))
     T = preset.horizon
     lo, hi = (int(x) for x in from_steps) if from_steps is not None else (max(1, T // 6), T - T // 6)
-    if not 1 <= lo <= hi < preset.horizon:
-        raise RelabelError(f"from_steps must satisfy 1 ≤ lo ≤ hi < {preset.horizon} (the horizon at "
-                           f"{preset.name}), got {lo}:{hi}")
+    if not 1 <= lo <= hi < T:
+        raise RelabelError(f"from_steps must satisfy 1 ≤ lo ≤ hi < {T} (the horizon at {preset.name}), got {lo}:{hi}")
     if batch < 1 or rollout_batch < 1:
         raise RelabelError(f"batch and rollout_batch must be ≥ 1, got {batch} and {rollout_batch}")
+    if configs is not None and configs < 1:
+        raise RelabelError(f"--configs must be ≥ 1, got {configs}")
     by_name: dict[str, dict] = {}
     for m in metas:
         if m.get("config_name") and m.get("config"):
             by_name.setdefault(str(m["config_name"]), m["config"])
-    names = sorted(by_name)[:configs] if configs is not None else sorted(by_name)
+    names = sorted(by_name)[:configs]
     if not names:
         raise RelabelError(f"{data}: no episode names its configuration (meta config_name / config)")
     try:
@@ -153,7 +154,7 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
         acts, sc, ran = closed_loop(policy, [by_name[names[i]] for i in chunk], preset.name, seed + c0)
         for j, i in enumerate(chunk):
             scores[i] = sc[j]
-            if ran[j] == preset.horizon and sc[j] > -1:  # a failed simulation is not relabelled
+            if ran[j] == T and sc[j] > -1:  # a failed simulation is not relabelled
                 plans[i] = acts[j]
     jobs = []
     for i, name in enumerate(names):

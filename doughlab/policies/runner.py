@@ -173,9 +173,9 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
 
     p = get_preset(preset)
     cfgs = [load_config(c) for c in configs]
-    done = np.zeros((len(cfgs), p.horizon, policy.env_action_dim), np.float32)
+    executed = np.zeros((len(cfgs), p.horizon, policy.env_action_dim), np.float32)
     if not cfgs:
-        return done, np.zeros(0), np.zeros(0, int)
+        return executed, np.zeros(0), np.zeros(0, int)
     env = RollDoughVectorEnv(len(cfgs), preset=p)
     obs, _ = env.reset(seed=[seed + i for i in range(len(cfgs))], options={"configs": cfgs})
     gen = torch.Generator(device=policy.device).manual_seed(seed)
@@ -186,7 +186,7 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
     for t in range(p.horizon):
         batch = obs_transform(obs) if obs_transform is not None else obs
         actions = np.where(live[:, None], np.clip(runner.act_batch(batch), -1.0, 1.0), 0.0)
-        done[:, t] = actions
+        executed[:, t] = actions
         steps += live
         obs, _, terminated, truncated, info = env.step(actions)
         for i in np.flatnonzero(live & (terminated | truncated)):
@@ -194,4 +194,4 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
             live[i] = False
         if not live.any():
             break
-    return done, scores, steps
+    return executed, scores, steps
