@@ -28,7 +28,14 @@ from doughlab.policies.implicit import (
     info_nce_loss,
 )
 from doughlab.policies.presets import KINDS, PRESETS, default_config, encoder_config, make_policy
-from doughlab.policies.runner import Execution, ExecutionError, PolicyRunner, rollout_scores
+from doughlab.policies.runner import (
+    ClosedLoopEpisodes,
+    Execution,
+    ExecutionError,
+    PolicyRunner,
+    closed_loop,
+    rollout_scores,
+)
 from doughlab.policies.samplers import (
     DFOConfig,
     LangevinConfig,
@@ -42,7 +49,7 @@ from doughlab.policies.train import ArrayDataset, TrainConfig, TrainDataError, b
 
 __all__ = [
     "DEFAULT_SETTING", "SETTINGS", "Execution", "ExecutionError", "PolicyRunner", "Setting", "SettingError",
-    "get_setting", "rollout_scores",
+    "get_setting", "rollout_scores", "closed_loop", "ClosedLoopEpisodes",
     "KINDS", "PRESETS", "ArrayDataset", "BCConfig", "BCPolicy", "CheckpointError", "DFOConfig", "DFOPolicy",
     "DFOPolicyConfig", "DiffusionConfig", "DiffusionPolicy", "EncoderConfig", "EnergyConfig", "EnergyMLP",
     "GaussianBCPolicy", "LangevinConfig",

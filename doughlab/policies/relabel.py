@@ -146,16 +146,16 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
         stored = {k for k in keys if dest.has_episode(k)}
     # policy episodes in fixed chunks of configurations (so a resumed run rolls out the same episodes)
     plans: dict[int, np.ndarray] = {}
-    scores = np.full(len(names), np.nan)
+    failed = np.zeros(len(names), bool)
     for c0 in range(0, len(names), rollout_batch):
         chunk = list(range(c0, min(c0 + rollout_batch, len(names))))
         if all(keys[i] in stored for i in chunk):
             continue
-        acts, sc, ran = closed_loop(policy, [by_name[names[i]] for i in chunk], preset.name, seed + c0)
+        run = closed_loop(policy, [by_name[names[i]] for i in chunk], preset.name, seed + c0)
         for j, i in enumerate(chunk):
-            scores[i] = sc[j]
-            if ran[j] == T and sc[j] > -1:  # a failed simulation is not relabelled
-                plans[i] = acts[j]
+            failed[i] = run.failed[j]
+            if not run.failed[j]:  # a failed simulation is not relabelled
+                plans[i] = run.actions[j]
     jobs = []
     for i, name in enumerate(names):
         if keys[i] in stored:
@@ -181,7 +181,7 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
 
     return {**summary, "copied": copied, "relabelled": len(relabelled), "policy_score_mean": mean("init_score"),
             "relabel_score_mean": mean("expert_score"),
-            "not_relabelled": sorted(names[i] for i in range(len(names)) if scores[i] == -1)}
+            "not_relabelled": sorted(names[i] for i in np.flatnonzero(failed))}
 
 
 __all__ = ["RelabelError", "copy_labelled", "from_step_draws", "relabel_store"]

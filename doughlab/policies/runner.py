@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -160,14 +160,23 @@ def rollout_scores(policy: Policy, configs: Sequence[Any], preset: str = "quick"
     single env's episode), and the policy sees one batch per step. Actions are clipped to [−1, 1]; an episode whose
     simulation fails scores −1. Inference is seeded by ``seed``; ``obs_transform`` (optional) maps each batched raw
     observation before the runner sees it (e.g. subsampling the clouds)."""
-    return [float(x) for x in closed_loop(policy, configs, preset, seed, obs_transform)[1]]
+    return [float(x) for x in closed_loop(policy, configs, preset, seed, obs_transform).scores]
+
+
+class ClosedLoopEpisodes(NamedTuple):
+    """What :func:`closed_loop` did, one row per configuration."""
+
+    actions: np.ndarray  # (B, T, A) float32 as executed: clipped to [−1, 1], zeros after an episode ended
+    scores: np.ndarray  # (B,) final normalized EMD; −1 where the simulation failed
+    steps: np.ndarray  # (B,) int, env steps each episode ran
+    failed: np.ndarray  # (B,) bool, the simulation failed (the env terminated the episode)
 
 
 def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", seed: int = 0,
                 obs_transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The episodes of :func:`rollout_scores`, with what was done: ``actions (B, T, A)`` float32 as executed
-    (clipped; zeros after an episode ended), ``scores (B,)`` and ``steps (B,)`` (steps each episode ran)."""
+                ) -> ClosedLoopEpisodes:
+    """The episodes of :func:`rollout_scores`, with what was done (:class:`ClosedLoopEpisodes`): a failed
+    simulation is told apart by ``failed``, not by its score, so a legitimate score ≤ −1 is never taken for one."""
     from doughlab.tasks import get_preset, load_config
     from doughlab.tasks.vector_env import RollDoughVectorEnv
 
@@ -175,7 +184,7 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
     cfgs = [load_config(c) for c in configs]
     executed = np.zeros((len(cfgs), p.horizon, policy.env_action_dim), np.float32)
     if not cfgs:
-        return executed, np.zeros(0), np.zeros(0, int)
+        return ClosedLoopEpisodes(executed, np.zeros(0), np.zeros(0, int), np.zeros(0, bool))
     env = RollDoughVectorEnv(len(cfgs), preset=p)
     obs, _ = env.reset(seed=[seed + i for i in range(len(cfgs))], options={"configs": cfgs})
     gen = torch.Generator(device=policy.device).manual_seed(seed)
@@ -183,6 +192,7 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
     scores = np.full(len(cfgs), np.nan)
     steps = np.zeros(len(cfgs), int)
     live = np.ones(len(cfgs), bool)
+    failed = np.zeros(len(cfgs), bool)
     for t in range(p.horizon):
         batch = obs_transform(obs) if obs_transform is not None else obs
         actions = np.where(live[:, None], np.clip(runner.act_batch(batch), -1.0, 1.0), 0.0)
@@ -190,8 +200,9 @@ def closed_loop(policy: Policy, configs: Sequence[Any], preset: str = "quick", s
         steps += live
         obs, _, terminated, truncated, info = env.step(actions)
         for i in np.flatnonzero(live & (terminated | truncated)):
-            scores[i] = -1.0 if terminated[i] else float(info["normalized_emd"][i])
+            failed[i] = bool(terminated[i])
+            scores[i] = -1.0 if failed[i] else float(info["normalized_emd"][i])
             live[i] = False
         if not live.any():
             break
-    return executed, scores, steps
+    return ClosedLoopEpisodes(executed, scores, steps, failed)

@@ -44,8 +44,8 @@ def test_the_store_holds_the_source_then_the_policy_prefix_and_the_experts_re_pl
     names = sorted({e.meta["config_name"] for e in relabels})
     assert [e.meta["config_name"] for e in relabels] == names  # one per configuration, in name order
     policy = load_policy(root / "bc" / "best")
-    acts, scores, ran = closed_loop(policy, [e.meta["config"] for e in relabels], "tiny", 0)
-    assert list(ran) == [10, 10, 10]
+    acts, scores, ran, failed = closed_loop(policy, [e.meta["config"] for e in relabels], "tiny", 0)
+    assert list(ran) == [10, 10, 10] and not failed.any()
     for b, (e, t) in enumerate(zip(relabels, from_step_draws(3, (2, 6), 0), strict=True)):
         assert e.meta["relabel"] == {"from_step": int(t)} and 2 <= t <= 6
         assert np.array_equal(e["labelled"], (np.arange(10) >= t).astype(np.float32))

@@ -80,6 +80,31 @@ def test_rollout_scores_batch_equals_single_env_episodes():
     assert len(set(batched)) == 2 and all(-1 < x < 1 for x in batched)
 
 
+def test_closed_loop_tells_a_failed_simulation_by_the_env_not_by_its_score(monkeypatch):
+    """A scene whose simulation fails ends there, marked ``failed`` with score −1 and zeros for the steps it
+    did not run; the other scene runs its whole episode, unmarked, with its single-env score."""
+    from doughlab.policies import closed_loop, rollout_scores
+    from doughlab.tasks import configs_for_split, get_preset
+    from doughlab.tasks.vector_env import RollDoughVectorEnv
+
+    p, cfgs = get_preset("tiny"), configs_for_split("train")[:2]
+    healthy = rollout_scores(_FeedbackPolicy(), cfgs[:1], "tiny", 5)
+    reset = RollDoughVectorEnv.reset
+
+    def reset_then_break_scene_1(self, *args, **kwargs):
+        out = reset(self, *args, **kwargs)
+        state = self.sim.get_state()
+        state.v[1] = torch.tensor([0.0, 0.0, 1e4])  # leaves the grid in the first substep
+        self.sim.set_state(state)
+        return out
+
+    monkeypatch.setattr(RollDoughVectorEnv, "reset", reset_then_break_scene_1)
+    run = closed_loop(_FeedbackPolicy(), cfgs, "tiny", 5)
+    assert run.failed.tolist() == [False, True] and run.steps.tolist() == [p.horizon, 1]
+    assert run.scores[1] == -1.0 and run.scores[0] == healthy[0]
+    assert run.actions.shape == (2, p.horizon, 3) and not run.actions[1, 1:].any() and run.actions[1, 0].any()
+
+
 def _run(setting: Setting, execution: Execution, steps: int = 6) -> tuple[list[float], int]:
     pol = _CountingPolicy(setting)
     runner = PolicyRunner(pol, execution=execution)
