@@ -51,6 +51,10 @@ def info(
     t.add_row("expert score", f"{_fmt(summary['expert_score_mean'])} ± {_fmt(summary['expert_score_std'])}"
               f"  (min {_fmt(summary['expert_score_min'])}, max {_fmt(summary['expert_score_max'])})"
               f"  over {summary['expert_score_count']} episodes")
+    if "relabelled" in summary:
+        r = summary["relabelled"]
+        t.add_row("relabelled", f"{r['episodes']} episodes: the expert's re-plans {_fmt(r['expert_score_mean'])}, "
+                                f"the policy's own episodes {_fmt(r['policy_score_mean'])}")
     for name, a in summary["arrays"].items():
         shape = ", ".join(["T", *map(str, a["step_shape"])])
         t.add_row(f"data/{name}", f"({shape}{',' if not a['step_shape'] else ''}) {a['dtype']}")

@@ -110,4 +110,12 @@ class DemoStore(EpisodeStore):
                  "expert_score_min": num(s.min()) if len(s) else None,
                  "expert_score_max": num(s.max()) if len(s) else None,
                  "expert_score_count": int(len(s))}
+        relabelled = [m for m in map(self.meta, range(self.n_episodes)) if isinstance(m, dict) and "relabel" in m]
+        if relabelled:  # ``demos relabel``'s episodes, apart (the expert_score_* above are over every episode)
+            def mean(key: str) -> float | None:
+                v = [float(m[key]) for m in relabelled if isinstance(m.get(key), int | float)]
+                return num(float(np.mean(v))) if v else None
+
+            stats["relabelled"] = {"episodes": len(relabelled), "expert_score_mean": mean("expert_score"),
+                                   "policy_score_mean": mean("init_score")}
         return {**super().summary(), **stats}

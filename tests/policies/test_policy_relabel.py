@@ -129,6 +129,12 @@ def test_cli_relabels_and_refuses_bad_input_in_one_line(made, tmp_path):
         e = st.episode("relabel_00000")
         assert e.meta["relabel"] == {"from_step": 3} and e.meta["settings"]["iterations"] == 2
         assert st.attrs["relabel"]["policy_digest"] and st.attrs["relabel"]["from_steps"] == [3, 3]
+        stats = st.summary()
+    assert stats["expert_score_count"] == 4  # every episode, the re-plan's apart under "relabelled":
+    assert stats["relabelled"] == {"episodes": 1, "expert_score_mean": pytest.approx(e.meta["expert_score"]),
+                                   "policy_score_mean": pytest.approx(e.meta["init_score"])}
+    r = runner.invoke(app, ["demos", "info", str(out)])
+    assert r.exit_code == 0 and "relabelled" in r.output and "1 episodes" in r.output, r.output
     for args, message in ((["--from-steps", "3"], "--from-steps must be lo:hi"),
                           (["--from-steps", "a:b"], "--from-steps must be lo:hi"),
                           (["--configs", "0"], "--configs must be ≥ 1"),
