@@ -23,6 +23,23 @@ def test_one_preset_registry():
     assert [p.value for p in Preset] == list(PRESET_NAMES)
 
 
+def test_one_policy_kind_list():
+    """A learner added to ``KINDS`` (README "Adding a learner") is a registered class with a default config at
+    every preset, a ``doughlab train`` command and a row of the study in both settings."""
+    from doughlab.cli.policies import Kind
+    from doughlab.evaluation.methods import IMITATION, PAPER_SETTING, REGISTRY
+    from doughlab.policies.presets import KINDS, default_config
+
+    assert [k.value for k in Kind] == list(KINDS)
+    assert [m.name for m in IMITATION] == list(KINDS)
+    for kind in KINDS:
+        cls = POLICY_REGISTRY[kind]
+        assert cls.kind == kind and REGISTRY[kind].train == "imitation"
+        assert REGISTRY[f"{kind}@{PAPER_SETTING}"].policy == kind
+        for preset in PRESET_NAMES:
+            assert isinstance(default_config(kind, preset), cls.config_cls)
+
+
 def test_sac_checkpoint_loads_without_importing_rl_first(tmp_path):
     from doughlab.rl import SACPolicy, SACPolicyConfig
 
