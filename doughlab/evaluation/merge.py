@@ -34,6 +34,8 @@ DEMO_KEYS = ("episodes", "steps", "configs")
 
 
 def _part(path: Path) -> dict[str, Any]:
+    if not path.is_dir():
+        raise ReproduceError(f"no study at {path} (the directory does not exist)")
     run = read_json(path / "run.json")
     if not isinstance(run, dict) or "settings" not in run or "methods" not in run:
         raise ReproduceError(f"{path}: no run.json with settings and methods (write the run's report first: "

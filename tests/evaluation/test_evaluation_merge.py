@@ -123,6 +123,8 @@ def test_refusals_name_the_problem(tmp_path, whole):
     (tmp_path / "e").mkdir()
     with pytest.raises(ReproduceError, match="no run.json"):
         merge_studies([a, tmp_path / "e"], tmp_path / "m")
+    with pytest.raises(ReproduceError, match="no study at .*does not exist"):
+        merge_studies([a, tmp_path / "nowhere"], tmp_path / "m")
     assert not (tmp_path / "m").exists()
 
 
