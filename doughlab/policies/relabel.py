@@ -80,29 +80,16 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
     (the policy's episodes, replayed: the re-plans' ``init_score``) and ``relabel_score_mean`` (the re-plans) over
     them, and ``not_relabelled`` (configurations whose policy episode's simulation failed).
     """
-    from doughlab.data import DatasetError, DemoStore
+    from doughlab.data import DemoStore
     from doughlab.data.demos import demo_batch, demo_episode, demo_fingerprint
     from doughlab.data.generate import GenerationError, Job, generate_episodes
     from doughlab.expert import DemoSpec, expert_settings
     from doughlab.parallel import make_executor
     from doughlab.policies.base import load_policy
-    from doughlab.policies.runner import closed_loop
     from doughlab.tasks import get_preset
 
     data, out = Path(data), Path(out)
-    if not data.exists():
-        raise RelabelError(f"no demonstration store at {data}")
-    if out.resolve() == data.resolve():
-        raise RelabelError(f"--out must be a new store, not the source {data}")
-    try:
-        with DemoStore(data, mode="r") as src:
-            if src.n_episodes == 0:
-                raise RelabelError(f"{data}: the demonstration store has no episodes")
-            if "labelled" in src.array_names:
-                raise RelabelError(f"{data} is itself a relabelled store; relabel its source instead")
-            metas = [src.meta(i) for i in range(src.n_episodes)]
-    except DatasetError as e:
-        raise RelabelError(str(e)) from e
+    metas = _source_metas(data, out)
     preset = get_preset(str(metas[0].get("preset") or "quick"))
     T = preset.horizon
     lo, hi = (int(x) for x in from_steps) if from_steps is not None else (max(1, T // 6), T - T // 6)
@@ -144,18 +131,8 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
         with DemoStore(data, mode="r") as src:
             copied = copy_labelled(src, dest)
         stored = {k for k in keys if dest.has_episode(k)}
-    # policy episodes in fixed chunks of configurations (so a resumed run rolls out the same episodes)
-    plans: dict[int, np.ndarray] = {}
-    failed = np.zeros(len(names), bool)
-    for c0 in range(0, len(names), rollout_batch):
-        chunk = list(range(c0, min(c0 + rollout_batch, len(names))))
-        if all(keys[i] in stored for i in chunk):
-            continue
-        run = closed_loop(policy, [by_name[names[i]] for i in chunk], preset.name, seed + c0)
-        for j, i in enumerate(chunk):
-            failed[i] = run.failed[j]
-            if not run.failed[j]:  # a failed simulation is not relabelled
-                plans[i] = run.actions[j]
+    plans, failed = _policy_episodes(policy, [by_name[n] for n in names], [k in stored for k in keys],
+                                     preset.name, seed, rollout_batch)
     jobs = []
     for i, name in enumerate(names):
         if keys[i] in stored:
@@ -182,6 +159,46 @@ def relabel_store(data: str | os.PathLike, policy_path: str | os.PathLike, out: 
     return {**summary, "copied": copied, "relabelled": len(relabelled), "policy_score_mean": mean("init_score"),
             "relabel_score_mean": mean("expert_score"),
             "not_relabelled": sorted(names[i] for i in np.flatnonzero(failed))}
+
+
+def _source_metas(data: Path, out: Path) -> list[dict]:
+    """The episodes' metadata of the source store, refusing a missing, empty or relabelled one and ``out`` = it."""
+    from doughlab.data import DatasetError, DemoStore
+
+    if not data.exists():
+        raise RelabelError(f"no demonstration store at {data}")
+    if out.resolve() == data.resolve():
+        raise RelabelError(f"--out must be a new store, not the source {data}")
+    try:
+        with DemoStore(data, mode="r") as src:
+            if src.n_episodes == 0:
+                raise RelabelError(f"{data}: the demonstration store has no episodes")
+            if "labelled" in src.array_names:
+                raise RelabelError(f"{data} is itself a relabelled store; relabel its source instead")
+            return [src.meta(i) for i in range(src.n_episodes)]
+    except DatasetError as e:
+        raise RelabelError(str(e)) from e
+
+
+def _policy_episodes(policy, configs: list[dict], stored: list[bool], preset: str, seed: int,
+                     rollout_batch: int) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """The policy's closed-loop episodes on ``configs`` in fixed chunks of ``rollout_batch`` (chunk c0 seeded
+    ``seed + c0``, so a resumed run rolls out the same episodes; a chunk all ``stored`` is skipped): the
+    executed actions ``(T, A)`` by position, and the ``(n,)`` mask of failed simulations (never relabelled)."""
+    from doughlab.policies.runner import closed_loop
+
+    plans: dict[int, np.ndarray] = {}
+    failed = np.zeros(len(configs), bool)
+    for c0 in range(0, len(configs), rollout_batch):
+        chunk = list(range(c0, min(c0 + rollout_batch, len(configs))))
+        if all(stored[i] for i in chunk):
+            continue
+        run = closed_loop(policy, [configs[i] for i in chunk], preset, seed + c0)
+        for j, i in enumerate(chunk):
+            failed[i] = run.failed[j]
+            if not run.failed[j]:
+                plans[i] = run.actions[j]
+    return plans, failed
 
 
 __all__ = ["RelabelError", "copy_labelled", "from_step_draws", "relabel_store"]
