@@ -228,3 +228,30 @@ def calibrate_cmd(
     if md_out is not None:
         write_text(md_out, text)
     typer.echo(text)
+
+
+def ordering_cmd(
+    studies: list[Path] = typer.Argument(..., help="reproduce run directories (report written) or published "
+                                         "studies, e.g. docs/quick docs/pilots/*"),
+    split: str = typer.Option("heldout", help="heldout | train | both"),
+    json_out: Path = typer.Option(None, "--json", help="write the cells and counts here as JSON"),
+    md_out: Path = typer.Option(None, "--md", help="write the markdown tables here"),
+) -> None:
+    """The paper's claim, IBC-Langevin > IBC-DFO > explicit BC, across studies: each study's and setting's three
+    paired differences with their intervals, and how many cells are positive or resolved either way."""
+    from doughlab.evaluation.context import SPLITS, ReproduceError
+    from doughlab.evaluation.ordering import ordering, ordering_markdown
+    from doughlab.io import write_json, write_text
+
+    if split not in (*SPLITS, "both"):
+        _fail(f"--split must be heldout, train or both, got {split!r}")
+    try:
+        result = ordering(studies, SPLITS if split == "both" else (split,))
+    except ReproduceError as e:
+        _fail(str(e))
+    text = ordering_markdown(result)
+    if json_out is not None:
+        write_json(json_out, result)
+    if md_out is not None:
+        write_text(md_out, text)
+    typer.echo(text)

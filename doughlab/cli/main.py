@@ -28,6 +28,7 @@ app.command("publish")(evaluation.publish_cmd)
 app.command("merge")(evaluation.merge_cmd)
 app.command("convergence")(evaluation.convergence_cmd)
 app.command("calibrate")(evaluation.calibrate_cmd)
+app.command("ordering")(evaluation.ordering_cmd)
 app.command("budget")(budget.budget_cmd)
 
 if __name__ == "__main__":
