@@ -65,7 +65,7 @@ def study_ordering(study: str | Path, splits: Sequence[str] = SPLITS) -> list[di
 
 def ordering(studies: Sequence[str | Path], splits: Sequence[str] = SPLITS) -> dict[str, Any]:
     """Every study's cells (:func:`study_ordering`) and, per split and difference, how many cells are positive,
-    resolved either way by the bootstrap, and by both intervals; how many cells hold the paper's order."""
+    resolved either way by the bootstrap, by the t over seeds and by both; how many hold the paper's order."""
     if not studies:
         raise ReproduceError("name at least one study")
     cells = []
@@ -84,6 +84,8 @@ def ordering(studies: Sequence[str | Path], splits: Sequence[str] = SPLITS) -> d
                 "cells": len(ps), "positive": sum(p["mean"] > 0 for p in ps),
                 "resolved_positive": sum(bool(p["resolved"]) and p["mean"] > 0 for p in ps),
                 "resolved_negative": sum(bool(p["resolved"]) and p["mean"] < 0 for p in ps),
+                "t_positive": sum(bool(p["resolved_seeds"]) and p["mean"] > 0 for p in ps),
+                "t_negative": sum(bool(p["resolved_seeds"]) and p["mean"] < 0 for p in ps),
                 "both_positive": sum(bool(p["resolved"] and p["resolved_seeds"]) and p["mean"] > 0 for p in ps),
                 "both_negative": sum(bool(p["resolved"] and p["resolved_seeds"]) and p["mean"] < 0 for p in ps)}
         summary[split] = {"cells": len(mine), "paper_order": sum(c["paper_order"] for c in mine), "pairs": per_pair}
@@ -117,7 +119,8 @@ def ordering_markdown(result: dict[str, Any]) -> str:
         out += ["", f"{summ['paper_order']} of {summ['cells']} cells have the paper's order in their means."]
         for n, s in summ["pairs"].items():
             out.append(f"- {n}: positive in {s['positive']} of {s['cells']}; resolved by the bootstrap "
-                       f"{s['resolved_positive']} positive, {s['resolved_negative']} negative; by both intervals "
+                       f"{s['resolved_positive']} positive, {s['resolved_negative']} negative; by the t over seeds "
+                       f"{s['t_positive']} positive, {s['t_negative']} negative; by both "
                        f"{s['both_positive']} positive, {s['both_negative']} negative.")
         out.append("")
     return "\n".join(out)

@@ -54,7 +54,8 @@ def test_cells_hold_the_studys_own_differences_and_judge_the_papers_order(tmp_pa
     assert held["cells"] == 3 and held["paper_order"] == 2
     lb = held["pairs"]["ibc-langevin − bc"]
     assert (lb["positive"], lb["resolved_positive"], lb["resolved_negative"]) == (2, 2, 1)
-    assert (lb["both_positive"], lb["both_negative"]) == (1, 1)  # the t resolves only the default rows here
+    assert (lb["t_positive"], lb["t_negative"]) == (1, 1)  # the t resolves only the default rows here
+    assert (lb["both_positive"], lb["both_negative"]) == (1, 1)
     ld = held["pairs"]["ibc-langevin − ibc-dfo"]
     assert (ld["positive"], ld["resolved_negative"], ld["both_negative"]) == (2, 1, 1)
     assert result["summary"]["train"]["cells"] == 3
