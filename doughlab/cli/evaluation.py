@@ -15,6 +15,17 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _emit(result: object, text: str, json_out: Path | None, md_out: Path | None) -> None:
+    """Write ``result`` as JSON and ``text`` as markdown where asked, and print ``text``."""
+    from doughlab.io import write_json, write_text
+
+    if json_out is not None:
+        write_json(json_out, result)
+    if md_out is not None:
+        write_text(md_out, text)
+    typer.echo(text)
+
+
 def evaluate_cmd(
     policy: str = typer.Option(..., help="policy checkpoint directory (or a training run's directory), or "
                                          "expert | scripted | noop | oracle"),
@@ -215,7 +226,6 @@ def calibrate_cmd(
     variance from the study's own seeds, every seed pair compared as two one-seed runs, and simulated nulls and
     power for the bootstrap and for Student's t over the seeds."""
     from doughlab.evaluation.calibration import calibrate, calibration_markdown
-    from doughlab.io import write_json, write_text
 
     try:
         counts = tuple(int(s) for s in seeds.split(",") if s.strip())
@@ -223,11 +233,7 @@ def calibrate_cmd(
         _fail(f"--seeds must be comma-separated whole numbers, got {seeds!r}")
     result = calibrate(study, counts, effect, sims, seed)
     text = calibration_markdown(result)
-    if json_out is not None:
-        write_json(json_out, result)
-    if md_out is not None:
-        write_text(md_out, text)
-    typer.echo(text)
+    _emit(result, text, json_out, md_out)
 
 
 def ordering_cmd(
@@ -241,7 +247,6 @@ def ordering_cmd(
     paired differences with their intervals, and how many cells are positive or resolved either way."""
     from doughlab.evaluation.context import SPLITS, ReproduceError
     from doughlab.evaluation.ordering import ordering, ordering_markdown
-    from doughlab.io import write_json, write_text
 
     if split not in (*SPLITS, "both"):
         _fail(f"--split must be heldout, train or both, got {split!r}")
@@ -250,8 +255,4 @@ def ordering_cmd(
     except ReproduceError as e:
         _fail(str(e))
     text = ordering_markdown(result)
-    if json_out is not None:
-        write_json(json_out, result)
-    if md_out is not None:
-        write_text(md_out, text)
-    typer.echo(text)
+    _emit(result, text, json_out, md_out)
