@@ -16,13 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from doughlab.evaluation.context import SPLITS, ReproduceError
+from doughlab.evaluation.methods import PAPER_SETTING
 from doughlab.io import read_json
 
 LEARNERS = ("bc", "ibc-dfo", "ibc-langevin")
 """The claim's three learners, in the paper's ascending order."""
 PAIRS = (("ibc-dfo", "bc"), ("ibc-langevin", "bc"), ("ibc-langevin", "ibc-dfo"))
 """The claim's differences a − b; the paper's ordering makes each > 0."""
-PAPER_SUFFIX = "@single-frame"
+PAPER_SUFFIX = f"@{PAPER_SETTING}"
 
 
 def pair_name(a: str, b: str) -> str:
@@ -43,7 +44,7 @@ def study_ordering(study: str | Path, splits: Sequence[str] = SPLITS) -> list[di
     setting = setting.get("name") if isinstance(setting, dict) else setting
     by_pair = {(c["a"], c["b"], c["split"]): c for c in results["_comparisons"]}
     cells = []
-    for suffix, name in (("", setting or "default"), (PAPER_SUFFIX, str(meta.get("paper_setting") or "single-frame"))):
+    for suffix, name in (("", setting or "default"), (PAPER_SUFFIX, str(meta.get("paper_setting") or PAPER_SETTING))):
         rows = [m + suffix for m in LEARNERS]
         if not all(r in results for r in rows):
             continue
