@@ -1,7 +1,7 @@
 """One executor interface for embarrassingly parallel work (demonstrations, evaluations).
 
 ``make_executor("local", workers=K)`` runs tasks in K spawned processes (``workers=1``: inline, in this
-process, for debugging); ``make_executor("ray", workers=K, address=...)`` runs them as Ray tasks on a local
+process, in order); ``make_executor("ray", workers=K, address=...)`` runs them as Ray tasks on a local
 Ray instance with K CPUs, or on the cluster at ``address``. Both expose::
 
     with make_executor("local", workers=2) as ex:
@@ -10,8 +10,11 @@ Ray instance with K CPUs, or on the cluster at ``address``. Both expose::
 
 ``fn`` must be a picklable top-level function and each item picklable. Every worker uses one core
 (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``): Warp CPU kernels are single-threaded, so K workers
-fill K cores. An exception raised by ``fn`` is re-raised in the caller as :class:`TaskError` (with the
-item's index and the worker's traceback); tasks not yet started are cancelled.
+fill K cores. Inline tasks run with torch's intra-op threads at 1 too (the caller's count is restored
+after each task): on two cores shared with other jobs, an inline evaluation at torch's default of one thread
+per core ran 30× slower per inference step than pinned. An exception raised by ``fn`` is re-raised in the
+caller as :class:`TaskError` (with the item's index and the worker's traceback); tasks not yet started are
+cancelled.
 """
 
 from __future__ import annotations
@@ -128,10 +131,18 @@ class InlineExecutor(Executor):
 
 
 def _call_inline(fn: Callable[[Any], Any], item: Any) -> Any:
+    """Run ``fn(item)`` in this process with one torch thread, as a worker would; the caller's count is
+    restored afterwards (the environment variables are left alone: this process's libraries have read them)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         return True, fn(item)
     except Exception as e:  # noqa: BLE001
         return False, (f"{type(e).__name__}: {e}", traceback.format_exc())
+    finally:
+        torch.set_num_threads(threads)
 
 
 class LocalExecutor(Executor):

@@ -77,6 +77,19 @@ def test_inline_runs_in_this_process() -> None:
     assert values == EXPECTED and pids == {os.getpid()}
 
 
+def test_inline_tasks_use_one_torch_thread_and_restore_the_callers() -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        got = make_executor("local", workers=1).map(_threads, range(2))
+        assert [n for _, n in got] == [1, 1]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_local_processes(local2) -> None:
     values, pids = _values(local2)
     assert values == EXPECTED
