@@ -62,13 +62,18 @@ def pin_threads() -> None:
         torch.set_num_threads(1)
 
 
-def _call(fn: Callable[[Any], Any], item: Any) -> Any:
-    """Run ``fn(item)`` in a worker with one thread; exceptions come back as text (always picklable)."""
-    pin_threads()
+def _run(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
+    """``(True, fn(item))``, or ``(False, (message, traceback text))`` if it raised (always picklable)."""
     try:
         return True, fn(item)
     except Exception as e:  # noqa: BLE001 - everything a task raises goes back to the caller
         return False, (f"{type(e).__name__}: {e}", traceback.format_exc())
+
+
+def _call(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
+    """Run ``fn(item)`` in a worker with one thread (:func:`_run`)."""
+    pin_threads()
+    return _run(fn, item)
 
 
 @contextmanager
@@ -130,17 +135,16 @@ class InlineExecutor(Executor):
             yield i, out
 
 
-def _call_inline(fn: Callable[[Any], Any], item: Any) -> Any:
-    """Run ``fn(item)`` in this process with one torch thread, as a worker would; the caller's count is
-    restored afterwards (the environment variables are left alone: this process's libraries have read them)."""
+def _call_inline(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
+    """Run ``fn(item)`` in this process with one torch thread, as a worker would (:func:`_run`); the caller's
+    count is restored afterwards (the environment variables are left alone: this process's libraries have read
+    them)."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return True, fn(item)
-    except Exception as e:  # noqa: BLE001
-        return False, (f"{type(e).__name__}: {e}", traceback.format_exc())
+        return _run(fn, item)
     finally:
         torch.set_num_threads(threads)
 
