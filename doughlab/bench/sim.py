@@ -37,6 +37,7 @@ class SimBenchResult:
     dtype: str
     svd: str
     adjoint: str
+    keep_segments: bool
     substeps: int
     segment: int
     repeats: int
@@ -117,9 +118,11 @@ def _poses(sim: MPMSim, centre: torch.Tensor, steps: int, requires_grad: bool = 
 
 def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 32), substeps: int = 500,
                   segment: int = 20, batch: int = 1, device: str | None = "cpu", dtype: str = "float32",
-                  repeats: int = 3, svd: str = "jacobi-warm", adjoint: str = "hand") -> SimBenchResult:
+                  repeats: int = 3, svd: str = "jacobi-warm", adjoint: str = "hand",
+                  keep_segments: bool = False) -> SimBenchResult:
     """Measure the engine; see the module docstring. Pins torch to one thread (one core); the episode times are
-    the best of ``repeats`` alternating forward and gradient episodes."""
+    the best of ``repeats`` alternating forward and gradient episodes. ``keep_segments``: the gradient keeps every
+    segment's workspace instead of re-running it (``simulate``'s memory for speed; off: bounded memory)."""
     if segment < 1 or substeps < segment or substeps % segment:
         raise SimConfigError(f"substeps must be a positive multiple of segment, got substeps={substeps}, "
                              f"segment={segment}")
@@ -153,7 +156,7 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
             best_fwd_cpu = min(best_fwd_cpu, time.thread_time() - c0)
             actions, grad_pos, grad_quat = _poses(sim, centre, steps, requires_grad=True)
             t0, c0 = time.perf_counter(), time.thread_time()
-            xs = simulate(sim, state0, grad_pos, grad_quat)
+            xs = simulate(sim, state0, grad_pos, grad_quat, keep_segments=keep_segments)
             (xs[-1, ..., 1].mean() + xs[1:, ..., 0].var()).backward()
             best_grad = min(best_grad, time.perf_counter() - t0)
             best_grad_cpu = min(best_grad_cpu, time.thread_time() - c0)
@@ -163,7 +166,8 @@ def run_sim_bench(particles: int = 5000, grid: tuple[int, int, int] = (32, 32, 3
     adj_ms = {k: 1e3 * v / total for k, v in adj_phases.items()}
     return SimBenchResult(
         n_particles=particles, grid=list(grid), batch=batch, device=sim.device, dtype=dtype, svd=svd, adjoint=adjoint,
-        substeps=total, segment=segment, repeats=repeats, p2g_ms=ms["stress"] + ms["p2g"], stress_ms=ms["stress"],
+        keep_segments=keep_segments, substeps=total, segment=segment, repeats=repeats,
+        p2g_ms=ms["stress"] + ms["p2g"], stress_ms=ms["stress"],
         grid_ms=ms["grid"], g2p_ms=ms["g2p"], clear_ms=ms["clear"], adjoint_ms=sum(adj_ms.values()),
         adj_p2g_ms=adj_ms["stress"] + adj_ms["p2g"], adj_grid_ms=adj_ms["grid"], adj_g2p_ms=adj_ms["g2p"],
         other_ms=1e3 * best_fwd_cpu / total - sum(ms.values()), substeps_per_s=total / best_fwd,

@@ -40,6 +40,8 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         both: bool = typer.Option(False, "--compare-svd", help="run warp's SVD and jacobi, interleaved"),
         both_warm: bool = typer.Option(False, "--compare-warm", help="run jacobi and jacobi-warm, interleaved"),
         both_adjoints: bool = typer.Option(False, "--compare-adjoint", help="run both adjoints, interleaved"),
+        keep_segments: bool = typer.Option(False, "--keep-segments", help="the gradient keeps every segment's "
+                                           "workspace instead of re-running it (memory for speed)"),
         repeats: int = typer.Option(3, min=1, help="forward/gradient episode pairs; the best of each is reported"),
         json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Forward substeps/s, per-phase ms per substep (forward and adjoint), gradient/forward time ratio, peak memory."""
@@ -55,7 +57,8 @@ def sim(particles: int = typer.Option(5000, help="particles per scene"),
         print_table(f"{candidate} vs {baseline}", {k: v for k, v in result.items() if "speedup" in k})
         return
     result = write_result(run_sim_bench(particles, tuple(grid), substeps, segment, batch, device, dtype,
-                                        repeats=repeats, svd=svd, adjoint=adjoint), json_path)
+                                        repeats=repeats, svd=svd, adjoint=adjoint,
+                                        keep_segments=keep_segments), json_path)
     print_table("doughlab bench sim", result)
 
 

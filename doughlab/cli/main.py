@@ -1,6 +1,8 @@
 """Entry point of the ``doughlab`` command: one sub-command group per stage; the project's errors are one line
 (:mod:`doughlab.cli.errors`)."""
 
+import os
+
 import typer
 
 from doughlab.cli import bench, budget, demos, evaluation, policies, rl, tasks
@@ -11,9 +13,15 @@ app = typer.Typer(help="doughlab: differentiable dough simulation and learning f
 
 
 @app.callback()
-def _main(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error (also: DOUGHLAB_DEBUG=1)"
-                                     )) -> None:
+def _main(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error (also: DOUGHLAB_DEBUG=1)"),
+          segment_memory: float = typer.Option(
+              None, "--segment-memory", min=0, metavar="MB",
+              help="MB each simulator may spend keeping an episode's segments for its gradient instead of re-running "
+                   "them (same numbers, faster; default 2048, at most a quarter of the free memory; 0: never; also "
+                   "DOUGHLAB_SEGMENT_MEMORY_MB)")) -> None:
     """doughlab: differentiable dough simulation and learning from demonstration."""
+    if segment_memory is not None:  # the environment carries it to the worker processes
+        os.environ["DOUGHLAB_SEGMENT_MEMORY_MB"] = repr(float(segment_memory))
 
 
 app.add_typer(bench.app, name="bench")

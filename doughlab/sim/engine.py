@@ -104,6 +104,9 @@ class MPMSim:
         #: segments run so far (:meth:`run_segment` calls): lets a caller tell whether the workspace still holds
         #: the segment it ran last
         self.segments_run = 0
+        #: the episodes' kept segments (:class:`~doughlab.sim.autograd.SegmentStore`), made by the first
+        #: ``simulate(..., keep_segments=True)``
+        self.segment_store = None
 
     # ------------------------------------------------------------------ buffers
     def _alloc(self) -> None:

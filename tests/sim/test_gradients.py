@@ -116,8 +116,10 @@ def test_checkpointed_equals_single_segment():
     assert grads[0][0].abs().sum() > 0
 
 
-def test_backward_replays_the_last_segment_only_when_the_sim_ran_since():
-    """The last segment's slots are reused from the forward pass, unless the sim stepped before the backward."""
+@pytest.mark.parametrize("keep,expected", [(False, [T - 1, T]), (True, [0, 0])])
+def test_backward_replays_the_last_segment_only_when_the_sim_ran_since(keep, expected):
+    """The last segment's slots are reused from the forward pass, unless the sim stepped before the backward; with
+    kept segments nothing is re-run (their copies are restored)."""
     grads, replays = [], []
     for step_between in (False, True):
         sim = MPMSim(CFG, [PIN], N)
@@ -125,7 +127,7 @@ def test_backward_replays_the_last_segment_only_when_the_sim_ran_since():
         pos, quat, *_ = rolling_pin_poses(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64),
                                           torch.zeros(1, dtype=torch.float64), actions, (0.05, 0.1, 0.06),
                                           sim.S, radius=0.05)
-        xs = simulate(sim, SimState.at_rest(X0), pos[:, :, None], quat[:, :, None])
+        xs = simulate(sim, SimState.at_rest(X0), pos[:, :, None], quat[:, :, None], keep_segments=keep)
         if step_between:  # another scene through the same sim: the workspace no longer holds the last segment
             sim.set_state(SimState.at_rest(X0 + 0.01))
             sim.step(pos[:sim.S + 1, :, None].detach() + 0.02, quat[:sim.S + 1, :, None].detach())
@@ -133,7 +135,7 @@ def test_backward_replays_the_last_segment_only_when_the_sim_ran_since():
         ((xs[1:, 0, :, 1] * WEIGHTS).sum() + (xs[-1, 0, :, 0] ** 2).sum()).backward()
         grads.append(actions.grad.clone())
         replays.append(sim.segments_run - before)
-    assert replays == [T - 1, T]
+    assert replays == expected
     assert torch.allclose(grads[0], grads[1], rtol=1e-12, atol=1e-14)
     assert grads[0].abs().max() > 1e-3
 
