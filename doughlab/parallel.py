@@ -185,6 +185,12 @@ class LocalExecutor(Executor):
             proc.terminate()
 
 
+def carried_environment() -> dict[str, str]:
+    """The ``DOUGHLAB_*`` environment variables (``--segment-memory``, ``--debug``'s ``DOUGHLAB_DEBUG``), which an
+    executor's workers must see as the caller does."""
+    return {k: v for k, v in os.environ.items() if k.startswith("DOUGHLAB_")}
+
+
 class RayExecutor(Executor):
     """Ray tasks (one CPU each) on a local instance with ``workers`` CPUs, or on the cluster at ``address``.
 
@@ -205,6 +211,8 @@ class RayExecutor(Executor):
                                   "configure_logging": True, "logging_level": logging.WARNING}
             if address is None:
                 kw["num_cpus"] = int(workers or default_workers())
+            if carried_environment():  # pool workers inherit the environment; Ray's workers are given it
+                kw["runtime_env"] = {"env_vars": carried_environment()}
             ray.init(address=address, **kw)
         self.workers = int(ray.cluster_resources().get("CPU", workers or 1))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_call)

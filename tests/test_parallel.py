@@ -160,3 +160,18 @@ def test_unordered_commit_stores_the_same_episodes(tmp_path: Path, local2) -> No
     for key in a.episode_keys:
         assert a.digest(key) == b.digest(key) and a.meta(key) == b.meta(key)
         assert np.array_equal(a.episode(key)["points"], b.episode(key)["points"])
+
+
+def test_the_doughlab_environment_is_carried_to_executor_workers(monkeypatch) -> None:
+    from doughlab.parallel import carried_environment
+
+    monkeypatch.setenv("DOUGHLAB_SEGMENT_MEMORY_MB", "12.0")
+    monkeypatch.setenv("NOT_OURS", "x")
+    carried = carried_environment()
+    assert carried["DOUGHLAB_SEGMENT_MEMORY_MB"] == "12.0" and "NOT_OURS" not in carried
+    with LocalExecutor(1) as ex:  # a spawned pool worker inherits it
+        assert [out for _, out in ex.imap_unordered(_environment_variable, ["DOUGHLAB_SEGMENT_MEMORY_MB"])] == ["12.0"]
+
+
+def _environment_variable(name: str) -> str | None:
+    return os.environ.get(name)

@@ -98,9 +98,11 @@ class SegmentStore:
 
 
 def keeps_segments(sim: MPMSim, T: int, budget: int | None = None) -> bool:
-    """Whether T kept segments of ``sim`` fit ``budget`` bytes (default :func:`segment_memory_budget`)."""
+    """Whether T kept segments of ``sim`` fit ``budget`` bytes (default :func:`segment_memory_budget`). Copies the
+    simulator already holds count as fitting (their memory is spent, and they no longer show as available)."""
     budget = segment_memory_budget() if budget is None else budget
-    return budget > 0 and T * SegmentStore.bytes_per_segment(sim) <= budget
+    held = len(sim.segment_store.copies) if sim.segment_store is not None else 0
+    return budget > 0 and (T * SegmentStore.bytes_per_segment(sim) <= budget or T <= held)
 
 
 class _Episode(torch.autograd.Function):

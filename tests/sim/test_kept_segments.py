@@ -80,6 +80,7 @@ def test_the_budget_decides_by_default(monkeypatch):
     assert sim.segment_store is None
     _grads(sim, None)
     assert sim.segment_store is not None and len(sim.segment_store.copies) == T
+    assert keeps_segments(sim, T, budget=1)  # copies already held are used whatever is left of the memory
     for bad in ("lots", "-1"):
         monkeypatch.setenv("DOUGHLAB_SEGMENT_MEMORY_MB", bad)
         with pytest.raises(ValueError, match="DOUGHLAB_SEGMENT_MEMORY_MB"):
