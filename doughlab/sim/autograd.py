@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from doughlab.sim.config import SimConfigError
 from doughlab.sim.engine import MPMSim, SimState
 from doughlab.sim.workspace import Workspace
 
@@ -65,9 +66,9 @@ def segment_memory_budget() -> int:
     try:
         mb = float(raw)
     except ValueError:
-        raise ValueError(f"DOUGHLAB_SEGMENT_MEMORY_MB must be a number of megabytes, got {raw!r}") from None
+        raise SimConfigError(f"DOUGHLAB_SEGMENT_MEMORY_MB must be a number of megabytes, got {raw!r}") from None
     if not mb >= 0:
-        raise ValueError(f"DOUGHLAB_SEGMENT_MEMORY_MB must be ≥ 0, got {raw!r}")
+        raise SimConfigError(f"DOUGHLAB_SEGMENT_MEMORY_MB must be ≥ 0 (megabytes), got {raw!r}")
     budget = int(mb * 2**20)
     available = _available_bytes()
     return budget if available is None else min(budget, available // 4)

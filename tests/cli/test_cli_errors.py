@@ -43,6 +43,12 @@ def test_train_on_a_missing_store_is_a_train_data_error(tmp_path):
     _assert_one_line(res, "does not exist")
 
 
+def test_a_malformed_segment_memory_is_one_line(tmp_path):
+    res = _invoke(["bench", "expert", "--preset", "tiny", "--configs", "1", "--batch", "1", "--iterations", "1",
+                   "--no-sequential", "--json", str(tmp_path / "e.json")], env={"DOUGHLAB_SEGMENT_MEMORY_MB": "lots"})
+    _assert_one_line(res, "DOUGHLAB_SEGMENT_MEMORY_MB", "'lots'")
+
+
 def _corrupt_checkpoint(d: Path) -> Path:
     d.mkdir()
     (d / "config.json").write_text(json.dumps({"format": "doughlab.policy", "version": 99}))
