@@ -186,8 +186,8 @@ class LocalExecutor(Executor):
 
 
 def carried_environment() -> dict[str, str]:
-    """The ``DOUGHLAB_*`` environment variables (``--segment-memory``, ``--debug``'s ``DOUGHLAB_DEBUG``), which an
-    executor's workers must see as the caller does."""
+    """The ``DOUGHLAB_*`` environment variables (``DOUGHLAB_SEGMENT_MEMORY_MB``, which ``doughlab --segment-memory``
+    sets; ``DOUGHLAB_DEBUG``), which an executor's workers must see as the caller does."""
     return {k: v for k, v in os.environ.items() if k.startswith("DOUGHLAB_")}
 
 
