@@ -1,4 +1,5 @@
-"""The machine a result was measured on: CPU model, cores, memory, load, OS and library versions.
+"""The machine a result was measured on: CPU model, cores, memory, load, OS and library versions; and the memory
+available now (for the budgets of the simulator's kept segments and SAC's replay buffer).
 
 The project's hosts differ between sessions (the same "2-core x86_64" has been an Intel Xeon and an AMD EPYC), so
 every report and benchmark JSON records the CPU model beside its numbers.
@@ -45,3 +46,18 @@ def machine_info() -> dict[str, Any]:
     except Exception:  # noqa: BLE001
         info["cuda"] = None
     return info
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (``MemAvailable`` of /proc/meminfo; None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None

@@ -211,8 +211,9 @@ class RayExecutor(Executor):
                                   "configure_logging": True, "logging_level": logging.WARNING}
             if address is None:
                 kw["num_cpus"] = int(workers or default_workers())
-            if carried_environment():  # pool workers inherit the environment; Ray's workers are given it
-                kw["runtime_env"] = {"env_vars": carried_environment()}
+            carried = carried_environment()
+            if carried:  # pool workers inherit the environment; Ray's workers are given it
+                kw["runtime_env"] = {"env_vars": carried}
             ray.init(address=address, **kw)
         self.workers = int(ray.cluster_resources().get("CPU", workers or 1))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_call)

@@ -8,7 +8,6 @@ under 2.5e-4 in PL units, 1.6 % of a paper-preset cell). It samples the same bat
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +16,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
+from doughlab.machine import available_memory
 from doughlab.rl.config import fmt_bytes
 
 SHARED_KEYS = ("goal",)  # identical in obs and next_obs of every transition
@@ -52,21 +52,6 @@ class BufferEstimate:
 
 
 MEMORY_FRACTION = 0.8  # at most this share of the available memory may go to the buffer
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available now (``MemAvailable`` of /proc/meminfo; None where unknown)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def estimate_buffer(observation_space: spaces.Dict, action_space: spaces.Box, buffer_size: int,

@@ -20,10 +20,10 @@ are kept when T copies fit :func:`segment_memory_budget`: ``DOUGHLAB_SEGMENT_MEM
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import torch
 
+from doughlab.machine import available_memory
 from doughlab.sim.config import SimConfigError
 from doughlab.sim.engine import MPMSim, SimState
 from doughlab.sim.workspace import Workspace
@@ -49,16 +49,6 @@ SEGMENT_MEMORY_MB = 2048
 """Default of ``DOUGHLAB_SEGMENT_MEMORY_MB``: the bytes (in MB) a simulator may spend on kept segments."""
 
 
-def _available_bytes() -> int | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
 def segment_memory_budget() -> int:
     """Bytes one simulator may spend on kept segments: ``DOUGHLAB_SEGMENT_MEMORY_MB`` (default
     :data:`SEGMENT_MEMORY_MB`), at most a quarter of the available memory (where the OS says)."""
@@ -70,7 +60,7 @@ def segment_memory_budget() -> int:
     if not mb >= 0:
         raise SimConfigError(f"DOUGHLAB_SEGMENT_MEMORY_MB must be ≥ 0 (megabytes), got {raw!r}")
     budget = int(mb * 2**20)
-    available = _available_bytes()
+    available = available_memory()
     return budget if available is None else min(budget, available // 4)
 
 
