@@ -11,8 +11,9 @@ Knows nothing of dough rolling. Typical use::
 
 from doughlab.sim.autograd import simulate
 from doughlab.sim.config import Material, SimConfig, SimConfigError, ToolSpec
-from doughlab.sim.engine import MPMSim, SimState, SimulationError, default_device
+from doughlab.sim.engine import MPMSim, default_device
 from doughlab.sim.grid import grid_mass
+from doughlab.sim.state import SimState, SimulationError
 from doughlab.sim.tools import axis_angle_quat, quat_mul, quat_rotate, rolling_pin_poses, tool_sdf
 
 __all__ = [

@@ -9,12 +9,13 @@ workspace (all but the start state, which the boundary copy restores), unless th
 since. So a gradient costs two forward passes less one segment, plus the adjoint kernels. Memory is
 O(T·N) for the boundaries plus one segment's workspace, not O(T·S·(N + cells)).
 
-Memory for speed (``keep_segments``): the forward pass also copies every segment's workspace into a
-:class:`SegmentStore` (T copies, reused from one pass to the next), and the backward pass copies them back
-instead of re-running the substeps: a gradient is then one forward pass plus the adjoint kernels, and the
-same numbers to the bit (the replay recomputes exactly what the copy holds). By default (``None``) segments
-are kept when T copies fit :func:`segment_memory_budget`: ``DOUGHLAB_SEGMENT_MEMORY_MB`` (default 2,048 MB;
-0 never keeps them), and never more than a quarter of the memory available.
+Memory for speed (``keep_segments``): the forward pass runs env step t in the simulator's workspace t + 1
+(:meth:`MPMSim.use_workspace`: T more workspaces, allocated once and reused from one pass to the next), and the
+backward pass replays each segment's adjoints in the workspace it ran in instead of re-running its substeps: a
+gradient is then one forward pass plus the adjoint kernels, and the same numbers to the bit (a re-run recomputes
+exactly what the kept workspace holds). By default (``None``) segments are kept when T workspaces fit
+:func:`segment_memory_budget`: ``DOUGHLAB_SEGMENT_MEMORY_MB`` (default 2,048 MB; 0 never keeps them), and never
+more than a quarter of the memory available.
 """
 
 from __future__ import annotations
@@ -25,24 +26,22 @@ import torch
 
 from doughlab.machine import available_memory
 from doughlab.sim.config import SimConfigError
-from doughlab.sim.engine import MPMSim, SimState
-from doughlab.sim.workspace import Workspace
-
-_STATE = ("x", "v", "C", "F")
+from doughlab.sim.engine import MPMSim
+from doughlab.sim.state import STATE_FIELDS, SimState
 
 
 def _store(bounds: SimState | None, t: int, T: int, state: SimState) -> SimState:
     """Write ``state`` into slot t of the (T+1, ...) boundary stack, allocating it on the first call (one copy of
     the boundaries, not a list of them and then its stack)."""
     if bounds is None:
-        bounds = SimState(*(getattr(state, n).new_empty((T + 1, *getattr(state, n).shape)) for n in _STATE))
-    for n in _STATE:
+        bounds = SimState(*(getattr(state, n).new_empty((T + 1, *getattr(state, n).shape)) for n in STATE_FIELDS))
+    for n in STATE_FIELDS:
         getattr(bounds, n)[t].copy_(getattr(state, n))
     return bounds
 
 
 def _at(states: SimState, t: int) -> SimState:
-    return SimState(*(getattr(states, n)[t] for n in _STATE))
+    return SimState(*(getattr(states, n)[t] for n in STATE_FIELDS))
 
 
 SEGMENT_MEMORY_MB = 2048
@@ -64,36 +63,16 @@ def segment_memory_budget() -> int:
     return budget if available is None else min(budget, available // 4)
 
 
-class SegmentStore:
-    """Copies of a simulator's segment workspace (its value buffers), one per env step, allocated on first use
-    and reused; ``generation`` counts the passes that wrote it, so a backward pass can tell that a later
-    forward pass overwrote its copies."""
-
-    def __init__(self) -> None:
-        self.copies: list[Workspace] = []
-        self.generation = 0
-
-    @staticmethod
-    def bytes_per_segment(sim: MPMSim) -> int:
-        return sum(b.numel() * b.element_size() for _, b in sim.workspace.buffers())
-
-    def save(self, sim: MPMSim, t: int) -> None:
-        while len(self.copies) <= t:
-            self.copies.append(sim.workspace.map(lambda _, b: torch.empty_like(b)))
-        for (_, dst), (_, src) in zip(self.copies[t].buffers(), sim.workspace.buffers(), strict=True):
-            dst.copy_(src)
-
-    def restore(self, sim: MPMSim, t: int) -> None:
-        for (_, dst), (_, src) in zip(sim.workspace.buffers(), self.copies[t].buffers(), strict=True):
-            dst.copy_(src)
+def segment_bytes(sim: MPMSim) -> int:
+    """Bytes of one kept segment of ``sim``: one workspace's value buffers."""
+    return sum(b.numel() * b.element_size() for _, b in sim.workspace.buffers())
 
 
 def keeps_segments(sim: MPMSim, T: int, budget: int | None = None) -> bool:
-    """Whether T kept segments of ``sim`` fit ``budget`` bytes (default :func:`segment_memory_budget`). Copies the
-    simulator already holds count as fitting (their memory is spent, and they no longer show as available)."""
+    """Whether T kept segments of ``sim`` fit ``budget`` bytes (default :func:`segment_memory_budget`). Workspaces
+    the simulator already holds count as fitting (their memory is spent, and they no longer show as available)."""
     budget = segment_memory_budget() if budget is None else budget
-    held = len(sim.segment_store.copies) if sim.segment_store is not None else 0
-    return budget > 0 and (T * SegmentStore.bytes_per_segment(sim) <= budget or T <= held)
+    return budget > 0 and (T * segment_bytes(sim) <= budget or T <= sim.workspaces_held)
 
 
 class _Episode(torch.autograd.Function):
@@ -101,24 +80,25 @@ class _Episode(torch.autograd.Function):
     def forward(ctx, sim: MPMSim, keep: bool, x0, v0, C0, F0, tool_pos, tool_quat):  # noqa: D401
         S = sim.S
         T = (tool_pos.shape[0] - 1) // S
-        store = None
-        if keep:
-            store = sim.segment_store = sim.segment_store or SegmentStore()
-            store.generation += 1
-        sim.set_state(SimState(x0, v0, C0, F0))
-        bounds = _store(None, 0, T, sim.get_state())  # (T+1, B, N, ...)
-        for t in range(T):
-            if sim.K:
-                sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
-            sim.run_segment()
-            sim.check_segment(t)
-            if store is not None:
-                store.save(sim, t)
-            _store(bounds, t + 1, T, sim.segment_end())
-            sim.roll_over()
+        if keep:  # env step t runs in workspace t + 1; the end state goes back to the simulator's own
+            sim.kept_passes += 1
+            sim.use_workspace(1)
+        try:
+            sim.set_state(SimState(x0, v0, C0, F0))
+            bounds = _store(None, 0, T, sim.get_state())  # (T+1, B, N, ...)
+            for t in range(T):
+                if sim.K:
+                    sim.load_tool_poses(tool_pos[t * S:(t + 1) * S + 1], tool_quat[t * S:(t + 1) * S + 1])
+                sim.run_segment()
+                sim.check_segment(t)
+                _store(bounds, t + 1, T, sim.segment_end())
+                sim.roll_over(into=(t + 2 if t + 1 < T else 0) if keep else None)
+        finally:
+            if keep:
+                sim.use_workspace(0)
         sim.steps_taken = T
         ctx.sim, ctx.T, ctx.last_run = sim, T, sim.segments_run
-        ctx.store, ctx.generation = store, store.generation if store is not None else 0
+        ctx.pass_ = sim.kept_passes if keep else None
         ctx.bounds = bounds
         ctx.save_for_backward(tool_pos, tool_quat)
         return ctx.bounds.x.clone()
@@ -128,16 +108,16 @@ class _Episode(torch.autograd.Function):
         sim: MPMSim = ctx.sim
         tool_pos, tool_quat = ctx.saved_tensors
         S, T = sim.S, ctx.T
-        adj = SimState(*(torch.zeros_like(getattr(ctx.bounds, n)[0]) for n in _STATE))
+        adj = SimState(*(torch.zeros_like(getattr(ctx.bounds, n)[0]) for n in STATE_FIELDS))
         g_pos = torch.zeros_like(tool_pos)
         g_quat = torch.zeros_like(tool_quat)
-        kept = ctx.store is not None and ctx.store.generation == ctx.generation
+        kept = ctx.pass_ is not None and ctx.pass_ == sim.kept_passes  # no later kept pass overwrote them
         for t in reversed(range(T)):
-            if t == T - 1 and sim.segments_run == ctx.last_run:
+            if kept:
+                sim.use_workspace(t + 1)  # the segment's slots as its forward pass left them
+            elif t == T - 1 and sim.segments_run == ctx.last_run:
                 # the last segment is still in the workspace, but for its start slot, overwritten by roll_over
                 sim.set_state(_at(ctx.bounds, t))
-            elif kept:
-                ctx.store.restore(sim, t)  # the segment's slots as its forward pass left them
             else:  # replay segment t from its boundary state
                 sim.set_state(_at(ctx.bounds, t))
                 if sim.K:
@@ -147,6 +127,7 @@ class _Episode(torch.autograd.Function):
             if sim.K:
                 g_pos[t * S:(t + 1) * S + 1] += dpos
                 g_quat[t * S:(t + 1) * S + 1] += dquat
+        sim.use_workspace(0)
         sim.set_state(_at(ctx.bounds, T))  # the replays left the first segment's start there; a later step continues
         return (None, None, adj.x + grad_xs[0], adj.v, adj.C, adj.F, g_pos, g_quat)
 
@@ -157,8 +138,8 @@ def simulate(sim: MPMSim, state0: SimState, tool_pos: torch.Tensor, tool_quat: t
 
     state0: initial state (tensors may require grad). tool_pos (T·S+1,B,K,3) and tool_quat
     (T·S+1,B,K,4, xyzw, normalised here) are the tools' poses at every substep boundary. keep_segments:
-    copy every segment's workspace for the backward pass instead of re-running it (module docstring); None:
-    when the copies fit :func:`segment_memory_budget` and a gradient is wanted.
+    keep every segment in a workspace of its own for the backward pass instead of re-running it (module
+    docstring); None: when they fit :func:`segment_memory_budget` and a gradient is wanted.
     Returns x (T+1,B,N,3); after the call, and again after the backward pass, ``sim`` holds the final state.
     """
     if (tool_pos.shape[0] - 1) % sim.S:

@@ -6,7 +6,8 @@ S+1 slots) and the grid (S slots), so the segment's adjoint kernels can be repla
 segments only the boundary state is kept, which is what makes the episode gradient
 (:mod:`doughlab.sim.autograd`) checkpointed. The segment operations are public: ``load_tool_poses``,
 ``run_segment``, ``check_segment``, ``segment_end``, ``roll_over`` and ``backward_segment``; ``step`` is
-the first four in a row.
+the first four in a row. ``use_workspace`` runs the next segments in a further workspace, which is how an
+episode's segments are kept for its backward pass (:mod:`doughlab.sim.autograd`).
 
 Shapes: B scenes, N particles per scene, K tools per scene, S substeps per env step.
 """
@@ -14,7 +15,6 @@ Shapes: B scenes, N particles per scene, K tools per scene, S substeps per env s
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -23,40 +23,10 @@ import warp as wp
 from doughlab.sim.adjoints import build_adjoint_kernels
 from doughlab.sim.config import SimConfig, SimConfigError, ToolSpec
 from doughlab.sim.kernels import build_kernels
+from doughlab.sim.state import STATE_FIELDS, SimState, SimulationError
 from doughlab.sim.workspace import GridSlots, ParticleSlots, StressSlots, ToolSlots, Workspace
 
 wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines; warnings still print
-
-
-_STATE = ("x", "v", "C", "F")
-
-
-class SimulationError(RuntimeError):
-    """The simulation diverged (NaN/inf) or particles left the grid; the message says where."""
-
-
-@dataclass
-class SimState:
-    """Particle state of all scenes: x, v (B,N,3); C, F (B,N,3,3). Torch tensors on the sim device."""
-
-    x: torch.Tensor
-    v: torch.Tensor
-    C: torch.Tensor
-    F: torch.Tensor
-
-    def clone(self) -> SimState:
-        return SimState(self.x.clone(), self.v.clone(), self.C.clone(), self.F.clone())
-
-    def to(self, device: str | torch.device) -> SimState:
-        return SimState(self.x.to(device), self.v.to(device), self.C.to(device), self.F.to(device))
-
-    @staticmethod
-    def at_rest(x: torch.Tensor) -> SimState:
-        """State with positions x (B,N,3), zero velocity and affine field, undeformed F = I."""
-        B, N, _ = x.shape
-        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(B, N, 3, 3).clone()
-        return SimState(x.clone(), torch.zeros_like(x), torch.zeros(B, N, 3, 3, dtype=x.dtype, device=x.device),
-                        eye)
 
 
 def default_device() -> str:
@@ -99,28 +69,30 @@ class MPMSim:
         self.min_node_mass = self.p_mass * (1e-6 if config.dtype == "float32" else 1e-12)
         self._alloc()
         self._params()
-        self._cmds = None  # recorded launches, built on the first segment
         self.steps_taken = 0
         #: segments run so far (:meth:`run_segment` calls): lets a caller tell whether the workspace still holds
         #: the segment it ran last
         self.segments_run = 0
-        #: the episodes' kept segments (:class:`~doughlab.sim.autograd.SegmentStore`), made by the first
-        #: ``simulate(..., keep_segments=True)``
-        self.segment_store = None
+        #: episodes run with kept segments (``simulate(..., keep_segments=True)``), each in workspaces 1 … T
+        self.kept_passes = 0
 
     # ------------------------------------------------------------------ buffers
-    def _alloc(self) -> None:
-        k, S, BN, BK = self.kernels, self.S, self.B * self.N, self.B * max(self.K, 1)
-        cells = self.B * self.config.n_cells
+    def _new_workspace(self) -> Workspace:
+        S, BN, BK, cells = self.S, self.B * self.N, self.B * max(self.K, 1), self.B * self.config.n_cells
         zeros = lambda *shape: torch.zeros(*shape, dtype=self.torch_dtype, device=self.torch_device)  # noqa: E731
-        #: values of the segment's buffers (torch-owned; the kernels see Warp views of them)
-        self.workspace = Workspace(
+        ws = Workspace(
             ParticleSlots(x=zeros(S + 1, BN, 3), v=zeros(S + 1, BN, 3), C=zeros(S + 1, BN, 3, 3),
                           F=zeros(S + 1, BN, 3, 3)),
             StressSlots(affine=zeros(S, BN, 3, 3), U=zeros(S, BN, 3, 3), sigma=zeros(S, BN, 3), V=zeros(S, BN, 3, 3)),
             GridSlots(mv=zeros(S, cells, 3), m=zeros(S, cells), v=zeros(S, cells, 3)),
             ToolSlots(pos=zeros(S + 1, BK, 3), quat=zeros(S + 1, BK, 4)))
-        self.workspace.tools.quat[..., 3] = 1.0
+        ws.tools.quat[..., 3] = 1.0
+        return ws
+
+    def _alloc(self) -> None:
+        k = self.kernels
+        #: values of the segment's buffers (torch-owned; the kernels see Warp views of them)
+        self.workspace = self._new_workspace()
         #: adjoints of the same buffers, filled by :meth:`backward_segment`. The hand-written adjoints read the
         #: stored SVD but never differentiate it, so with them its three adjoints are empty (0 slots), and they keep
         #: the grid's adjoints, which live within one substep's backward pass, in one slot (adjoints.py)
@@ -146,8 +118,32 @@ class MPMSim:
                 arr.grad = grads[name]
             return arr
 
+        self._view = view
         self._arrays = self.workspace.map(view)
+        self._cmds = None  # recorded launches, built on the first segment
+        #: every workspace with its Warp views and recorded launches; 0 is the simulator's own, the others are
+        #: made by :meth:`use_workspace`
+        self._bank = [[self.workspace, self._arrays, self._cmds]]
+        self._active = 0
         self._out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
+
+    @property
+    def workspaces_held(self) -> int:
+        """Workspaces held beside the simulator's own (made by :meth:`use_workspace`, kept for its lifetime)."""
+        return len(self._bank) - 1
+
+    def use_workspace(self, i: int) -> None:
+        """Run the next segments in workspace ``i``: 0 is the simulator's own, 1, 2, … further ones, allocated on
+        first use and kept (kept segments: episode step t runs in workspace t + 1, so its backward pass finds every
+        segment as the forward pass left it). The state does not move with it: :meth:`roll_over` with ``into``."""
+        if i < 0:
+            raise ValueError(f"workspace index must be ≥ 0, got {i}")
+        self._bank[self._active][2] = self._cmds
+        while len(self._bank) <= i:
+            ws = self._new_workspace()
+            self._bank.append([ws, ws.map(self._view), None])
+        self.workspace, self._arrays, self._cmds = self._bank[i]
+        self._active = i
 
     def _params(self) -> None:
         c, k = self.config, self.kernels
@@ -189,7 +185,7 @@ class MPMSim:
     def _slot_state(self, buffers: ParticleSlots, slot: int) -> SimState:
         B, N = self.B, self.N
         return SimState(*(getattr(buffers, n)[slot].reshape(B, N, *getattr(buffers, n).shape[2:]).clone()
-                          for n in _STATE))
+                          for n in STATE_FIELDS))
 
     def get_state(self) -> SimState:
         """A copy of the current state (the segment's start slot), shapes as :meth:`set_state`."""
@@ -322,11 +318,14 @@ class MPMSim:
                 f"(first bad particle {idx}, scene {idx // self.N if idx >= 0 else '?'}); lower dt or the "
                 "tool speed, or check the material parameters")
 
-    def roll_over(self) -> None:
-        """Make the segment's end state (slot S) the start state (slot 0) of the next one."""
-        for n in _STATE:
-            slots = getattr(self.workspace.particles, n)
-            slots[0].copy_(slots[self.S])
+    def roll_over(self, into: int | None = None) -> None:
+        """Make the segment's end state (slot S) the start state (slot 0) of the next one, in workspace ``into``
+        (:meth:`use_workspace`; None: this one)."""
+        end = self.workspace.particles
+        if into is not None:
+            self.use_workspace(into)
+        for n in STATE_FIELDS:
+            getattr(self.workspace.particles, n)[0].copy_(getattr(end, n)[self.S])
 
     def backward_segment(self, end_adjoint: SimState,
                          timings: dict[str, float] | None = None) -> tuple[SimState, torch.Tensor, torch.Tensor]:
@@ -345,7 +344,7 @@ class MPMSim:
         for name, g in self.adjoint.buffers():
             if accumulated is None or name in accumulated:
                 g.zero_()
-        for n in _STATE:
+        for n in STATE_FIELDS:
             value = getattr(end_adjoint, n)
             getattr(self.adjoint.particles, n)[S].copy_(value.reshape(B * N, *value.shape[2:]))
         _, adj = self._commands()
@@ -375,8 +374,9 @@ class MPMSim:
         return self.workspace.particles.x[0].reshape(self.B, self.N, 3).clone()
 
     def memory_bytes(self) -> int:
-        """Bytes held by the segment workspace and its gradient buffers."""
-        return sum(t.numel() * t.element_size() for ws in (self.workspace, self.adjoint) for _, t in ws.buffers())
+        """Bytes held by the segment workspaces (:attr:`workspaces_held` + 1) and their gradient buffers."""
+        spaces = [entry[0] for entry in self._bank] + [self.adjoint]
+        return sum(t.numel() * t.element_size() for ws in spaces for _, t in ws.buffers())
 
     def grid_positions(self) -> np.ndarray:
         """World positions of the grid nodes (nx,ny,nz,3)."""

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from doughlab.sim import MPMSim, SimConfig, SimState, ToolSpec, rolling_pin_poses, simulate
-from doughlab.sim.autograd import SegmentStore, keeps_segments, segment_memory_budget
+from doughlab.sim.autograd import keeps_segments, segment_bytes, segment_memory_budget
 from tests.sim.conftest import block
 
 N, T = 150, 4
@@ -40,10 +40,12 @@ def _grads(sim: MPMSim, keep: bool | None):
 def test_kept_segments_give_the_replayed_gradient_to_the_bit(dtype):
     sim = _sim(dtype)
     replayed = _grads(sim, False)
-    assert sim.segment_store is None  # nothing kept
+    assert sim.workspaces_held == 0  # nothing kept
     kept = _grads(sim, True)
-    again = _grads(sim, True)  # the store is reused from one pass to the next
-    assert len(sim.segment_store.copies) == T
+    held = [id(entry[0]) for entry in sim._bank]
+    again = _grads(sim, True)  # the workspaces are reused from one pass to the next
+    assert sim.workspaces_held == T and [id(entry[0]) for entry in sim._bank] == held
+    assert sim.workspace is sim._bank[0][0]  # the simulator's own workspace is active again, holding the end state
     for a, b, c in zip(replayed, kept, again, strict=True):
         assert torch.equal(a, b) and torch.equal(b, c)
     assert replayed[0][:, 0, 2].abs().max() > 1e-3  # the pin touches the dough: there is a gradient to compare
@@ -65,22 +67,41 @@ def test_a_later_forward_pass_makes_an_earlier_backward_pass_replay():
     assert torch.equal(a1.grad, ref[0]) and torch.equal(a2.grad, ref[1])
 
 
+def test_steps_between_a_kept_forward_pass_and_its_backward_pass_leave_its_segments_alone():
+    """Plain steps (an env's rollout on the same simulator) run in the simulator's own workspace: the kept
+    segments stay valid, the backward pass re-runs nothing, and the gradient equals the replayed one."""
+    sim = _sim("float64")
+    loss, actions, _ = _episode(sim, False)
+    loss.backward()
+    ref = actions.grad.clone()
+    loss, actions, _ = _episode(sim, True)
+    end = sim.positions()
+    pos, quat = sim.workspace.tools.pos, sim.workspace.tools.quat
+    for _ in range(3):
+        sim.step(pos.reshape(sim.S + 1, 1, 1, 3), quat.reshape(sim.S + 1, 1, 1, 4))
+    assert not torch.equal(sim.positions(), end)
+    run = sim.segments_run
+    loss.backward()
+    assert sim.segments_run == run  # nothing re-run
+    assert torch.equal(actions.grad, ref) and torch.equal(sim.positions(), end)
+
+
 def test_the_budget_decides_by_default(monkeypatch):
     sim = _sim("float32")
-    per = SegmentStore.bytes_per_segment(sim)
+    per = segment_bytes(sim)
     assert keeps_segments(sim, T, budget=T * per) and not keeps_segments(sim, T, budget=T * per - 1)
     monkeypatch.setenv("DOUGHLAB_SEGMENT_MEMORY_MB", "0")
     assert segment_memory_budget() == 0 and not keeps_segments(sim, T)
     _grads(sim, None)
-    assert sim.segment_store is None
+    assert sim.workspaces_held == 0
     monkeypatch.setenv("DOUGHLAB_SEGMENT_MEMORY_MB", "64")
     assert 0 < segment_memory_budget() <= 64 * 2**20
     with torch.no_grad():  # no gradient wanted: nothing kept
         _episode(sim, None)
-    assert sim.segment_store is None
+    assert sim.workspaces_held == 0
     _grads(sim, None)
-    assert sim.segment_store is not None and len(sim.segment_store.copies) == T
-    assert keeps_segments(sim, T, budget=1)  # copies already held are used whatever is left of the memory
+    assert sim.workspaces_held == T
+    assert keeps_segments(sim, T, budget=1)  # workspaces already held are used whatever is left of the memory
     for bad in ("lots", "-1"):
         monkeypatch.setenv("DOUGHLAB_SEGMENT_MEMORY_MB", bad)
         with pytest.raises(ValueError, match="DOUGHLAB_SEGMENT_MEMORY_MB"):
