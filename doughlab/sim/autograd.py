@@ -80,6 +80,7 @@ class _Episode(torch.autograd.Function):
     def forward(ctx, sim: MPMSim, keep: bool, x0, v0, C0, F0, tool_pos, tool_quat):  # noqa: D401
         S = sim.S
         T = (tool_pos.shape[0] - 1) // S
+        keep = keep and T > 0
         if keep:  # env step t runs in workspace t + 1; the end state goes back to the simulator's own
             sim.kept_passes += 1
             sim.use_workspace(1)

@@ -121,3 +121,12 @@ def test_the_cli_sets_the_budget_for_the_command_and_its_workers(monkeypatch, tm
     assert os.environ["DOUGHLAB_SEGMENT_MEMORY_MB"] == "12.0" and segment_memory_budget() <= 12 * 2**20
     out = json.loads((tmp_path / "sim.json").read_text())
     assert out["keep_segments"] is True and out["grad_over_forward"] > 0
+
+
+def test_an_episode_of_no_steps_keeps_nothing_and_leaves_its_state_in_the_simulator():
+    sim = _sim("float64")
+    x0 = block((0.4, 0.19, 0.4), (0.6, 0.4, 0.6), N, dtype=torch.float64).requires_grad_(True)
+    pos = torch.full((1, 1, 1, 3), 0.5, dtype=torch.float64)
+    quat = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64).expand(1, 1, 1, 4).clone()
+    xs = simulate(sim, SimState.at_rest(x0), pos, quat, keep_segments=True)
+    assert xs.shape == (1, 1, N, 3) and sim.workspaces_held == 0 and torch.equal(sim.positions(), x0.detach())
