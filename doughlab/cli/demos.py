@@ -1,4 +1,4 @@
-"""``doughlab demos ...``: demonstration datasets (``info``, ``generate``, ``relabel``, ``view``)."""
+"""``doughlab demos ...``: demonstration datasets (``info``, ``generate``, ``relabel``, ``view``, ``compare``)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import typer
 from doughlab.cli.errors import ErrorHandlingGroup
 from doughlab.cli.options import PRESET_HELP, Preset
 
-app = typer.Typer(help="Demonstration datasets: generate, relabel, inspect, view.", no_args_is_help=True,
+app = typer.Typer(help="Demonstration datasets: generate, relabel, inspect, view, compare.", no_args_is_help=True,
                   cls=ErrorHandlingGroup)
 
 
 @app.callback()
 def _group() -> None:
-    """Demonstration datasets: generate, relabel, inspect, view."""
+    """Demonstration datasets: generate, relabel, inspect, view, compare."""
 
 
 def _fmt(x: float | None, digits: int = 3) -> str:
@@ -162,3 +162,24 @@ def view(
     _, info, frames = replay(ep.meta["config"], ep.arrays["action"], ep.meta["preset"], render=True)
     written = write_video(frames, out, fps=fps)
     typer.echo(f"wrote {written} ({len(frames)} frames, final normalized EMD {info['normalized_emd']:.3f})")
+
+
+@app.command("compare")
+def compare(
+    a: Path = typer.Argument(..., help="demo store A (the baseline)"),
+    b: Path = typer.Argument(..., help="demo store B"),
+    json_out: Path | None = typer.Option(None, "--json", help="also write the comparison as JSON here"),
+    md_out: Path | None = typer.Option(None, "--md", help="also write the markdown report here"),
+) -> None:
+    """The two stores' experts episode by episode (same configuration and seed): B − A with 95 % CIs, the expert
+    settings that differ, optimiser seconds per demonstration and the best-score-so-far curves."""
+    from doughlab.evaluation.demo_compare import compare_demo_stores, demo_compare_markdown
+    from doughlab.io import write_json, write_text
+
+    result = compare_demo_stores(a, b)
+    md = demo_compare_markdown(result)
+    if json_out:
+        write_json(json_out, result, indent=2)
+    if md_out:
+        write_text(md_out, md)
+    typer.echo(md, nl=False)
