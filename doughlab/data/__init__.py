@@ -12,13 +12,13 @@ from typing import Any
 from doughlab.data.errors import DatasetError
 from doughlab.data.format import FORMAT_VERSION, read_header
 from doughlab.data.generate import EpisodeResult, GenerationError, Job, generate_episodes, job_fingerprint
-from doughlab.data.schema import DEMO_SCHEMA, REQUIRED_ARRAYS, DemoStore, EpisodeSchema
+from doughlab.data.schema import DEMO_SCHEMA, REQUIRED_ARRAYS, DemoStore, EpisodeSchema, config_name
 from doughlab.data.store import Episode, EpisodeStore, episode_digest
 
 __all__ = [
     "DEMO_SCHEMA", "FORMAT_VERSION", "REQUIRED_ARRAYS", "PAPER_ACTION_NOISE_STD", "DatasetError", "DemoDataset",
     "DemoStore", "Episode", "EpisodeResult", "EpisodeSchema", "EpisodeStore", "GenerationError", "Job",
-    "episode_digest", "generate_episodes", "job_fingerprint", "read_header",
+    "config_name", "episode_digest", "generate_episodes", "job_fingerprint", "read_header",
 ]
 
 

@@ -12,7 +12,6 @@ and actions the policy saw and took).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 
@@ -21,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from doughlab.data.errors import DatasetError
-from doughlab.data.schema import DemoStore
+from doughlab.data.schema import DemoStore, config_name
 from doughlab.data.store import episode_digest
 
 OBS_KEYS = ("points", "goal", "tool")
@@ -108,7 +107,7 @@ class DemoDataset(Dataset):
                                            f"({store.episode_keys[i]}) does not match its recorded digest")
             lengths = [store.episode_range(i)[1] - store.episode_range(i)[0] for i in idx]
             self.episode_keys = [store.episode_keys[i] for i in idx]
-            self.episode_configs = [_config_name(store.meta(i)) for i in idx]
+            self.episode_configs = [config_name(store.meta(i)) for i in idx]
         steps = {k: torch.from_numpy(np.ascontiguousarray(full[k], dtype=np.float32)) for k in OBS_KEYS}
         self.step_actions = torch.from_numpy(np.ascontiguousarray(full["action"], dtype=np.float32))
         self.obs, self.actions = _windows(steps, self.step_actions, lengths, self.obs_frames, self.prev_actions,
@@ -150,14 +149,6 @@ class DemoDataset(Dataset):
             if (self.obs_frames, self.prev_actions, self.chunk) != (1, 0, 1) else ""
         return (f"DemoDataset({self.path!r}, episodes={self.n_episodes}, samples={len(self)}, "
                 f"noise_std={self.noise_std}{window})")
-
-
-def _config_name(meta: dict) -> str:
-    """The configuration an episode demonstrates (its name; canonical JSON if it has none)."""
-    if meta.get("config_name"):
-        return str(meta["config_name"])
-    cfg = meta.get("config") or {}
-    return str(cfg.get("name") or json.dumps(cfg, sort_keys=True))
 
 
 def _windows(steps: dict[str, torch.Tensor], actions: torch.Tensor, lengths: Sequence[int], k: int, p: int,

@@ -14,6 +14,7 @@ plus any further per-step array (kept with its dtype). Episode meta: configurati
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -119,3 +120,11 @@ class DemoStore(EpisodeStore):
             stats["relabelled"] = {"episodes": len(relabelled), "expert_score_mean": mean("expert_score"),
                                    "policy_score_mean": mean("init_score")}
         return {**super().summary(), **stats}
+
+
+def config_name(meta: Mapping[str, Any]) -> str:
+    """The configuration an episode demonstrates, from its meta (its name; canonical JSON if it has none)."""
+    if meta.get("config_name"):
+        return str(meta["config_name"])
+    cfg = meta.get("config") or {}
+    return str(cfg.get("name") or json.dumps(cfg, sort_keys=True))

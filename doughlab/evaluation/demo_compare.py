@@ -16,22 +16,19 @@ from typing import Any
 
 import numpy as np
 
-from doughlab.data import DatasetError, DemoStore
+from doughlab.data import DatasetError, DemoStore, config_name
 from doughlab.evaluation.stats import bootstrap_ci, seed_t_interval
 
 
 def _episodes(path: str | Path) -> tuple[dict[tuple[str, int], dict[str, Any]], dict[str, Any]]:
     """``{(configuration, seed): meta}`` of a store's episodes with an expert score, and the store's attributes."""
-    if not Path(path).exists():
-        raise DatasetError(f"no demonstration store at {path}")
-    with DemoStore(path, mode="r") as store:
+    with DemoStore(path, mode="r") as store:  # a missing or corrupt store: DatasetError naming it
         metas = [store.meta(i) for i in range(store.n_episodes)]
         attrs = store.attrs
     out = {}
-    for i, m in enumerate(metas):
+    for m in metas:
         if m.get("expert_score") is not None:
-            name = str(m.get("config_name") or (m.get("config") or {}).get("name") or f"episode-{i}")
-            out.setdefault((name, int(m.get("seed", 0))), m)
+            out.setdefault((config_name(m), int(m.get("seed", 0))), m)
     return out, attrs
 
 
