@@ -120,10 +120,9 @@ class MPMSim:
 
         self._view = view
         self._arrays = self.workspace.map(view)
-        self._cmds = None  # recorded launches, built on the first segment
-        #: every workspace with its Warp views and recorded launches; 0 is the simulator's own, the others are
-        #: made by :meth:`use_workspace`
-        self._bank = [[self.workspace, self._arrays, self._cmds]]
+        #: every workspace with its Warp views and recorded launches (None until its first segment); 0 is the
+        #: simulator's own, the others are made by :meth:`use_workspace`
+        self._bank = [[self.workspace, self._arrays, None]]
         self._active = 0
         self._out_of_grid = wp.zeros(1, dtype=wp.int32, device=self.device)
 
@@ -138,11 +137,10 @@ class MPMSim:
         segment as the forward pass left it). The state does not move with it: :meth:`roll_over` with ``into``."""
         if i < 0:
             raise ValueError(f"workspace index must be ≥ 0, got {i}")
-        self._bank[self._active][2] = self._cmds
         while len(self._bank) <= i:
             ws = self._new_workspace()
             self._bank.append([ws, ws.map(self._view), None])
-        self.workspace, self._arrays, self._cmds = self._bank[i]
+        self.workspace, self._arrays, _ = self._bank[i]
         self._active = i
 
     def _params(self) -> None:
@@ -247,12 +245,13 @@ class MPMSim:
         return type(value)()
 
     def _commands(self) -> tuple[list, list]:
-        """Per substep, the recorded forward and adjoint launches (name, wp.Launch) of its kernels.
+        """Per substep, the recorded forward and adjoint launches (name, wp.Launch) of its kernels (active workspace).
 
         The buffers never move (they are only written in place), so each launch is packed once and replayed:
         ``wp.launch`` packs its arguments anew on every call, ~10× the cost of replaying a ``wp.Launch``.
         """
-        if self._cmds is None:
+        entry = self._bank[self._active]
+        if entry[2] is None:
             fwd, adj = [], []
             for s in range(self.S):
                 launches = self._launches(s)
@@ -263,8 +262,8 @@ class MPMSim:
                              wp.launch(kernel, dim=dim, inputs=inputs, adj_inputs=[self._adjoint_of(v) for v in inputs],
                                        adjoint=True, device=self.device, record_cmd=True))
                             for name, kernel, dim, inputs, hand in launches])
-            self._cmds = (fwd, adj)
-        return self._cmds
+            entry[2] = (fwd, adj)
+        return entry[2]
 
     def _clock(self) -> float:
         # CPU seconds of this thread on the CPU device (Warp runs CPU kernels in the calling thread), so a
