@@ -122,9 +122,12 @@ class DemoStore(EpisodeStore):
         return {**super().summary(), **stats}
 
 
-def config_name(meta: Mapping[str, Any]) -> str:
-    """The configuration an episode demonstrates, from its meta (its name; canonical JSON if it has none)."""
+def config_name(meta: Mapping[str, Any], default: str | None = None) -> str:
+    """The configuration an episode demonstrates, from its meta: its name, else its configuration's name, else
+    ``default`` when given, else the configuration's canonical JSON."""
     if meta.get("config_name"):
         return str(meta["config_name"])
     cfg = meta.get("config") or {}
-    return str(cfg.get("name") or json.dumps(cfg, sort_keys=True))
+    if cfg.get("name"):
+        return str(cfg["name"])
+    return default if default is not None else json.dumps(cfg, sort_keys=True)

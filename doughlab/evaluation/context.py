@@ -68,7 +68,7 @@ class RunContext:
 
     def eval_configs(self) -> dict[str, list[str]]:
         """The configurations evaluated per split (fixed at first use in ``OUT/eval_configs.json``)."""
-        from doughlab.data import DemoStore
+        from doughlab.data import DemoStore, config_name
         from doughlab.evaluation.subsets import spread_configs
 
         path = self.out / "eval_configs.json"
@@ -76,7 +76,7 @@ class RunContext:
         if saved is not None:
             return saved
         with DemoStore(self.demos, mode="r") as st:
-            demonstrated = {st.meta(i).get("config_name") for i in range(st.n_episodes)}
+            demonstrated = {config_name(st.meta(i)) for i in range(st.n_episodes)}
         s = self.settings
         chosen = {"heldout": [c.name for c in spread_configs("heldout", s.heldout_configs)],
                   "train": [c.name for c in spread_configs("train", s.train_configs, prefer=demonstrated)]}

@@ -43,7 +43,7 @@ def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0,
     store's first that many episodes (None: all).
     Raises :class:`TrainDataError` for a missing or empty store, or one the data layer refuses.
     """
-    from doughlab.data import DatasetError, DemoDataset, DemoStore
+    from doughlab.data import DatasetError, DemoDataset, DemoStore, config_name
 
     s = setting or SETTINGS["single-frame"]
     p = Path(path)
@@ -59,8 +59,7 @@ def load_demo_splits(path: str | Path, val_fraction: float = 0.1, seed: int = 0,
             metas = [store.meta(i) for i in range(n)]
         if n == 0:
             raise TrainDataError(f"{p}: the demonstration store has no episodes")
-        names = [str(m.get("config_name") or (m.get("config") or {}).get("name") or f"episode-{i}")
-                 for i, m in enumerate(metas)]
+        names = [config_name(m, default=f"episode-{i}") for i, m in enumerate(metas)]
         train_names, val_names = split_configurations(names, val_fraction, seed)
         val_set = set(val_names)
         val_eps = [i for i, nm in enumerate(names) if nm in val_set]

@@ -281,3 +281,13 @@ def test_changed_chunk_is_caught_by_verify(tmp_path: Path, episodes: list) -> No
         s.verify([0])
         with pytest.raises(DatasetError, match=r"episode 1 \(ep_00001\) does not match its recorded digest"):
             s.verify()
+
+
+def test_config_name_prefers_the_episode_name_then_the_configuration_then_the_default():
+    from doughlab.data import config_name
+
+    assert config_name({"config_name": "train-007", "config": {"name": "other"}}) == "train-007"
+    assert config_name({"config": {"name": "train-009", "seed": 3}}) == "train-009"
+    assert config_name({"config": {"b": 1, "a": 2}}) == '{"a": 2, "b": 1}'
+    assert config_name({}, default="episode-4") == "episode-4"
+    assert config_name({"config": {"a": 2}}, default="episode-4") == "episode-4"

@@ -66,13 +66,13 @@ def _train_meta(ctx: RunContext) -> dict[str, Any]:
 
 
 def _demo_meta(ctx: RunContext) -> dict[str, Any]:
-    from doughlab.data import DemoStore
+    from doughlab.data import DemoStore, config_name
 
     with DemoStore(ctx.demos, mode="r") as st:
         s = st.summary()
-        names = {st.meta(i).get("config_name") for i in range(st.n_episodes)}
+        names = {config_name(st.meta(i)) for i in range(st.n_episodes)}
     return {**{k: s.get(k) for k in ("episodes", "steps", "expert_score_mean", "expert_score_std", "bytes")},
-            "configs": len(names - {None})}
+            "configs": len(names)}
 
 
 def _learning_curves(ctx: RunContext) -> dict[str, dict[str, dict[str, list]]]:
