@@ -60,6 +60,43 @@ def spread_train_configs(n: int) -> list:
     return [pool[i] for i in np.linspace(0, len(pool) - 1, n).round().astype(int)]
 
 
+def scored_iterations(iterations: int, every: int) -> list[int]:
+    """The iterations the expert scores at ``score_every`` = ``every`` (0: the warm start, then every
+    ``every``-th and the last), as :func:`~doughlab.expert.optimize_batch` does."""
+    return [0] + [i for i in range(1, iterations + 1) if i % every == 0 or i == iterations]
+
+
+def sparser_scoring(rows: list[dict], iterations: int, phase_seconds: dict[str, float], seconds_per_scoring: float,
+                    budgets: tuple[int, ...] | None = None, everies: tuple[int, ...] = (1, 2, 3, 4, 5)) -> dict:
+    """What a shorter run or sparser scoring would have kept, from a run scored at every iteration.
+
+    The Adam iterates do not depend on when they are scored, so the best-by-score plan of a run of T ≤
+    ``iterations`` iterations scored every k is the best of this run's scores at :func:`scored_iterations` (T, k).
+    Per (T, k): ``mean`` best score over the configurations, ``per_config``, ``scorings`` (warm start included)
+    and ``seconds_per_demo`` estimated from this run's per-pass costs (setup + (T+1) forward and loss passes + T
+    backward passes + the scorings). ``rows``: the bench's rows (``batched.score_curve`` with every iteration);
+    ``budgets``: the T (default 10, 20, 30, 40, 60 below ``iterations``, and ``iterations``)."""
+    curves = [dict((int(i), float(v)) for i, v in r["batched"]["score_curve"]) for r in rows]
+    missing = [i for i in range(iterations + 1) if any(i not in c for c in curves)]
+    if missing:
+        raise ValueError(f"sparser_scoring needs a score at every iteration; none at {missing[:5]}")
+    ph = phase_seconds
+    fwd = (ph.get("forward", 0.0) + ph.get("loss", 0.0)) / (iterations + 1)
+    bwd = ph.get("backward", 0.0) / max(iterations, 1)
+    out: dict[str, dict] = {}
+    if budgets is None:
+        budgets = (*(t for t in (10, 20, 30, 40, 60) if t < iterations), iterations)
+    for T in (t for t in budgets if t <= iterations):
+        for k in everies:
+            its = scored_iterations(T, k)
+            best = [max(c[i] for i in its) for c in curves]
+            out[f"T{T}_every{k}"] = {"iterations": T, "score_every": k, "mean": float(np.mean(best)),
+                                     "per_config": best, "scorings": len(its),
+                                     "seconds_per_demo": ph.get("setup", 0.0) + (T + 1) * fwd + T * bwd
+                                     + len(its) * seconds_per_scoring}
+    return out
+
+
 def _write(path, result: dict) -> None:
     if path is not None:
         path = Path(path)
@@ -123,6 +160,9 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
     result["mean_score_curve"] = [(it, float(v)) for it, v in zip(its, curves.mean(0), strict=True)]
     result["mean_best_so_far_curve"] = [(it, float(v)) for it, v in
                                         zip(its, np.maximum.accumulate(curves, axis=1).mean(0), strict=True)]
+    if s.score_every == 1:
+        result["sparser_scoring"] = sparser_scoring(rows, s.iterations, result["phase_seconds_per_demo"],
+                                                    result["seconds_per_scoring_per_demo"])
     _write(json_path, result)
     if sequential:
         t_wall, t_cpu = time.perf_counter(), time.process_time()

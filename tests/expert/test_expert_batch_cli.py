@@ -48,3 +48,7 @@ def test_bench_expert_batched_against_one_at_a_time(tmp_path):
         assert [it for it, _ in row["batched"]["score_curve"]] == [0, 1]
         assert row["batched"]["score"] == max(s for _, s in row["batched"]["score_curve"])
     assert len(d["mean_score_curve"]) == 2
+    # scored at every iteration: what sparser scoring would have kept (here T = 1: the best of 0 and 1 for every k)
+    kept = d["sparser_scoring"]
+    assert set(kept) == {f"T1_every{k}" for k in range(1, 6)}
+    assert kept["T1_every3"]["per_config"] == [r["batched"]["score"] for r in d["rows"]]
