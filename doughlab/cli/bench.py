@@ -67,7 +67,8 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
            configs: int = typer.Option(4, min=1, help="training configurations"),
            iterations: int = typer.Option(None, help="Adam iterations (default: the preset's)"),
            lr: float = typer.Option(None, help="learning rate (default: the preset's)"),
-           score_every: int = typer.Option(None, help="score the plan every N iterations"),
+           score_every: int = typer.Option(None, help="score the plan every N iterations (with --batch and 1: the "
+                                           "JSON adds `sparser_scoring`, what shorter runs and sparser scoring keep)"),
            batch: int = typer.Option(None, help="batched expert: B configurations per batched simulation"),
            sequential: bool = typer.Option(True, help="with --batch: also run one at a time and compare"),
            emd_weight: float = typer.Option(None, help="with --batch: weight of the final state's EMD in the "
