@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from doughlab.expert.batch import optimize_batch
-from doughlab.expert.optimize import expert_settings, optimize_actions
+from doughlab.expert.optimize import expert_settings, optimize_actions, scored_at
 from doughlab.machine import machine_info
 from doughlab.tasks import get_preset, train_configs
 
@@ -61,9 +61,9 @@ def spread_train_configs(n: int) -> list:
 
 
 def scored_iterations(iterations: int, every: int) -> list[int]:
-    """The iterations the expert scores at ``score_every`` = ``every`` (0: the warm start, then every
-    ``every``-th and the last), as :func:`~doughlab.expert.optimize_batch` does."""
-    return [0] + [i for i in range(1, iterations + 1) if i % every == 0 or i == iterations]
+    """The iterations the expert scores at ``score_every`` = ``every``: 0 (the warm start), then those of
+    :func:`~doughlab.expert.optimize.scored_at`."""
+    return [0] + [i for i in range(1, iterations + 1) if scored_at(i, iterations, every)]
 
 
 def sparser_scoring(rows: list[dict], iterations: int, phase_seconds: dict[str, float], seconds_per_scoring: float,

@@ -18,7 +18,14 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from doughlab.expert.optimize import ExpertResult, ExpertSettings, env_score, expert_settings, initial_actions
+from doughlab.expert.optimize import (
+    ExpertResult,
+    ExpertSettings,
+    env_score,
+    expert_settings,
+    initial_actions,
+    scored_at,
+)
 from doughlab.tasks import Preset, TaskConfig, TorchTarget, get_preset, load_config, roller_spec, state_loss
 from doughlab.tasks.configs import ROLLER_BOUNDS, ROLLER_RADIUS
 from doughlab.tasks.losses import final_emd_term
@@ -207,7 +214,7 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
             if values[b] < best_loss[b]:
                 best_loss[b], best_it[b], best[b] = values[b], it, current[b]
         sc = None
-        if s.score_every and it > 0 and (it % s.score_every == 0 or it == s.iterations):
+        if scored_at(it, s.iterations, s.score_every):
             sc = score(current if s.select == "score" else best)
             for b in range(B):
                 scores[b].append((it, float(sc[b])))

@@ -104,6 +104,12 @@ class ExpertResult:
         return d
 
 
+def scored_at(it: int, iterations: int, every: int) -> bool:
+    """Whether iteration ``it`` of a run of ``iterations`` is scored in the env at ``score_every`` = ``every``: every
+    ``every``-th and the last (none for ``every`` = 0; the warm start, iteration 0, is scored apart)."""
+    return bool(every) and it > 0 and (it % every == 0 or it == iterations)
+
+
 def initial_actions(config: TaskConfig, preset: Preset, init: str) -> np.ndarray:
     if init == "scripted":
         return scripted_actions(config, preset)
@@ -159,7 +165,7 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
             best_loss, best_it, best = value, it, current
         if callback:
             callback(it, value)
-        if s.score_every and it > 0 and (it % s.score_every == 0 or it == s.iterations):
+        if scored_at(it, s.iterations, s.score_every):
             scores.append((it, env_score(cfg, current if s.select == "score" else best, p)))
             if s.select == "score" and scores[-1][1] > best_score:
                 best_score, best_score_it, best_by_score = scores[-1][1], it, current
