@@ -151,6 +151,31 @@ def env(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
     print_table("doughlab bench env", flat)
 
 
+@app.command("sac")
+def sac(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
+        steps: int = typer.Option(3000, help="environment steps of the timed run"),
+        n_envs: int = typer.Option(0, help="training scenes (0: the preset's)"),
+        env_processes: int = typer.Option(1, help="worker processes the batched simulator's scenes are split over"),
+        updates_per_step: float = typer.Option(0.0, help="gradient steps per env step (0: the preset's)"),
+        batch_size: int = typer.Option(0, help="SAC batch size (0: the preset's)"),
+        learning_starts: int = typer.Option(-1, help="random warm-up steps (-1: the preset's)"),
+        seed: int = typer.Option(0, help="seed of SB3, the networks and the envs"),
+        threads: int = typer.Option(1, min=1, help="torch threads per process"),
+        json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
+    """SAC env steps/s (overall and after the warm-up), collection vs updates, against 50 on 2 cores."""
+    from doughlab.bench.sac import run_sac_bench, write_result
+
+    overrides = {"n_envs": n_envs or None, "env_processes": env_processes,
+                 "updates_per_step": updates_per_step or None, "batch_size": batch_size or None,
+                 "learning_starts": None if learning_starts < 0 else learning_starts, "torch_threads": threads}
+    try:
+        result = write_result(run_sac_bench(preset.value, steps, seed, **overrides), json_path)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    print_table("doughlab bench sac", result)
+
+
 @app.command("departures")
 def departures(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
                variants: str = typer.Option("base,vertical-half,support-pl,episode-2x",

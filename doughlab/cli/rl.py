@@ -20,7 +20,12 @@ def sac(
     steps: int = typer.Option(0, help="environment steps in total (0: the preset's budget, doughlab.rl.sac_budget)"),
     seed: int = typer.Option(0, help="seed of SB3, the networks and the envs"),
     out: Path = typer.Option(..., "--out", help="run directory: policy/, checkpoints/, tb/, eval.json, summary.json"),
-    n_envs: int = typer.Option(0, help="parallel training envs (0: the preset's; quick: 2, one process each)"),
+    n_envs: int = typer.Option(0, help="parallel training envs (0: the preset's; quick: 2 scenes of one batched "
+                               "simulator)"),
+    env_processes: int = typer.Option(1, help="split the batched simulator's scenes over N worker processes (one "
+                                      "core each; 1: in this process)"),
+    updates_per_step: float = typer.Option(0.0, help="gradient steps per env step (0: the preset's; quick 0.5; "
+                                           "1/n_envs = one per vectorised step)"),
     encoder: Encoder = typer.Option(Encoder.pointnet2, help="point-cloud encoder of actor and critic"),
     buffer_size: int = typer.Option(0, help="replay buffer transitions (0: the preset's, capped at --steps)"),
     buffer_dtype: BufferDtype = typer.Option(None, help="storage of the clouds in the buffer (default: preset's)"),
@@ -43,7 +48,8 @@ def sac(
                  "obs_points": None if obs_points < 0 else obs_points, "obs_goal": None if obs_goal < 0 else obs_goal,
                  "batch_size": batch_size or None, "eval_every": None if eval_every < 0 else eval_every,
                  "ckpt_every": None if ckpt_every < 0 else ckpt_every, "device": device or None,
-                 "env_device": env_device or None, "torch_threads": threads, "reward": reward}
+                 "env_device": env_device or None, "torch_threads": threads, "reward": reward,
+                 "env_processes": env_processes, "updates_per_step": updates_per_step or None}
     try:
         path = train_sac(preset.value, steps=steps or None, seed=seed, out=out, n_envs=n_envs or None,
                          encoder=encoder.value, resume=resume, progress=progress, log=typer.echo, **overrides)

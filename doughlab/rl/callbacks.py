@@ -149,20 +149,26 @@ def latest_checkpoint(out: Path) -> dict[str, Any] | None:
 
 class TrainLogCallback(BaseCallback):
     """Collects finished training episodes (return, length, normalized EMD, whether the actions were the
-    random warm-up) and the wall time spent collecting; logs ``rollout/ep_normalized_emd``."""
+    random warm-up) and the wall time spent collecting (``collect_time``; ``collect_time_learning`` and
+    ``steps_learning``: the part after the warm-up, when updates run); logs ``rollout/ep_normalized_emd``."""
 
     def __init__(self, learning_starts: int, episodes: list[dict[str, Any]] | None = None):
         super().__init__()
         self.learning_starts = learning_starts
         self.episodes: list[dict[str, Any]] = list(episodes or [])
-        self.collect_time = 0.0
-        self._t = 0.0
+        self.collect_time = self.collect_time_learning = 0.0
+        self.steps_learning = 0
+        self._t, self._step0 = 0.0, 0
 
     def _on_rollout_start(self) -> None:
-        self._t = time.perf_counter()
+        self._t, self._step0 = time.perf_counter(), int(self.num_timesteps)
 
     def _on_rollout_end(self) -> None:
-        self.collect_time += time.perf_counter() - self._t
+        dt = time.perf_counter() - self._t
+        self.collect_time += dt
+        if self._step0 >= self.learning_starts:
+            self.collect_time_learning += dt
+            self.steps_learning += int(self.num_timesteps) - self._step0
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", []):

@@ -41,7 +41,8 @@ class SACConfig:
     """Everything a SAC run depends on (written to ``config.json`` of the run; resume checks it).
 
     steps: environment steps in total (over all parallel envs); n_envs: parallel training envs
-    (``vec_env``: ``batched`` = all in one batched simulator, ``subproc`` = one process each, ``dummy`` = one
+    (``vec_env``: ``batched`` = all in one batched simulator, split over ``env_processes`` worker processes when
+    > 1 (one core each; 1 = in the training process), ``subproc`` = one process each, ``dummy`` = one
     simulator each in this process); encoder: the point-cloud
     encoder of actor and critic (each their own copy unless ``share_features_extractor``);
     obs_points/obs_goal: clouds are subsampled to this many points before encoding and storage
@@ -59,6 +60,7 @@ class SACConfig:
     seed: int = 0
     n_envs: int = 2
     vec_env: str = "batched"
+    env_processes: int = 1
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     obs_points: int = 0
     obs_goal: int = 0
@@ -90,6 +92,9 @@ class SACConfig:
             ("steps", self.steps >= 1, "must be ≥ 1"),
             ("n_envs", self.n_envs >= 1, "must be ≥ 1"),
             ("vec_env", self.vec_env in VEC_ENVS, f"must be one of {list(VEC_ENVS)}"),
+            ("env_processes", 1 <= self.env_processes <= self.n_envs, f"must be in [1, n_envs = {self.n_envs}]"),
+            ("env_processes", self.env_processes == 1 or self.vec_env == "batched",
+             "> 1 splits a batched simulator: needs vec_env 'batched'"),
             ("encoder.kind", self.encoder.kind in ENCODERS, f"must be one of {list(ENCODERS)}"),
             ("obs_points", self.obs_points >= 0, "must be ≥ 0 (0 = the env's)"),
             ("obs_goal", self.obs_goal >= 0, "must be ≥ 0 (0 = the env's)"),
@@ -159,10 +164,11 @@ def sac_config(preset: str = "quick", encoder: str = "pointnet2", **overrides: A
 
     ``tiny``: 1 env in-process, clouds subsampled to 64 + 64 points, batch 64, lr 1e-3, 200 warm-up
     steps, 0.5 updates per step, initial entropy coefficient 0.1, budget 500 steps; ``quick``: 2
-    subprocess envs, clouds subsampled to 256 + 256 points, batch 64, 0.5 updates per step, 500 warm-up
+    scenes of one batched simulator, clouds subsampled to 256 + 256 points, batch 64, 0.5 updates per step, 500 warm-up
     steps, initial entropy coefficient 0.1, budget 5,000 steps; ``paper``: PL's values (batch 256, 2,500
     warm-up, 1 update per step, SB3's automatic entropy from 1.0), 8 batched scenes, 1M steps, a 1M-transition
     buffer stored as float16 (18.5 GB). Every preset trains on all 125 training configurations.
+    ``env_processes`` > 1 implies ``vec_env="batched"`` unless ``vec_env`` is given.
     """
     _check_preset(preset)
     base: dict[str, Any] = {"preset": preset, "steps": sac_budget(preset),
@@ -183,6 +189,8 @@ def sac_config(preset: str = "quick", encoder: str = "pointnet2", **overrides: A
     if unknown:
         raise ValueError(f"unknown SAC settings {sorted(unknown)}")
     base.update({k: v for k, v in overrides.items() if v is not None})
+    if base.get("env_processes", 1) > 1 and overrides.get("vec_env") is None:
+        base["vec_env"] = "batched"  # split over processes means one batched simulator per process
     return SACConfig(**base).validate()
 
 

@@ -38,10 +38,17 @@ def env_cloud_sizes(preset: str) -> tuple[int, int]:
 def make_train_vec_env(cfg: SACConfig):
     """``cfg.n_envs`` training envs under a ``VecMonitor`` that records episode return, length and the final
     normalized EMD: ``batched`` = all scenes in one batched simulator in this process
-    (:class:`doughlab.rl.vec_env.BatchedRollDoughVecEnv`), ``subproc`` = one process each, ``dummy`` = one
-    simulator each in this process."""
+    (:class:`doughlab.rl.vec_env.BatchedRollDoughVecEnv`) or, with ``env_processes`` > 1, split over that many
+    worker processes (:class:`doughlab.rl.sharded_vec_env.ShardedBatchedVecEnv`), ``subproc`` = one process each,
+    ``dummy`` = one simulator each in this process."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+    if cfg.vec_env == "batched" and cfg.env_processes > 1:
+        from doughlab.rl.sharded_vec_env import ShardedBatchedVecEnv
+
+        venv = ShardedBatchedVecEnv(cfg.n_envs, cfg.env_processes, cfg.preset, cfg.obs_points, cfg.obs_goal,
+                                    cfg.torch_threads, split="train", device=cfg.env_device, reward=cfg.reward)
+        return VecMonitor(venv, info_keywords=("normalized_emd",))
     if cfg.vec_env == "batched":
         from doughlab.rl.vec_env import BatchedRollDoughVecEnv
 

@@ -42,7 +42,7 @@ from doughlab.rl.envs import env_cloud_sizes, make_env, make_train_vec_env, samp
 
 # settings that may change between a run and its resumption
 RESUMABLE_CHANGES = {"steps", "eval_every", "eval_configs", "ckpt_every", "keep_checkpoints", "save_replay_buffer",
-                     "vec_env", "torch_threads", "device", "env_device"}
+                     "vec_env", "env_processes", "torch_threads", "device", "env_device"}
 
 
 class RunConfigError(ValueError):
@@ -122,7 +122,8 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
                         tensorboard_log=str(out / "tb"), seed=cfg.seed, device=cfg.device, verbose=0)
         model.doughlab_meta = meta
         n_params = sum(p.numel() for p in model.policy.parameters())
-        log(f"SAC at {cfg.preset}: {cfg.steps:,} env steps, {cfg.n_envs} env(s) ({cfg.vec_env}), encoder "
+        log(f"SAC at {cfg.preset}: {cfg.steps:,} env steps, {cfg.n_envs} env(s) ({cfg.vec_env}"
+            f"{f' in {cfg.env_processes} processes' if cfg.env_processes > 1 else ''}), encoder "
             f"{cfg.encoder.kind} ({n_params:,} parameters in actor + critics), batch {cfg.batch_size}, "
             f"{grad_steps} gradient step(s) every {train_freq} vectorised step(s), warm-up {cfg.learning_starts:,}")
 
@@ -136,6 +137,7 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
         model.learn(total_timesteps=cfg.steps - start_step, callback=CallbackList([trainlog, evaluator, ckpt]),
                     reset_num_timesteps=latest is None, tb_log_name="sac", progress_bar=progress)
         learn_time = time.perf_counter() - t0
+        in_learn = evaluator.eval_time + ckpt.ckpt_time  # the final evaluation and save below are not timed
         done = int(model.num_timesteps)
         if not evaluator.history or evaluator.history[-1]["step"] != done:
             evaluator.evaluate()
@@ -143,7 +145,7 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
         model.save(out / "sac_final.zip")
         _save_policy(model, out / "policy")
         write_json(out / "train_log.json", {"episodes": trainlog.episodes})
-        summary = _summary(cfg, est, trainlog, evaluator, ckpt, start_step, done, learn_time)
+        summary = _summary(cfg, est, trainlog, evaluator, ckpt, start_step, done, learn_time, in_learn)
         write_json(out / "summary.json", summary)
         log(f"trained {done - start_step:,} steps in {learn_time:.0f} s: {summary['env_steps_per_s']:.2f} env steps/s "
             f"(collection alone {summary['collect_steps_per_s']:.1f}/s); final held-out normalized EMD "
@@ -155,19 +157,25 @@ def train_sac(preset: str = "quick", steps: int | None = None, seed: int = 0, ou
 
 
 def _summary(cfg: SACConfig, est, trainlog: TrainLogCallback, evaluator: HeldoutEvalCallback,
-             ckpt: CheckpointCallback, start: int, done: int, learn_time: float) -> dict[str, Any]:
+             ckpt: CheckpointCallback, start: int, done: int, learn_time: float, in_learn: float) -> dict[str, Any]:
+    """``in_learn``: seconds of evaluation and checkpoints inside ``learn_time`` (the rest is collection and
+    updates; the final evaluation and save come after it)."""
     n = done - start
+    update = max(learn_time - trainlog.collect_time - in_learn, 0.0)
     rand = [e["return"] for e in trainlog.episodes if e["random"]]
     last = [e["return"] for e in trainlog.episodes[-20:] if not e["random"]]
     final = {k: v for k, v in evaluator.history[-1].items() if k != "episodes"}
-    other = evaluator.eval_time + ckpt.ckpt_time
     return {
         "preset": cfg.preset, "steps": done, "steps_this_run": n, "learn_time_s": learn_time,
         "env_steps_per_s": n / learn_time if learn_time > 0 else float("nan"),
         "collect_time_s": trainlog.collect_time, "collect_steps_per_s": n / max(trainlog.collect_time, 1e-9),
-        "update_time_s": max(learn_time - trainlog.collect_time - other, 0.0),
+        "update_time_s": update,
+        # after the warm-up: collection and updates only (evaluations and checkpoints left out)
+        "learning_env_steps_per_s": (trainlog.steps_learning / (trainlog.collect_time_learning + update)
+                                     if trainlog.steps_learning else None),
         "eval_time_s": evaluator.eval_time, "checkpoint_time_s": ckpt.ckpt_time,
-        "n_envs": cfg.n_envs, "torch_threads": cfg.torch_threads,
+        "n_envs": cfg.n_envs, "env_processes": cfg.env_processes, "torch_threads": cfg.torch_threads,
+        "updates_per_step": cfg.updates_per_step, "batch_size": cfg.batch_size,
         "buffer": {"transitions": est.buffer_size, "bytes_per_transition": est.per_transition,
                    "bytes": est.total, "human": fmt_bytes(est.total)},
         "random_return_mean": float(np.mean(rand)) if rand else None,
