@@ -5,13 +5,15 @@ included, torch on one CPU thread, median over ``calls`` after warm-up. With act
 actions predicted per call, the first ``execute`` K of them executed before re-planning) the latency per
 executed action is the per-inference latency / K (``latency_ms_per_action``; the targets apply to it);
 ``cpu_ms_*`` are the same in process CPU time (one thread: the wall time less the waits for a core).
-Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100), with the
-PointNet++ grouping stored beside each observation as training does (``train_samples_per_s``) and recomputed in
-every batch (``train_samples_per_s_online``).
+Throughput: training samples/s of the full loss + backward + AdamW step at the paper's batch size (100; the quick
+study's is 32), with the PointNet++ grouping stored beside each observation as training does
+(``train_samples_per_s``) and recomputed in every batch (``train_samples_per_s_online``), in ``float32`` or with the
+loss under bfloat16 autocast (``train_precision``).
 Roofline (:mod:`doughlab.bench.roofline`): ``train_gflop_per_sample`` (loss + backward, counted op by op) and
 ``predict_gflop`` (one call) against ``matmul_peak_gflops`` (a large float32 matmul on the same threads) give
 ``train_roofline_samples_per_s`` and ``latency_roofline_ms``, the fastest the same arithmetic could run here, and
-``train_peak_fraction``, the share of that rate the step reaches.
+``train_peak_fraction``, the share of that rate the step reaches (under bfloat16 the training roofline is at
+``matmul_peak_gflops_bf16``, a bfloat16 matmul's).
 Synthetic clouds (a flattened blob and a disc), so the numbers do not depend on the data layer.
 """
 
@@ -29,6 +31,7 @@ from doughlab.bench.roofline import count_flops, matmul_peak_gflops
 from doughlab.errors import ArgumentRangeError
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
+from doughlab.policies.train import PRECISIONS, autocast
 
 TARGET_MS = {"bc": 5.0, "ibc-dfo": 15.0, "ibc-langevin": 50.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core): issue 11's for BC and IBC, issue 13's for diffusion; Gaussian
@@ -87,7 +90,7 @@ def _flops(policy, data: ArrayDataset, batch_size: int) -> tuple[float, float]:
     return train / 1e9, predict / 1e9
 
 
-def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> float:
+def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int, precision: str = "float32") -> float:
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, foreach=True)  # as doughlab.policies.train
     gen = torch.Generator().manual_seed(0)
     policy.train()
@@ -95,7 +98,8 @@ def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> floa
     def one(i: int) -> None:
         idx = torch.arange(i * batch_size, (i + 1) * batch_size) % len(data)
         obs, act = data.take(idx)
-        loss, _ = policy.loss(obs, act, generator=gen)
+        with autocast(precision):
+            loss, _ = policy.loss(obs, act, generator=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -111,26 +115,33 @@ def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int) -> floa
 def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds: tuple[str, ...] = KINDS,
                        n_points: int = 512, n_goal: int = 256, calls: int = 50, warmup: int = 5,
                        train_steps: int = 3, batch_size: int = 100, threads: int = 1, chunk: int = 1,
-                       execute: int = 1) -> dict[str, Any]:
+                       execute: int = 1, precision: str = "float32") -> dict[str, Any]:
     """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s).
 
     ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk: the ``single-frame``
-    setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference.
+    setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference; ``precision``: of
+    the timed training steps (:attr:`doughlab.policies.TrainConfig.precision`; latency is float32's, as the
+    evaluation's inference).
     """
     if chunk < 1 or not 1 <= execute <= chunk:
         raise ArgumentRangeError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
     if calls < 1 or train_steps < 1 or batch_size < 1 or threads < 1:
         raise ArgumentRangeError(f"calls, train_steps, batch_size and threads must be ≥ 1, got {calls}, {train_steps}, "
                                  f"{batch_size} and {threads}")
+    if precision not in PRECISIONS:
+        raise ArgumentRangeError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     data = synthetic_clouds(max(batch_size * (train_steps + 1), 64), n_points, n_goal, chunk=chunk)
     out: dict[str, Any] = {"preset": preset, "encoder": encoder, "n_points": n_points, "n_goal": n_goal,
                            "obs_per_call": 1, "chunk": chunk, "execute": execute, "threads": threads,
+                           "train_batch_size": batch_size, "train_precision": precision,
                            "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
                            "matmul_peak_gflops": matmul_peak_gflops(), "methods": {}}
     peak = out["matmul_peak_gflops"]
+    if precision == "bfloat16":  # the training roofline at the bfloat16 matmul peak (latency stays float32's)
+        out["matmul_peak_gflops_bf16"] = matmul_peak_gflops(dtype=torch.bfloat16)
     for kind in kinds:
         policy = build_policy(kind, data, preset=preset, encoder=encoder, setting=setting)
         ms, cpu = _latency(policy, data, calls, warmup)
@@ -144,13 +155,13 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
             row["denoiser"] = policy.denoiser_kind
         row["meets_target"] = None if row["target_ms"] is None else row["latency_ms_per_action"] <= row["target_ms"]
         grouped = with_groupings(policy, data)
-        row["train_samples_per_s"] = _throughput(policy, grouped, batch_size, train_steps)
+        row["train_samples_per_s"] = _throughput(policy, grouped, batch_size, train_steps, precision)
         row["train_target_samples_per_s"] = TARGET_SAMPLES_PER_S.get(kind)
         row["meets_train_target"] = (None if kind not in TARGET_SAMPLES_PER_S
                                      else row["train_samples_per_s"] >= TARGET_SAMPLES_PER_S[kind])
-        row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps)
+        row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps, precision)
         row["train_gflop_per_sample"], row["predict_gflop"] = _flops(policy, grouped, batch_size)
-        row["train_roofline_samples_per_s"] = peak / row["train_gflop_per_sample"]
+        row["train_roofline_samples_per_s"] = out.get("matmul_peak_gflops_bf16", peak) / row["train_gflop_per_sample"]
         row["train_peak_fraction"] = row["train_samples_per_s"] / row["train_roofline_samples_per_s"]
         row["latency_roofline_ms"] = 1e3 * row["predict_gflop"] / peak / execute
         row["train_batch_size"] = batch_size

@@ -40,9 +40,10 @@ def count_flops(fn: Callable[[], Any]) -> int:
     return counter.total
 
 
-def matmul_peak_gflops(n: int = 1024, repeats: int = 10) -> float:
-    """GFLOP/s of an ``n × n`` float32 matmul (best of ``repeats``, after a warm-up) on torch's current threads."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_peak_gflops(n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of an ``n × n`` matmul in ``dtype`` (best of ``repeats``, after a warm-up) on torch's current
+    threads."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     for _ in range(2):
         a @ b
     best = float("inf")

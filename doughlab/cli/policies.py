@@ -64,6 +64,8 @@ def train_cmd(
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
     cache_grouping: bool = typer.Option(True, "--cache-grouping/--no-cache-grouping",
                                         help="compute each training observation's PointNet++ grouping once"),
+    precision: str = typer.Option("float32", help="training steps in float32 | bfloat16 (autocast: matrix "
+                                                  "products in bfloat16, weights and optimizer float32)"),
     policy_set: list[str] = typer.Option(None, "--policy-set",
                                          help="set a field of the policy's config, dotted for nested ones: "
                                               "--policy-set noise_draws=8 (diffusion) or "
@@ -85,7 +87,7 @@ def train_cmd(
         cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                           ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
                           plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta,
-                          plateau_after=plateau_after, cache_grouping=cache_grouping)
+                          plateau_after=plateau_after, cache_grouping=cache_grouping, precision=precision)
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,

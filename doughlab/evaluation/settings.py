@@ -12,6 +12,7 @@ from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
 from doughlab.io import json_roundtrip
 from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, parse_setting
+from doughlab.policies.train import PRECISIONS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
 EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
@@ -38,6 +39,8 @@ class ReproduceSettings:
     train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
     plateau_patience > 0: stop after that many validations without improvement; val_rollouts: validation
     configurations rolled out closed loop to choose the checkpoint by normalized EMD (0: by action MSE);
+    train_precision: every learner's training steps in ``float32`` or under bfloat16 autocast (``bfloat16``;
+    :attr:`doughlab.policies.TrainConfig.precision`);
     setting: the learners' observation/action setting (a name of :data:`doughlab.policies.setting.SETTINGS`,
     optionally with field overrides, ``history:frame=tool``; :func:`doughlab.policies.setting.parse_setting`; every
     learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
@@ -74,6 +77,7 @@ class ReproduceSettings:
     train_epochs: float = 0.0
     plateau_patience: int = 0
     val_rollouts: int = 4
+    train_precision: str = "float32"
     setting: str = DEFAULT_SETTING
     expert_iterations: int | None = None
     expert_lr: float | None = None
@@ -103,6 +107,7 @@ class ReproduceSettings:
                   ("train_epochs", self.train_epochs >= 0, "must be ≥ 0"),
                   ("plateau_patience", self.plateau_patience >= 0, "must be ≥ 0"),
                   ("val_rollouts", self.val_rollouts >= 0, "must be ≥ 0"),
+                  ("train_precision", self.train_precision in PRECISIONS, f"must be one of {list(PRECISIONS)}"),
                   ("demo_batch", self.demo_batch >= 1, "must be ≥ 1"),
                   ("setting", _parses_as_setting(self.setting),
                    f"must be one of {sorted(SETTINGS)}, optionally with overrides (NAME:field=value,...)"),

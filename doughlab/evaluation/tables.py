@@ -68,7 +68,13 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
 
 
 def _budget(s: dict) -> str:
-    """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps."""
+    """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps, and the precision
+    when it is not float32."""
+    precision = f" under {s['train_precision']} autocast" if s.get("train_precision", "float32") != "float32" else ""
+    return _steps_or_epochs(s) + precision
+
+
+def _steps_or_epochs(s: dict) -> str:
     if s.get("train_epochs"):
         from doughlab.policies.train import TrainConfig  # the study trains with its plateau_after
 

@@ -53,6 +53,17 @@ from doughlab.policies.batches import (  # noqa: F401  (re-exported: the trainin
 from doughlab.policies.presets import make_policy
 from doughlab.policies.setting import SETTINGS, Setting
 
+PRECISIONS = ("float32", "bfloat16")
+"""Training precisions (:attr:`TrainConfig.precision`)."""
+
+
+def autocast(precision: str, device: torch.device | str = "cpu"):
+    """The context a training step's loss runs in: ``torch.autocast`` to bfloat16, or nothing for float32."""
+    if precision not in PRECISIONS:
+        raise TrainDataError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    device_type = torch.device(device).type
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+
 
 @dataclass
 class TrainConfig:
@@ -85,6 +96,9 @@ class TrainConfig:
     # store the PointNet++ groupings (FPS, ball query) of every training observation once, before the first step,
     # instead of recomputing them in every batch (the same indices, so the same numbers; README "Throughput")
     cache_grouping: bool = True
+    # "bfloat16": the loss (forward, so also its backward) under torch.autocast(bfloat16) — matrix products in
+    # bfloat16 with float32 accumulation; weights, AdamW and the normalizers stay float32 (README "Precision")
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         if self.steps < 1 and self.epochs <= 0:
@@ -100,7 +114,8 @@ class TrainConfig:
                   *[(n, getattr(self, n) >= low, f"≥ {low}") for n, low in (
                       ("ckpt_every", 1), ("eval_every", 0), ("log_every", 1), ("warmup_steps", 0), ("stop_after", 0),
                       ("val_max_samples", 1))],
-                  ("lr_schedule", self.lr_schedule in ("cosine", "constant"), "'cosine' or 'constant'")]
+                  ("lr_schedule", self.lr_schedule in ("cosine", "constant"), "'cosine' or 'constant'"),
+                  ("precision", self.precision in PRECISIONS, f"one of {list(PRECISIONS)}")]
         for name, ok, what in checks:
             if not ok:
                 raise TrainDataError(f"{name} must be {what}, got {getattr(self, name)!r}")
@@ -229,7 +244,8 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         obs, action = _to_device(obs, device), torch.as_tensor(action, dtype=torch.float32).to(device)
         if cfg.noise_std > 0:
             action = action + cfg.noise_std * torch.randn(action.shape, generator=dgen, device=device)
-        loss, metrics = policy.loss(obs, action, generator=dgen)
+        with autocast(cfg.precision, device):
+            loss, metrics = policy.loss(obs, action, generator=dgen)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"{policy.kind}: non-finite loss at step {step}: {metrics}")
         opt.zero_grad(set_to_none=True)

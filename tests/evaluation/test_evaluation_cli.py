@@ -168,3 +168,32 @@ def test_eval_execution_applies_to_the_chunked_rows_only(tmp_path):
     assert specs[("bc@single-frame", "heldout")].execution is None
     with pytest.raises(SettingsError, match="execute 2 cannot go with it"):
         reproduce_settings("tiny", {"eval_execute": "2", "eval_ensemble": "0.01"})
+
+
+def test_train_precision_reaches_every_imitation_job_and_old_runs_resume(tmp_path):
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.methods import REGISTRY
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.train import make_job
+    from doughlab.evaluation.tables import _budget
+
+    settings = reproduce_settings("tiny", {"methods": "bc,ibc-langevin@single-frame,sac",
+                                           "train_precision": "bfloat16"})
+    ctx = RunContext(out=tmp_path / "run", settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path / "run", 1, enabled=False), timings={})
+    jobs = {m: make_job(ctx, REGISTRY[m], 0) for m in settings.methods}
+    assert all(job.precision == "bfloat16" for job in jobs.values())
+    assert _budget({"train_steps": 5, "train_precision": "bfloat16"}) == "5 steps under bfloat16 autocast"
+    assert _budget({"train_steps": 5}) == "5 steps"  # results written before the field existed
+    with pytest.raises(SettingsError, match="train_precision = 'float16': must be one of"):
+        reproduce_settings("tiny", {"train_precision": "float16"})
+    run = tmp_path / "old"
+    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
+    rec = json.loads((run / "settings.json").read_text())
+    del rec["settings"]["train_precision"]
+    (run / "settings.json").write_text(json.dumps(rec))
+    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
+    with pytest.raises(ReproduceError, match=r"train_precision: 'float32' → 'bfloat16'"):
+        reproduce(run, preset="tiny", overrides={"demo_episodes": 4, "train_precision": "bfloat16"}, stages=(),
+                  progress=False)

@@ -25,7 +25,8 @@ def test_latency_per_action_is_the_chunk_inference_over_the_executed_actions():
 
 @pytest.mark.parametrize("args, message", [(["--chunk", "0"], "need chunk ≥ 1"),
                                            (["--calls", "0"], "calls, train_steps, batch_size and threads must be"),
-                                           (["--train-steps", "0"], "must be ≥ 1, got 50, 0, 100 and 1")])
+                                           (["--train-steps", "0"], "must be ≥ 1, got 50, 0, 100 and 1"),
+                                           (["--precision", "half"], "precision must be one of")])
 def test_bad_bench_sizes_are_one_error_line(args, message):
     from typer.testing import CliRunner
 
@@ -61,3 +62,13 @@ def test_the_roofline_bounds_the_measured_rate():
         assert 0 < row["latency_roofline_ms"] <= row["latency_ms_per_action"], kind
     # DFO scores 1 + N negatives per sample through the energy MLP: far more arithmetic than BC's one action
     assert res["methods"]["ibc-dfo"]["train_gflop_per_sample"] > 2 * res["methods"]["bc"]["train_gflop_per_sample"]
+
+
+def test_bfloat16_training_is_timed_against_the_bfloat16_roofline():
+    res = run_policies_bench("tiny", "pointnet", ("bc",), n_points=64, n_goal=32, calls=2, warmup=1, train_steps=1,
+                             batch_size=8, precision="bfloat16")
+    assert res["train_precision"] == "bfloat16" and res["train_batch_size"] == 8
+    row = res["methods"]["bc"]
+    assert row["train_roofline_samples_per_s"] == pytest.approx(res["matmul_peak_gflops_bf16"]
+                                                                / row["train_gflop_per_sample"])
+    assert row["train_samples_per_s"] > 0

@@ -74,10 +74,12 @@ def test_train_cli(store, tmp_path):
     out = tmp_path / "run"
     res = CliRunner().invoke(app, ["train", "bc", "--data", str(store), "--out", str(out), "--steps", "4",
                                    "--batch-size", "8", "--ckpt-every", "2", "--encoder", "pointnet",
-                                   "--preset", "tiny", "--val-fraction", "0.34", "--noise-std", "0.01"])
+                                   "--preset", "tiny", "--val-fraction", "0.34", "--noise-std", "0.01",
+                                   "--precision", "bfloat16"])
     assert res.exit_code == 0, res.output
     log = json.loads((out / "train_log.json").read_text())
     assert log["history"][-1]["step"] == 4 and log["train_config"]["noise_std"] == 0.01
+    assert log["train_config"]["precision"] == "bfloat16"
     assert (out / "best" / "config.json").is_file() and (out / "last" / "train_state.pt").is_file()
     res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "nope"), "--out", str(out)])
     assert res.exit_code != 0 and "does not exist" in res.output

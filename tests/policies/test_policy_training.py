@@ -88,7 +88,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     ("lr", float("nan"), "lr must be a finite number > 0"),
     ("noise_std", -1.0, "noise_std must be a finite number ≥ 0"),
     ("epochs", -2.0, "epochs must be a finite number ≥ 0"), ("ckpt_every", -1, "ckpt_every must be ≥ 1"),
-    ("plateau_min_delta", -1.0, "plateau_min_delta must be"), ("lr_schedule", "step", "lr_schedule must be")])
+    ("plateau_min_delta", -1.0, "plateau_min_delta must be"), ("lr_schedule", "step", "lr_schedule must be"),
+    ("precision", "float16", r"precision must be one of \['float32', 'bfloat16'\]")])
 def test_a_bad_train_config_is_refused_on_construction(field, value, message):
     with pytest.raises(TrainDataError, match=message):
         TrainConfig(steps=10, **{field: value})
@@ -150,3 +151,35 @@ def test_stored_groupings_train_exactly_as_recomputed_ones(tmp_path):
     vec = linear_dataset(20)
     assert with_groupings(build_policy("bc", vec, preset="tiny"), vec) is vec
     assert with_groupings(build_policy("bc", ds, preset="tiny", encoder="pointnet"), ds) is ds
+
+
+def test_bfloat16_autocast_trains_the_float32_weights_like_float32(tmp_path):
+    """Under bfloat16 autocast the loss and every gradient are float32 tensors, the weights stay float32, and a run
+    learns what the float32 run learns, to bfloat16's rounding."""
+    from doughlab.policies.train import autocast
+
+    g = torch.Generator().manual_seed(2)
+    n = 64
+    centre = torch.rand(n, 1, 3, generator=g)
+    obs = {"points": centre + 0.05 * torch.randn(n, 48, 3, generator=g), "goal": torch.rand(n, 24, 3, generator=g),
+           "tool": torch.rand(n, 7, generator=g)}
+    ds = ArrayDataset(obs, centre[:, 0] * 2 - 1)
+    losses = {}
+    for precision in ("float32", "bfloat16"):
+        torch.manual_seed(0)
+        policy = build_policy("bc", ds, preset="tiny", encoder="pointnet2")
+        batch_obs, batch_act = ds.take(torch.arange(16))
+        with autocast(precision):
+            loss, _ = policy.loss(batch_obs, batch_act)
+        assert loss.dtype == torch.float32
+        log = train(policy, ds, None, tmp_path / precision, quick_cfg(steps=40, batch_size=16, precision=precision))
+        assert log["train_config"]["precision"] == precision
+        assert all(p.dtype == torch.float32 for p in policy.parameters())
+        losses[precision] = [h["loss"] for h in log["history"]]
+    f32, bf16 = losses["float32"], losses["bfloat16"]
+    assert bf16[-1] < 0.5 * bf16[0]  # it learns
+    assert bf16[0] == pytest.approx(f32[0], rel=2e-2)  # the same first step, to bfloat16's ~3 digits
+    assert bf16[-1] == pytest.approx(f32[-1], rel=0.25, abs=2e-3)
+    assert bf16 != f32  # and the matrix products did run in bfloat16
+    with autocast("bfloat16"):
+        assert (torch.randn(4, 5) @ torch.randn(5, 3)).dtype == torch.bfloat16

@@ -105,7 +105,7 @@ def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
             stages[name] = round(stages.get(name, 0.0) + sec, 1)
     return {"preset": s.preset, "seeds": len(ctx.seeds), "demo_episodes": demos.get("episodes"),
             "demo_configs": demos.get("configs"), "train_steps": None if s.train_epochs else s.train_steps,
-            "train_epochs": s.train_epochs or None, "batch_size": s.batch_size,
+            "train_epochs": s.train_epochs or None, "batch_size": s.batch_size, "train_precision": s.train_precision,
             "setting": parse_setting(s.setting).to_dict(), "paper_setting": "single-frame",
             "wall_time_s": round(sum(stages.values()), 1), "stage_times_s": stages,
             "invocations": len(ctx.timings["runs"]), "score_ceiling": _score_ceiling(ctx)}
