@@ -31,7 +31,7 @@ from doughlab.bench.roofline import count_flops, matmul_peak_gflops
 from doughlab.errors import ArgumentRangeError
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
-from doughlab.policies.train import PRECISIONS, autocast
+from doughlab.policies.precision import PRECISIONS, autocast
 
 TARGET_MS = {"bc": 5.0, "ibc-dfo": 15.0, "ibc-langevin": 50.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core): issue 11's for BC and IBC, issue 13's for diffusion; Gaussian
@@ -57,17 +57,20 @@ def synthetic_clouds(n: int, n_points: int = 512, n_goal: int = 256, seed: int =
     return ArrayDataset({"points": pts, "goal": goal, "tool": tool}, actions)
 
 
-def _latency(policy, data: ArrayDataset, calls: int, warmup: int) -> tuple[list[float], list[float]]:
-    """Wall-clock and process-CPU milliseconds per ``predict`` call (CPU time leaves out the time spent
-    waiting for a core, so it is the better number on a shared machine)."""
+def _latency(policy, data: ArrayDataset, calls: int, warmup: int,
+             precision: str = "float32") -> tuple[list[float], list[float]]:
+    """Wall-clock and process-CPU milliseconds per ``predict`` call in ``precision`` (CPU time leaves out the time
+    spent waiting for a core, so it is the better number on a shared machine)."""
     gen = torch.Generator().manual_seed(0)
     obs_np = [{k: v[i:i + 1].numpy() for k, v in data.obs.items()} for i in range(len(data))]
     for i in range(warmup):
-        policy.predict(obs_np[i % len(obs_np)], generator=gen)
+        with autocast(precision):
+            policy.predict(obs_np[i % len(obs_np)], generator=gen)
     times, cpu = [], []
     for i in range(calls):
         t0, c0 = time.perf_counter(), time.process_time()
-        policy.predict(obs_np[i % len(obs_np)], generator=gen)
+        with autocast(precision):
+            policy.predict(obs_np[i % len(obs_np)], generator=gen)
         times.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
     return times, cpu
@@ -115,21 +118,23 @@ def _throughput(policy, data: ArrayDataset, batch_size: int, steps: int, precisi
 def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds: tuple[str, ...] = KINDS,
                        n_points: int = 512, n_goal: int = 256, calls: int = 50, warmup: int = 5,
                        train_steps: int = 3, batch_size: int = 100, threads: int = 1, chunk: int = 1,
-                       execute: int = 1, precision: str = "float32") -> dict[str, Any]:
+                       execute: int = 1, precision: str = "float32",
+                       predict_precision: str = "float32") -> dict[str, Any]:
     """Measure every kind; returns a JSON-ready dict (latencies in ms, throughput in samples/s).
 
     ``chunk`` H: actions per inference (every kind predicts the flat ``(H·3)`` chunk: the ``single-frame``
     setting with ``chunk=H, execute=K``); ``execute`` K ≤ H: actions executed per inference; ``precision``: of
-    the timed training steps (:attr:`doughlab.policies.TrainConfig.precision`; latency is float32's, as the
-    evaluation's inference).
+    the timed training steps (:attr:`doughlab.policies.TrainConfig.precision`); ``predict_precision``: of the timed
+    ``predict`` calls (:attr:`doughlab.policies.runner.Execution.precision`).
     """
     if chunk < 1 or not 1 <= execute <= chunk:
         raise ArgumentRangeError(f"need chunk ≥ 1 and 1 ≤ execute ≤ chunk, got chunk={chunk}, execute={execute}")
     if calls < 1 or train_steps < 1 or batch_size < 1 or threads < 1:
         raise ArgumentRangeError(f"calls, train_steps, batch_size and threads must be ≥ 1, got {calls}, {train_steps}, "
                                  f"{batch_size} and {threads}")
-    if precision not in PRECISIONS:
-        raise ArgumentRangeError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    for p in (precision, predict_precision):
+        if p not in PRECISIONS:
+            raise ArgumentRangeError(f"precision must be one of {list(PRECISIONS)}, got {p!r}")
     setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -137,14 +142,15 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
     out: dict[str, Any] = {"preset": preset, "encoder": encoder, "n_points": n_points, "n_goal": n_goal,
                            "obs_per_call": 1, "chunk": chunk, "execute": execute, "threads": threads,
                            "train_batch_size": batch_size, "train_precision": precision,
+                           "predict_precision": predict_precision,
                            "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
                            "matmul_peak_gflops": matmul_peak_gflops(), "methods": {}}
     peak = out["matmul_peak_gflops"]
-    if precision == "bfloat16":  # the training roofline at the bfloat16 matmul peak (latency stays float32's)
+    if "bfloat16" in (precision, predict_precision):  # the rooflines of bfloat16 work at a bfloat16 matmul's peak
         out["matmul_peak_gflops_bf16"] = matmul_peak_gflops(dtype=torch.bfloat16)
     for kind in kinds:
         policy = build_policy(kind, data, preset=preset, encoder=encoder, setting=setting)
-        ms, cpu = _latency(policy, data, calls, warmup)
+        ms, cpu = _latency(policy, data, calls, warmup, predict_precision)
         row: dict[str, Any] = {"latency_ms_median": statistics.median(ms), "latency_ms_mean": statistics.fmean(ms),
                                "latency_ms_p90": sorted(ms)[int(0.9 * (len(ms) - 1))],
                                "latency_ms_per_action": statistics.median(ms) / execute,
@@ -161,9 +167,11 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
                                      else row["train_samples_per_s"] >= TARGET_SAMPLES_PER_S[kind])
         row["train_samples_per_s_online"] = _throughput(policy, data, batch_size, train_steps, precision)
         row["train_gflop_per_sample"], row["predict_gflop"] = _flops(policy, grouped, batch_size)
-        row["train_roofline_samples_per_s"] = out.get("matmul_peak_gflops_bf16", peak) / row["train_gflop_per_sample"]
+        train_peak = out["matmul_peak_gflops_bf16"] if precision == "bfloat16" else peak
+        row["train_roofline_samples_per_s"] = train_peak / row["train_gflop_per_sample"]
         row["train_peak_fraction"] = row["train_samples_per_s"] / row["train_roofline_samples_per_s"]
-        row["latency_roofline_ms"] = 1e3 * row["predict_gflop"] / peak / execute
+        predict_peak = out["matmul_peak_gflops_bf16"] if predict_precision == "bfloat16" else peak
+        row["latency_roofline_ms"] = 1e3 * row["predict_gflop"] / predict_peak / execute
         row["train_batch_size"] = batch_size
         row["parameters"] = sum(p.numel() for p in policy.parameters())
         out["methods"][kind] = row

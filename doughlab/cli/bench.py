@@ -117,6 +117,7 @@ def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
              threads: int = typer.Option(1, min=1, help="torch CPU threads"),
              batch_size: int = typer.Option(100, help="training batch (the paper's 100; the quick study's 32)"),
              precision: str = typer.Option("float32", help="training steps in float32 | bfloat16 (autocast)"),
+             predict_precision: str = typer.Option("float32", help="predict calls in float32 | bfloat16 (autocast)"),
              json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
     from doughlab.bench.policies import run_policies_bench, write_result
@@ -125,7 +126,7 @@ def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
     try:
         bench = run_policies_bench(preset.value, encoder, chosen, calls=calls, train_steps=train_steps,
                                    threads=threads, chunk=chunk, execute=execute, batch_size=batch_size,
-                                   precision=precision)
+                                   precision=precision, predict_precision=predict_precision)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

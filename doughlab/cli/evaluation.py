@@ -53,6 +53,8 @@ def evaluate_cmd(
     ensemble: float = typer.Option(None, help="checkpoints only: ACT's temporal ensembling with coefficient m ≥ 0 "
                                               "(query every step, average the chunks covering it, weight exp(−m·i), "
                                               "i = 0 the oldest; ACT: 0.01)"),
+    precision: str = typer.Option(None, help="checkpoints only: each query in float32 (default) | bfloat16 "
+                                             "(autocast)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ) -> None:
     """Roll a policy on each configuration of a split: per-configuration normalized EMD, mean ± std,
@@ -66,8 +68,8 @@ def evaluate_cmd(
         summary = evaluate(policy, out, preset=preset.value, split=split, episodes=episodes, configs=names, seed=seed,
                            videos=videos, workers=workers, executor=executor, address=address, plan_cache=demos,
                            batch=batch, rollouts=rollouts, overrides=overrides or None,
-                           execution={k: v for k, v in (("execute", execute), ("ensemble", ensemble))
-                                      if v is not None} or None)
+                           execution={k: v for k, v in (("execute", execute), ("ensemble", ensemble),
+                                                                 ("precision", precision)) if v is not None} or None)
     except (AgentError, EvaluationError, ValueError) as e:
         _fail(str(e))
     if as_json:

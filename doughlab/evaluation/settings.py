@@ -11,8 +11,8 @@ from typing import Any
 from doughlab.errors import DoughlabError, UnknownNameError
 from doughlab.evaluation.methods import REGISTRY
 from doughlab.io import json_roundtrip
+from doughlab.policies.precision import PRECISIONS
 from doughlab.policies.setting import DEFAULT_SETTING, SETTINGS, parse_setting
-from doughlab.policies.train import PRECISIONS
 from doughlab.tasks.presets import PRESET_NAMES, get_preset
 
 EXECUTION_FIELDS = ("workers", "demo_batch", "eval_batch")
@@ -66,7 +66,8 @@ class ReproduceSettings:
     first one's ``demos/`` and ``train/``, as for ``eval_checkpoint``); eval_execute / eval_ensemble: how every
     chunked learner (H > 1; rows with H = 1 run as trained) executes its chunks at evaluation — K actions before
     re-planning, or ACT's temporal ensembling with coefficient m (:class:`doughlab.policies.runner.Execution`;
-    None: the setting's K).
+    None: the setting's K); eval_precision: every checkpoint's queries at evaluation in ``float32`` or under
+    bfloat16 autocast (``Execution.precision``; the validation rollouts that choose the checkpoint stay float32).
     """
 
     preset: str
@@ -99,6 +100,7 @@ class ReproduceSettings:
     eval_policy_set: tuple[str, ...] = ()
     eval_execute: int | None = None
     eval_ensemble: float | None = None
+    eval_precision: str = "float32"
 
     def validate(self) -> ReproduceSettings:
         get_preset(self.preset)
@@ -108,6 +110,7 @@ class ReproduceSettings:
                   ("plateau_patience", self.plateau_patience >= 0, "must be ≥ 0"),
                   ("val_rollouts", self.val_rollouts >= 0, "must be ≥ 0"),
                   ("train_precision", self.train_precision in PRECISIONS, f"must be one of {list(PRECISIONS)}"),
+                  ("eval_precision", self.eval_precision in PRECISIONS, f"must be one of {list(PRECISIONS)}"),
                   ("demo_batch", self.demo_batch >= 1, "must be ≥ 1"),
                   ("setting", _parses_as_setting(self.setting),
                    f"must be one of {sorted(SETTINGS)}, optionally with overrides (NAME:field=value,...)"),

@@ -26,6 +26,7 @@ import torch
 
 from doughlab.errors import DoughlabError
 from doughlab.policies.base import Policy
+from doughlab.policies.precision import PRECISIONS, autocast
 from doughlab.policies.setting import Setting
 
 
@@ -38,11 +39,14 @@ class Execution:
     """How the runner executes a policy's chunks (see the module docstring).
 
     execute: actions executed before re-planning (None: the setting's K); ensemble: ACT's temporal-ensembling
-    coefficient m ≥ 0 (None: off; on, the policy is queried every step and ``execute`` must be None or 1).
+    coefficient m ≥ 0 (None: off; on, the policy is queried every step and ``execute`` must be None or 1);
+    precision: of each query, ``bfloat16`` runs ``predict`` under bfloat16 autocast (:mod:`doughlab.policies.precision`;
+    None: float32).
     """
 
     execute: int | None = None
     ensemble: float | None = None
+    precision: str | None = None
 
     def __post_init__(self) -> None:
         if self.execute is not None and (isinstance(self.execute, bool) or not isinstance(self.execute, int)
@@ -56,10 +60,14 @@ class Execution:
             if self.execute not in (None, 1):
                 raise ExecutionError(f"temporal ensembling queries the policy every step; execute "
                                      f"{self.execute} cannot go with it")
+        if self.precision is not None and self.precision not in PRECISIONS:
+            raise ExecutionError(f"precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        if self.precision == "float32":  # the default: one spelling, so fingerprints do not depend on it
+            object.__setattr__(self, "precision", None)
 
     @property
     def is_default(self) -> bool:
-        return self.execute is None and self.ensemble is None
+        return self.execute is None and self.ensemble is None and self.precision is None
 
     def check(self, setting: Setting) -> None:
         """Raise :class:`ExecutionError` when ``setting``'s chunk cannot be run this way."""
@@ -133,7 +141,8 @@ class PolicyRunner:
 
     def _predict(self, win: dict[str, np.ndarray]) -> np.ndarray:
         """The policy's chunk ``(B, H, A)`` for the window ``win`` (one query)."""
-        chunk = self.policy.predict(win, generator=self.generator)
+        with autocast(self.execution.precision or "float32"):
+            chunk = self.policy.predict(win, generator=self.generator)
         self.replans += 1
         return np.asarray(chunk, dtype=np.float64).reshape(len(win["goal"]), self.setting.chunk, self.A)
 

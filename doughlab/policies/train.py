@@ -50,19 +50,9 @@ from doughlab.policies.batches import (  # noqa: F401  (re-exported: the trainin
     val_action_mse,
     with_groupings,
 )
+from doughlab.policies.precision import PRECISIONS, autocast  # noqa: F401  (re-exported)
 from doughlab.policies.presets import make_policy
 from doughlab.policies.setting import SETTINGS, Setting
-
-PRECISIONS = ("float32", "bfloat16")
-"""Training precisions (:attr:`TrainConfig.precision`)."""
-
-
-def autocast(precision: str, device: torch.device | str = "cpu"):
-    """The context a training step's loss runs in: ``torch.autocast`` to bfloat16, or nothing for float32."""
-    if precision not in PRECISIONS:
-        raise TrainDataError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    device_type = torch.device(device).type
-    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
 
 
 @dataclass

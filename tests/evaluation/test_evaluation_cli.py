@@ -171,12 +171,16 @@ def test_eval_execution_applies_to_the_chunked_rows_only(tmp_path):
 
 
 def test_train_precision_reaches_every_imitation_job_and_old_runs_resume(tmp_path):
+    from doughlab.bench.policies import synthetic_clouds
     from doughlab.evaluation.context import RunContext
     from doughlab.evaluation.methods import REGISTRY
     from doughlab.evaluation.progress import Progress
     from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.evaluate import eval_specs
     from doughlab.evaluation.stages.train import make_job
     from doughlab.evaluation.tables import _budget
+    from doughlab.io import write_json
+    from doughlab.policies import build_policy
 
     settings = reproduce_settings("tiny", {"methods": "bc,ibc-langevin@single-frame,sac",
                                            "train_precision": "bfloat16"})
@@ -184,6 +188,16 @@ def test_train_precision_reaches_every_imitation_job_and_old_runs_resume(tmp_pat
                      progress=Progress(tmp_path / "run", 1, enabled=False), timings={})
     jobs = {m: make_job(ctx, REGISTRY[m], 0) for m in settings.methods}
     assert all(job.precision == "bfloat16" for job in jobs.values())
+    # eval_precision: every checkpoint's queries at evaluation (chunked or not); the other agents have none
+    settings = reproduce_settings("tiny", {"methods": "bc,scripted", "eval_precision": "bfloat16"})
+    ctx = RunContext(out=tmp_path / "eval", settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path / "eval", 1, enabled=False), timings={})
+    write_json(ctx.out / "eval_configs.json", {"heldout": ["heldout-00"], "train": ["train-000"],
+                                               "train_demonstrated": []})
+    write_json(ctx.done_marker("bc", 0), {"checkpoint": "best"})
+    build_policy("bc", synthetic_clouds(8), preset="tiny").save(ctx.train_dir("bc", 0) / "best")
+    runs = {sp.meta["method"]: sp.agent.execution for sp in eval_specs(ctx)}
+    assert runs == {"bc": {"precision": "bfloat16"}, "scripted": None}
     assert _budget({"train_steps": 5, "train_precision": "bfloat16"}) == "5 steps under bfloat16 autocast"
     assert _budget({"train_steps": 5}) == "5 steps"  # results written before the field existed
     with pytest.raises(SettingsError, match="train_precision = 'float16': must be one of"):

@@ -66,9 +66,10 @@ def test_the_roofline_bounds_the_measured_rate():
 
 def test_bfloat16_training_is_timed_against_the_bfloat16_roofline():
     res = run_policies_bench("tiny", "pointnet", ("bc",), n_points=64, n_goal=32, calls=2, warmup=1, train_steps=1,
-                             batch_size=8, precision="bfloat16")
-    assert res["train_precision"] == "bfloat16" and res["train_batch_size"] == 8
+                             batch_size=8, precision="bfloat16", predict_precision="bfloat16")
+    assert res["train_precision"] == res["predict_precision"] == "bfloat16" and res["train_batch_size"] == 8
     row = res["methods"]["bc"]
     assert row["train_roofline_samples_per_s"] == pytest.approx(res["matmul_peak_gflops_bf16"]
                                                                 / row["train_gflop_per_sample"])
+    assert row["latency_roofline_ms"] == pytest.approx(1e3 * row["predict_gflop"] / res["matmul_peak_gflops_bf16"])
     assert row["train_samples_per_s"] > 0

@@ -135,7 +135,7 @@ def test_temporal_ensemble_averages_the_chunks_covering_each_step():
 
 
 @pytest.mark.parametrize("bad", [dict(execute=0), dict(execute=1.5), dict(ensemble=-0.1), dict(ensemble=float("nan")),
-                                 dict(execute=2, ensemble=0.01)])
+                                 dict(execute=2, ensemble=0.01), dict(precision="float16")])
 def test_bad_executions_are_refused(bad):
     with pytest.raises(ExecutionError):
         Execution(**bad)
@@ -177,3 +177,25 @@ def test_evaluation_runs_a_checkpoint_with_another_execution(tmp_path):
         recs = json.loads((out / "per_config.json").read_text())
         assert [r["agent_info"]["replans"] for r in recs] == [want, want]
         assert all(r["agent_info"].get("execution") == execution for r in recs)
+
+
+def test_bfloat16_queries_act_like_float32_ones_to_its_rounding(tmp_path):
+    """``Execution(precision="bfloat16")``: each query under bfloat16 autocast (other actions than float32's, by
+    bfloat16's rounding only); float32 is the default's one spelling; the CLI refuses another precision."""
+    from doughlab.policies import ArrayDataset, build_policy
+
+    assert Execution(precision="float32") == Execution() and Execution(precision="float32").is_default
+    assert Execution(precision="bfloat16").to_dict() == {"precision": "bfloat16"}
+    g = torch.Generator().manual_seed(0)
+    obs = {"points": torch.rand(16, 12, 3, generator=g), "goal": torch.rand(16, 8, 3, generator=g),
+           "tool": torch.rand(16, 7, generator=g)}
+    policy = build_policy("bc", ArrayDataset(obs, torch.rand(16, 3, generator=g) * 2 - 1), "tiny", "pointnet")
+    env_obs = {k: v[:4].numpy() for k, v in obs.items()}
+    acts = {p: PolicyRunner(policy, execution=Execution(precision=p)).act_batch(env_obs) for p in ("float32",
+                                                                                                  "bfloat16")}
+    assert not np.array_equal(acts["float32"], acts["bfloat16"])
+    np.testing.assert_allclose(acts["bfloat16"], acts["float32"], atol=0.05)
+    policy.save(tmp_path / "p")
+    r = CliRunner().invoke(app, ["evaluate", "--policy", str(tmp_path / "p"), "--out", str(tmp_path / "cli"),
+                                 "--preset", "tiny", "--precision", "half"])
+    assert r.exit_code == 2 and "precision must be one of" in r.output and not (tmp_path / "cli").exists()

@@ -156,7 +156,7 @@ def test_stored_groupings_train_exactly_as_recomputed_ones(tmp_path):
 def test_bfloat16_autocast_trains_the_float32_weights_like_float32(tmp_path):
     """Under bfloat16 autocast the loss and every gradient are float32 tensors, the weights stay float32, and a run
     learns what the float32 run learns, to bfloat16's rounding."""
-    from doughlab.policies.train import autocast
+    from doughlab.policies.precision import autocast
 
     g = torch.Generator().manual_seed(2)
     n = 64

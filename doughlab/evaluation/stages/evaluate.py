@@ -18,7 +18,8 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
     s = ctx.settings
     cfgs = ctx.eval_configs()
     overrides = s.policy_overrides("eval_policy_set") if s.eval_policy_set else {}
-    execution = s.execution()
+    execution = s.execution()  # chunk execution: chunked learners only
+    precision = {"precision": s.eval_precision} if s.eval_precision != "float32" else {}  # every checkpoint
     specs = []
     for m in ctx.methods():
         seeds = ctx.method_seeds(m.name)
@@ -32,8 +33,8 @@ def eval_specs(ctx: RunContext) -> list[EvalSpec]:
                 if ckpt is None:
                     raise ReproduceError(f"{m.name} seed {sd} is not trained (no {ctx.done_marker(m.name, sd)})")
                 chunked = execution and _chunk(ckpt) > 1
-                agent = agent_spec(ckpt, label=m.name, overrides=overrides.get(m.policy),
-                                   execution=execution if chunked else None)
+                run = {**(execution if chunked else {}), **precision} or None
+                agent = agent_spec(ckpt, label=m.name, overrides=overrides.get(m.policy), execution=run)
             for split in SPLITS:
                 names = list(cfgs[split])
                 if m.agent == "expert" and split == "train" and s.expert_train == "demonstrated":
