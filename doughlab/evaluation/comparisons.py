@@ -48,9 +48,14 @@ def _matrix(per_seed: dict[int, list[dict]], configs: list[str]) -> dict[int, np
     return {sd: floored(score_matrix({sd: recs}, configs))[0] for sd, recs in per_seed.items()}
 
 
+ROUNDING = 1e-12
+"""Paired differences smaller than this are float rounding (two evaluations of the same weights and plan summed
+in another order), counted as ties: otherwise a t over identical scores resolves a 1e-17 "difference"."""
+
+
 def paired_difference(data: dict[str, Any], a: str, b: str, split: str) -> dict[str, Any] | None:
-    """Mean and 95 % CI of score(a) − score(b) over shared (seed, configuration) pairs of ``split``; None when
-    the two rows share no configuration."""
+    """Mean and 95 % CI of score(a) − score(b) over shared (seed, configuration) pairs of ``split`` (differences
+    below :data:`ROUNDING` counted as 0); None when the two rows share no configuration."""
     sa, sb = data[a][split], data[b][split]
     configs = sorted({r["config"] for recs in sa.values() for r in recs}
                      & {r["config"] for recs in sb.values() for r in recs})
@@ -66,6 +71,7 @@ def paired_difference(data: dict[str, Any], a: str, b: str, split: str) -> dict[
     if not rows:
         return None
     d = np.stack([x - y for x, y in rows])
+    d = np.where(np.abs(d) < ROUNDING, 0.0, d)  # NaN stays NaN
     ok = d[np.isfinite(d)]
     if len(ok) == 0:
         return None

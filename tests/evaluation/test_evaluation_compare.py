@@ -114,3 +114,14 @@ def test_one_run_compares_its_own_rows_with_both_intervals(tmp_path):
     assert row in res.output  # t over the seed means 0.20, 0.21 (df = 1)
     none = CliRunner().invoke(app, ["compare", str(run), "--methods", "sac"])
     assert none.exit_code == 2 and "no pair of the study's rows" in none.output
+
+
+def test_float_rounding_is_a_tie_not_a_resolved_difference(tmp_path):
+    """The same scores summed in another order differ by ~1e-17: no interval resolves that (a t over three equal
+    per-seed differences would)."""
+    x = 0.1 + 0.2  # 0.30000000000000004
+    a = _run(tmp_path / "a", {}, {"sac": {sd: {"train": [0.3, 0.5]} for sd in range(3)}})
+    b = _run(tmp_path / "b", {}, {"sac": {sd: {"train": [x, 0.5]} for sd in range(3)}})
+    row = compare_runs(a, b)["rows"][0]
+    assert row["mean"] == 0 and row["ci95"] == [0, 0] and row["ci95_seeds"] == [0, 0]
+    assert not row["resolved"] and not row["resolved_seeds"]
