@@ -96,15 +96,19 @@ def test_eval_checkpoint_last_evaluates_the_final_weights_and_old_runs_resume(tm
     with pytest.raises(SettingsError, match="eval_checkpoint = 'final'"):
         reproduce_settings("tiny", {"eval_checkpoint": "final"})
     # a run recorded before eval_checkpoint existed ran with its default, so it resumes
-    run = tmp_path / "old"
+    _old_run_resumes_with_the_default(tmp_path / "old", "eval_checkpoint", "last", r"eval_checkpoint: 'best' → 'last'")
+
+
+def _old_run_resumes_with_the_default(run, field: str, other: str, refusal: str) -> None:
+    """A run whose settings.json lacks ``field`` (recorded before it existed) resumes with its default and refuses
+    ``other`` with the message ``refusal``."""
     reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
     rec = json.loads((run / "settings.json").read_text())
-    del rec["settings"]["eval_checkpoint"]
+    del rec["settings"][field]
     (run / "settings.json").write_text(json.dumps(rec))
     reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
-    with pytest.raises(ReproduceError, match=r"eval_checkpoint: 'best' → 'last'"):
-        reproduce(run, preset="tiny", overrides={"demo_episodes": 4, "eval_checkpoint": "last"}, stages=(),
-                  progress=False)
+    with pytest.raises(ReproduceError, match=refusal):
+        reproduce(run, preset="tiny", overrides={"demo_episodes": 4, field: other}, stages=(), progress=False)
 
 
 def test_eval_policy_set_loads_every_checkpoint_of_its_kind_with_the_overrides(tmp_path):
@@ -202,12 +206,5 @@ def test_train_precision_reaches_every_imitation_job_and_old_runs_resume(tmp_pat
     assert _budget({"train_steps": 5}) == "5 steps"  # results written before the field existed
     with pytest.raises(SettingsError, match="train_precision = 'float16': must be one of"):
         reproduce_settings("tiny", {"train_precision": "float16"})
-    run = tmp_path / "old"
-    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
-    rec = json.loads((run / "settings.json").read_text())
-    del rec["settings"]["train_precision"]
-    (run / "settings.json").write_text(json.dumps(rec))
-    reproduce(run, preset="tiny", overrides={"demo_episodes": 4}, stages=(), progress=False)
-    with pytest.raises(ReproduceError, match=r"train_precision: 'float32' → 'bfloat16'"):
-        reproduce(run, preset="tiny", overrides={"demo_episodes": 4, "train_precision": "bfloat16"}, stages=(),
-                  progress=False)
+    _old_run_resumes_with_the_default(tmp_path / "old", "train_precision", "bfloat16",
+                                      r"train_precision: 'float32' → 'bfloat16'")
