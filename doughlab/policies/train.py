@@ -50,7 +50,7 @@ from doughlab.policies.batches import (  # noqa: F401  (re-exported: the trainin
     val_action_mse,
     with_groupings,
 )
-from doughlab.policies.precision import PRECISIONS, autocast  # noqa: F401  (re-exported)
+from doughlab.policies.precision import PRECISIONS, autocast
 from doughlab.policies.presets import make_policy
 from doughlab.policies.setting import SETTINGS, Setting
 
