@@ -79,7 +79,7 @@ class ConfigError(ValueError):
 
     def __init__(self, field_name: str, message: str):
         super().__init__(f"invalid task configuration: {field_name}: {message}")
-        self.field = field_name
+        self.field, self.message = field_name, message
 
 
 def radius_of_volume(volume: float) -> float:
@@ -236,11 +236,12 @@ class TaskConfig:
         return cfg.validate()
 
     @classmethod
-    def from_json(cls, text: str) -> TaskConfig:
+    def from_json(cls, text: str, source: str = "<json>") -> TaskConfig:
+        """From JSON ``text``; ``source`` (a file's path) names it when it is not valid JSON."""
         try:
             return cls.from_dict(json.loads(text))
         except json.JSONDecodeError as e:
-            raise ConfigError("<json>", f"not valid JSON: {e}") from e
+            raise ConfigError(source, f"not valid JSON: {e}") from e
 
 
 def _capsule_distance(point: np.ndarray, center: np.ndarray, yaw: float) -> float:
@@ -347,4 +348,9 @@ def load_config(source: str | Path | dict | TaskConfig) -> TaskConfig:
     if not path.is_file():
         raise ConfigError("<source>", f"{text!r} is neither a canonical name (train-NNN, heldout-NN), "
                           "a JSON object nor an existing JSON file")
-    return TaskConfig.from_json(path.read_text())
+    try:
+        return TaskConfig.from_json(path.read_text(), source=str(path))
+    except ConfigError as e:
+        if e.field == str(path):
+            raise
+        raise ConfigError(e.field, f"{e.message} (in {path})") from e

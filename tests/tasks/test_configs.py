@@ -73,6 +73,19 @@ def test_json_round_trip(train, tmp_path):
     assert load_config(c.to_dict()) == c
 
 
+def test_a_config_file_s_errors_name_the_file(train, tmp_path):
+    bad_json = tmp_path / "broken.json"
+    bad_json.write_text('{"volume": ')
+    with pytest.raises(ConfigError, match="broken.json: not valid JSON") as e:
+        load_config(str(bad_json))
+    assert e.value.field == str(bad_json)
+    bad_field = tmp_path / "negative.json"
+    bad_field.write_text(json.dumps(_edit(train[0], volume=-1e-3)))
+    with pytest.raises(ConfigError, match=r"volume: .*\(in .*negative.json\)") as e:
+        load_config(str(bad_field))
+    assert e.value.field == "volume"
+
+
 def _edit(c, **kw):
     d = c.to_dict()
     d.update(kw)
