@@ -236,12 +236,16 @@ class TaskConfig:
         return cfg.validate()
 
     @classmethod
-    def from_json(cls, text: str, source: str = "<json>") -> TaskConfig:
-        """From JSON ``text``; ``source`` (a file's path) names it when it is not valid JSON."""
+    def from_json(cls, text: str, source: str | None = None) -> TaskConfig:
+        """From JSON ``text``; ``source`` (a file's path), when given, is named in any error."""
         try:
             return cls.from_dict(json.loads(text))
         except json.JSONDecodeError as e:
-            raise ConfigError(source, f"not valid JSON: {e}") from e
+            raise ConfigError(source or "<json>", f"not valid JSON: {e}") from e
+        except ConfigError as e:
+            if source is None:
+                raise
+            raise ConfigError(e.field, f"{e.message} (in {source})") from e
 
 
 def _capsule_distance(point: np.ndarray, center: np.ndarray, yaw: float) -> float:
@@ -348,9 +352,4 @@ def load_config(source: str | Path | dict | TaskConfig) -> TaskConfig:
     if not path.is_file():
         raise ConfigError("<source>", f"{text!r} is neither a canonical name (train-NNN, heldout-NN), "
                           "a JSON object nor an existing JSON file")
-    try:
-        return TaskConfig.from_json(path.read_text(), source=str(path))
-    except ConfigError as e:
-        if e.field == str(path):
-            raise
-        raise ConfigError(e.field, f"{e.message} (in {path})") from e
+    return TaskConfig.from_json(path.read_text(), source=str(path))
