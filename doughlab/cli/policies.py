@@ -60,6 +60,8 @@ def train_cmd(
                                              "the checkpoint (0: validation action MSE)"),
     ckpt_every: int = typer.Option(500, help="save last/ and evaluate for best/ every N steps"),
     noise_std: float = typer.Option(0.01, help="std of the Gaussian noise added to actions (seed: 0.01)"),
+    obs_noise: float = typer.Option(0.0, help="std of the Gaussian jitter added to every cloud point of each batch "
+                                              "(simulator length units; 0: off)"),
     resume: bool = typer.Option(True, help="continue from OUT/last if it holds a run of this kind"),
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
     cache_grouping: bool = typer.Option(True, "--cache-grouping/--no-cache-grouping",
@@ -87,7 +89,8 @@ def train_cmd(
         cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                           ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
                           plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta,
-                          plateau_after=plateau_after, cache_grouping=cache_grouping, precision=precision)
+                          plateau_after=plateau_after, cache_grouping=cache_grouping, precision=precision,
+                          obs_noise_std=obs_noise)
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,

@@ -1,16 +1,16 @@
 """Training loop shared by every policy kind. Works with any torch ``Dataset`` of ``(obs, action)`` items, ``obs`` a
-vector ``(D,)`` or a point-cloud dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}`` (or a window of the
-policy's setting, ``policies.processing``). A budget in steps or in ``epochs`` (passes over the training set),
-optionally cut short at a plateau of the validation metric (``plateau_patience`` evaluations without a
-``plateau_min_delta`` improvement, never before ``plateau_after`` of the budget: a closed-loop score can sit at its
-floor for the first validations of a model that is still learning); AdamW with a linear warm-up of at most 5 % of
-the run (``warmup_fraction``) then cosine decay, seeded, gradient clipping, the paper's N(0, σ) action noise
-(``noise_std``, raw action units), a validation metric every ``eval_every`` steps (``doughlab train``: closed-loop
-normalized EMD of rollouts on validation configurations; default here: MSE of ``predict`` against the held-out
-actions) keeping ``best/``, ``last/`` every ``ckpt_every`` steps with the optimizer state for resuming,
-``Policy.on_train_step()`` after each optimizer step, learning curves in ``train_log.json`` (``history``: training
-loss per ``log_every`` steps; ``val``: validation metric per evaluation) and in TensorBoard (``tb/``), and a
-progress bar.
+vector ``(D,)`` or a point-cloud dict ``{"points": (N,3), "goal": (M,3), "tool": (7,)}`` (or a window of the policy's
+setting, ``policies.processing``). A budget in steps or in ``epochs`` (passes over the training set), optionally cut
+short at a plateau of the validation metric (``plateau_patience`` evaluations without a ``plateau_min_delta``
+improvement, never before ``plateau_after`` of the budget: a closed-loop score can sit at its floor for the first
+validations of a model that is still learning); AdamW with a linear warm-up of at most 5 % of the run
+(``warmup_fraction``) then cosine decay, seeded, gradient clipping, the paper's N(0, σ) action noise (``noise_std``,
+raw action units), optional N(0, σ) jitter of every cloud point (``obs_noise_std``), a validation metric every
+``eval_every`` steps (``doughlab train``: closed-loop normalized EMD of rollouts on validation configurations;
+default here: MSE of ``predict`` against the held-out actions) keeping ``best/``, ``last/`` every ``ckpt_every``
+steps with the optimizer state for resuming, ``Policy.on_train_step()`` after each optimizer step, learning curves in
+``train_log.json`` (``history``: training loss per ``log_every`` steps; ``val``: validation metric per evaluation)
+and in TensorBoard (``tb/``), and a progress bar.
 """
 
 from __future__ import annotations
@@ -73,6 +73,9 @@ class TrainConfig:
     min_lr_ratio: float = 0.05
     grad_clip: float = 1.0  # max gradient norm; <= 0 disables
     noise_std: float = 0.01  # seed: N(0, 0.01) noise on demonstration actions
+    # N(0, obs_noise_std) jitter (simulator length units; a cell is dx, 1/40 at quick) of every point of the observed
+    # and goal clouds of each training batch, drawn afresh per batch (0: off); cached groupings stay the stored cloud's
+    obs_noise_std: float = 0.0
     seed: int = 0
     device: str = "cpu"
     ckpt_every: int = 500
@@ -98,7 +101,7 @@ class TrainConfig:
         checks = [("batch_size", self.batch_size >= 1, "≥ 1"),
                   ("lr", f(self.lr) and self.lr > 0, "a finite number > 0"),
                   *[(n, f(getattr(self, n)) and getattr(self, n) >= 0, "a finite number ≥ 0")
-                    for n in ("epochs", "weight_decay", "noise_std", "plateau_min_delta")],
+                    for n in ("epochs", "weight_decay", "noise_std", "obs_noise_std", "plateau_min_delta")],
                   ("grad_clip", f(self.grad_clip), "a finite number (≤ 0 disables it)"),
                   ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
                   *[(n, getattr(self, n) >= low, f"≥ {low}") for n, low in (
@@ -234,6 +237,8 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
         obs, action = _to_device(obs, device), torch.as_tensor(action, dtype=torch.float32).to(device)
         if cfg.noise_std > 0:
             action = action + cfg.noise_std * torch.randn(action.shape, generator=dgen, device=device)
+        if cfg.obs_noise_std > 0:
+            obs = jitter_clouds(obs, cfg.obs_noise_std, dgen)
         with autocast(cfg.precision, device):
             loss, metrics = policy.loss(obs, action, generator=dgen)
         if not torch.isfinite(loss):
@@ -313,6 +318,16 @@ def _save_last(policy, opt, sched, dgen, step, best, log, out: Path) -> None:
     torch.save(state, tmp)
     tmp.replace(out / "last" / "train_state.pt")
     (out / "train_log.json").write_text(json.dumps(log, indent=2))
+
+
+def jitter_clouds(obs: Any, std: float, generator: torch.Generator) -> Any:
+    """A copy of the batch ``obs`` with N(0, ``std``) noise (simulator length units) added to each coordinate of its
+    ``points`` and ``goal`` clouds (any leading shape, e.g. ``(B, k, N, 3)``); the other keys, and a vector
+    observation, as given. New tensors: the stored observations the batch was taken from are left as they were."""
+    if not isinstance(obs, dict):
+        return obs
+    return {k: v + std * torch.randn(v.shape, generator=generator, device=v.device, dtype=v.dtype)
+            if k in ("points", "goal") else v for k, v in obs.items()}
 
 
 def _resume(policy, opt, sched, dgen, out: Path, log):

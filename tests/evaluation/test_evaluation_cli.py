@@ -208,3 +208,33 @@ def test_train_precision_reaches_every_imitation_job_and_old_runs_resume(tmp_pat
         reproduce_settings("tiny", {"train_precision": "float16"})
     _old_run_resumes_with_the_default(tmp_path / "old", "train_precision", "bfloat16",
                                       r"train_precision: 'float32' → 'bfloat16'")
+
+
+def test_train_obs_noise_reaches_every_imitation_job_s_train_config_and_old_runs_resume(tmp_path, monkeypatch):
+    import doughlab.policies.data
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.methods import REGISTRY
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.train import imitation_job, make_job
+    from doughlab.evaluation.tables import _budget
+
+    settings = reproduce_settings("tiny", {"methods": "bc,ibc-dfo@single-frame", "train_obs_noise": "0.0025"})
+    ctx = RunContext(out=tmp_path / "run", settings=settings, seeds=[0], executor="local", address=None,
+                     progress=Progress(tmp_path / "run", 1, enabled=False), timings={})
+    jobs = [make_job(ctx, REGISTRY[m], 0) for m in settings.methods]
+    assert [job.obs_noise for job in jobs] == [0.0025, 0.0025]
+    seen = []
+
+    def fake_train(kind, data, out, cfg, **kw):
+        seen.append(cfg.obs_noise_std)
+        return None, {}
+    monkeypatch.setattr(doughlab.policies.data, "train_from_store", fake_train)
+    imitation_job(jobs[0])
+    assert seen == [0.0025]
+    assert _budget({"train_steps": 5, "train_obs_noise": 0.0025}) == "5 steps, clouds jittered by N(0, 0.0025)"
+    for bad in ("-0.1", "nan"):
+        with pytest.raises(SettingsError, match="train_obs_noise = .*: must be a finite number ≥ 0"):
+            reproduce_settings("tiny", {"train_obs_noise": bad})
+    _old_run_resumes_with_the_default(tmp_path / "old", "train_obs_noise", "0.0025",
+                                      r"train_obs_noise: 0.0 → 0.0025")

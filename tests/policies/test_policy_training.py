@@ -87,6 +87,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     ("batch_size", 0, "batch_size must be ≥ 1"), ("lr", 0.0, "lr must be a finite number > 0"),
     ("lr", float("nan"), "lr must be a finite number > 0"),
     ("noise_std", -1.0, "noise_std must be a finite number ≥ 0"),
+    ("obs_noise_std", float("inf"), "obs_noise_std must be a finite number ≥ 0"),
     ("epochs", -2.0, "epochs must be a finite number ≥ 0"), ("ckpt_every", -1, "ckpt_every must be ≥ 1"),
     ("plateau_min_delta", -1.0, "plateau_min_delta must be"), ("lr_schedule", "step", "lr_schedule must be"),
     ("precision", "float16", r"precision must be one of \['float32', 'bfloat16'\]")])
@@ -183,3 +184,36 @@ def test_bfloat16_autocast_trains_the_float32_weights_like_float32(tmp_path):
     assert bf16 != f32  # and the matrix products did run in bfloat16
     with autocast("bfloat16"):
         assert (torch.randn(4, 5) @ torch.randn(5, 3)).dtype == torch.bfloat16
+
+
+def test_cloud_jitter_is_fresh_gaussian_noise_on_the_clouds_alone(tmp_path):
+    """``obs_noise_std``: every coordinate of the observed and goal clouds gets N(0, σ) noise, new in each batch;
+    the tool vector, the stored observations and a vector observation are left as they were; and a run with it
+    trains on other inputs than one without (different losses) from the same seed."""
+    from doughlab.policies.train import jitter_clouds
+
+    g = torch.Generator().manual_seed(3)
+    obs = {"points": torch.rand(32, 2, 64, 3, generator=g), "goal": torch.rand(32, 48, 3, generator=g),
+           "tool": torch.rand(32, 2, 9, generator=g)}
+    kept = {k: v.clone() for k, v in obs.items()}
+    gen = torch.Generator().manual_seed(0)
+    a, b = jitter_clouds(obs, 0.01, gen), jitter_clouds(obs, 0.01, gen)
+    assert all(torch.equal(obs[k], kept[k]) for k in obs)  # not in place
+    assert torch.equal(a["tool"], obs["tool"])
+    for k in ("points", "goal"):
+        d = (a[k] - obs[k]).flatten()
+        assert d.abs().mean() > 0 and abs(d.mean().item()) < 1e-3 and d.std().item() == pytest.approx(0.01, rel=0.05)
+        assert not torch.equal(a[k], b[k])  # drawn afresh for every batch
+    vec = torch.rand(4, 2)
+    assert jitter_clouds(vec, 0.01, gen) is vec
+    one_frame = {k: v[:, 0] if k != "goal" else v for k, v in kept.items()}
+    ds = ArrayDataset(one_frame, torch.rand(32, 3, generator=g) * 2 - 1)
+    losses = {}
+    for std in (0.0, 0.01):
+        torch.manual_seed(0)
+        policy = build_policy("bc", ds, preset="tiny", encoder="pointnet2")
+        log = train(policy, ds, None, tmp_path / str(std), quick_cfg(steps=20, batch_size=16, obs_noise_std=std))
+        assert log["train_config"]["obs_noise_std"] == std
+        losses[std] = [h["loss"] for h in log["history"]]
+    assert losses[0.0][0] != losses[0.01][0]
+    assert torch.equal(ds.obs["points"], kept["points"][:, 0])
