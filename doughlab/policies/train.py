@@ -206,7 +206,7 @@ def train(policy: Policy, train_set: Dataset, val_set: Dataset | None, out_dir: 
     step, best = 0, math.inf
     state_path = out / "last" / "train_state.pt"
     if cfg.resume and state_path.is_file():
-        step, best, log = _resume(policy, opt, sched, dgen, out, log)
+        step, best, log = _resume(policy, opt, sched, dgen, out, log, cfg)
     log.update(log_extra or {})
     out.mkdir(parents=True, exist_ok=True)
     eval_every = cfg.eval_every or cfg.ckpt_every
@@ -330,7 +330,11 @@ def jitter_clouds(obs: Any, std: float, generator: torch.Generator) -> Any:
             if k in ("points", "goal") else v for k, v in obs.items()}
 
 
-def _resume(policy, opt, sched, dgen, out: Path, log):
+RESUME_FIELDS = ("batch_size", "lr", "weight_decay", "noise_std", "obs_noise_std", "grad_clip", "precision", "seed")
+"""The :class:`TrainConfig` fields a resumed run must share with the run it continues (the budget may change)."""
+
+
+def _resume(policy, opt, sched, dgen, out: Path, log, cfg: TrainConfig):
     last = out / "last"
     meta = read_checkpoint_meta(last)
     if meta["kind"] != policy.kind:
@@ -352,5 +356,11 @@ def _resume(policy, opt, sched, dgen, out: Path, log):
     if hasattr(policy, "load_train_state") and "policy" in state:
         policy.load_train_state(state["policy"])
     prev = json.loads(state["log"])
+    before, defaults = prev.get("train_config", {}), asdict(TrainConfig())
+    changed = [f"{k} {before.get(k, defaults[k])!r} → {getattr(cfg, k)!r}" for k in RESUME_FIELDS
+               if before.get(k, defaults[k]) != getattr(cfg, k)]
+    if changed:
+        raise CheckpointError(f"{out} holds a run trained with other settings ({', '.join(changed)}); resume it with "
+                              "its own or use another --out")
     prev["resumed_at"] = prev.get("resumed_at", []) + [int(state["step"])]
     return int(state["step"]), float(state["best"]), prev

@@ -67,6 +67,10 @@ def test_resume_continues_from_last(tmp_path):
     # a run of another kind in the same directory is refused
     with pytest.raises(CheckpointError, match="cannot resume it as 'bc'"):
         train(build_policy("bc", ds, preset="tiny"), ds, None, tmp_path, quick_cfg(steps=50))
+    # so is one that would go on with other training settings (the budget may change: steps 40 → 50 above is fine)
+    with pytest.raises(CheckpointError, match=r"other settings \(lr 0.003 → 0.01, obs_noise_std 0.0 → 0.5\)"):
+        train(load_policy(tmp_path / "last"), ds, None, tmp_path, quick_cfg(steps=50, lr=1e-2, obs_noise_std=0.5))
+    assert json.loads((tmp_path / "train_log.json").read_text())["history"][-1]["step"] == 40  # nothing written
 
 
 def test_resume_reproduces_uninterrupted_run(tmp_path):
