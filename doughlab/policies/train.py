@@ -347,14 +347,7 @@ def _resume(policy, opt, sched, dgen, out: Path, log, cfg: TrainConfig):
     if loaded.normalizer.to_json() != policy.normalizer.to_json():
         raise CheckpointError(f"{last} was trained with other normalization statistics; resume with the policy "
                               f"from load_policy('{last}') (run_training does this)")
-    policy.load_state_dict(loaded.state_dict())
     state = torch.load(last / "train_state.pt", map_location="cpu", weights_only=True)
-    opt.load_state_dict(state["optimizer"])
-    sched.load_state_dict(state["scheduler"])
-    dgen.set_state(state["dgen"])
-    torch.set_rng_state(state["torch_rng"])
-    if hasattr(policy, "load_train_state") and "policy" in state:
-        policy.load_train_state(state["policy"])
     prev = json.loads(state["log"])
     before, defaults = prev.get("train_config", {}), asdict(TrainConfig())
     changed = [f"{k} {before.get(k, defaults[k])!r} → {getattr(cfg, k)!r}" for k in RESUME_FIELDS
@@ -362,5 +355,12 @@ def _resume(policy, opt, sched, dgen, out: Path, log, cfg: TrainConfig):
     if changed:
         raise CheckpointError(f"{out} holds a run trained with other settings ({', '.join(changed)}); resume it with "
                               "its own or use another --out")
+    policy.load_state_dict(loaded.state_dict())
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    dgen.set_state(state["dgen"])
+    torch.set_rng_state(state["torch_rng"])
+    if hasattr(policy, "load_train_state") and "policy" in state:
+        policy.load_train_state(state["policy"])
     prev["resumed_at"] = prev.get("resumed_at", []) + [int(state["step"])]
     return int(state["step"]), float(state["best"]), prev
