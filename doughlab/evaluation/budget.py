@@ -16,7 +16,7 @@ reused instead of trained again (:func:`study_runs`; evaluated anew like the oth
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -27,17 +27,24 @@ from doughlab.evaluation.context import RunContext
 from doughlab.evaluation.evaluate import load_evaluation, pending_configs, run_evaluations
 from doughlab.evaluation.methods import LEARNED, REGISTRY, Method, variant
 from doughlab.evaluation.progress import Progress, num
-from doughlab.evaluation.settings import reproduce_settings
+from doughlab.evaluation.settings import ReproduceSettings, reproduce_settings
 from doughlab.evaluation.stats import aggregate, floored, score_matrix
 from doughlab.io import json_roundtrip, read_json, write_json
 
-RESULT_FIELDS = ("preset", "train_steps", "batch_size", "val_fraction", "encoder", "heldout_configs",
-                 "expert_iterations", "expert_lr")
-"""Settings a budget run's results depend on: a rerun into the same directory must keep them."""
+TRAINING_FIELDS = ("train_steps", "batch_size", "val_fraction", "train_epochs", "plateau_patience", "val_rollouts",
+                   "train_precision", "train_obs_noise", "setting", "encoder", "policy_set", "expert_iterations",
+                   "expert_lr")
+"""The reproduce settings a learner's training depends on."""
 
-STUDY_TRAIN_FIELDS = ("preset", "demo_episodes", "train_steps", "batch_size", "val_fraction", "train_epochs",
-                      "plateau_patience", "val_rollouts", "setting", "encoder", "expert_iterations", "expert_lr")
-"""Settings a study's training run depends on: a budget row reuses it only when they are the budget's own."""
+RESULT_FIELDS = ("preset", *TRAINING_FIELDS, "heldout_configs")
+"""Settings a budget run's results depend on: a rerun into the same directory must keep them (a field that a
+directory's ``settings.json`` lacks, written before the field was recorded, is not compared)."""
+
+STUDY_TRAIN_FIELDS = ("preset", "demo_episodes", *TRAINING_FIELDS)
+"""Settings a study's training run depends on: a budget row reuses it only when they are the budget's own (a
+study recorded before ``train_precision``, ``train_obs_noise`` or ``policy_set`` existed ran with their defaults)."""
+
+_ADDED_LATER = ("train_precision", "train_obs_noise", "policy_set")
 
 
 class BudgetError(DoughlabError, ValueError):
@@ -131,7 +138,8 @@ def study_runs(study: Path, ctx: BudgetContext, size: int) -> dict[tuple[str, in
             or saved.get("demo_episodes") != size):
         return {}
     mine = json_roundtrip({k: getattr(ctx.settings, k) for k in STUDY_TRAIN_FIELDS})
-    if any(saved.get(k) != v for k, v in mine.items()):
+    defaults = json_roundtrip({f.name: f.default for f in fields(ReproduceSettings) if f.name in _ADDED_LATER})
+    if any(saved.get(k, defaults.get(k)) != v for k, v in mine.items()):
         return {}
     runs = {}
     for learner in ctx.learners:
@@ -151,7 +159,7 @@ def _check_run(ctx: BudgetContext) -> None:
     if old is None:
         write_json(path, mine)
         return
-    diff = sorted(k for k in set(old) | set(mine) if old.get(k) != mine.get(k))
+    diff = sorted(k for k in old if old[k] != mine.get(k))
     if diff:
         what = ", ".join(f"{k}: {old.get(k)!r} → {mine.get(k)!r}" for k in diff)
         raise BudgetError(f"{ctx.out} holds a budget run with other settings ({what}); use another --out")

@@ -92,6 +92,8 @@ def test_the_studys_own_run_stands_for_the_whole_store(run, tmp_path):
     reproduce(study, preset="tiny", overrides={**SETTINGS, "methods": "bc"}, stages=["demos", "train"],
               progress=False)
     twin = shutil.copytree(study, tmp_path / "twin")  # the same study, its settings.json edited below
+    old = shutil.copytree(study, tmp_path / "old")  # recorded before train_precision existed
+    bf16 = shutil.copytree(study, tmp_path / "bf16")  # trained in bfloat16
     result = _run(study)
     own = study / "train" / "bc" / "seed0"
     assert result["reused"] == {"bc@n4 seed0": str(own)}
@@ -113,6 +115,13 @@ def test_the_studys_own_run_stands_for_the_whole_store(run, tmp_path):
     write_json(twin / "settings.json", saved)
     assert _run(twin)["reused"] == {}
     assert (twin / "budget" / "train" / "bc@n4" / "seed0" / "DONE.json").is_file()
+    for path, edit in ((old, lambda s: s.pop("train_precision")),
+                       (bf16, lambda s: s.update(train_precision="bfloat16"))):
+        saved = read_json(path / "settings.json")
+        edit(saved["settings"])
+        write_json(path / "settings.json", saved)
+    assert _run(old)["reused"] == {"bc@n4 seed0": str(old / "train" / "bc" / "seed0")}
+    assert _run(bf16)["reused"] == {}
 
 
 def test_bad_demos_fail_with_one_clear_error(run, tmp_path):
@@ -131,6 +140,10 @@ def test_bad_demos_fail_with_one_clear_error(run, tmp_path):
     with pytest.raises(BudgetError, match="other settings .*train_steps"):
         budget(run["out"], preset="tiny", demos="2,4", methods=["bc"], progress=False,
                overrides={**SETTINGS, "train_steps": "9"})
+    for key, value in (("train_precision", "bfloat16"), ("train_obs_noise", "0.01"), ("val_rollouts", "1")):
+        with pytest.raises(BudgetError, match=f"other settings .*{key}"):
+            budget(run["out"], preset="tiny", demos="2,4", methods=["bc"], progress=False,
+                   overrides={**SETTINGS, key: value})
     r = CliRunner().invoke(app, ["budget", "--preset", "tiny", "--demos", "4,2", "--methods", "bc",
                                  "--out", str(tmp_path / "cli")])
     assert r.exit_code == 2 and r.output.strip().splitlines() == [
