@@ -32,8 +32,8 @@ from doughlab.evaluation.stats import aggregate, floored, score_matrix
 from doughlab.io import json_roundtrip, read_json, write_json
 
 TRAINING_FIELDS = ("train_steps", "batch_size", "val_fraction", "train_epochs", "plateau_patience", "val_rollouts",
-                   "train_precision", "train_obs_noise", "setting", "encoder", "policy_set", "expert_iterations",
-                   "expert_lr")
+                   "train_precision", "train_obs_noise", "train_lr", "setting", "encoder", "policy_set",
+                   "expert_iterations", "expert_lr")
 """The reproduce settings a learner's training depends on."""
 
 RESULT_FIELDS = ("preset", *TRAINING_FIELDS, "heldout_configs")
@@ -42,9 +42,10 @@ directory's ``settings.json`` lacks, written before the field was recorded, is n
 
 STUDY_TRAIN_FIELDS = ("preset", "demo_episodes", *TRAINING_FIELDS)
 """Settings a study's training run depends on: a budget row reuses it only when they are the budget's own (a
-study recorded before ``train_precision``, ``train_obs_noise`` or ``policy_set`` existed ran with their defaults)."""
+study recorded before ``train_precision``, ``train_obs_noise``, ``train_lr`` or ``policy_set`` existed ran with their
+defaults)."""
 
-_ADDED_LATER = ("train_precision", "train_obs_noise", "policy_set")
+_ADDED_LATER = ("train_precision", "train_obs_noise", "train_lr", "policy_set")
 
 
 class BudgetError(DoughlabError, ValueError):

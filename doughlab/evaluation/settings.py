@@ -42,6 +42,8 @@ class ReproduceSettings:
     train_precision: every learner's training steps in ``float32`` or under bfloat16 autocast (``bfloat16``;
     :attr:`doughlab.policies.TrainConfig.precision`); train_obs_noise: std of the N(0, σ) jitter of every cloud point
     in each training batch (simulator length units; :attr:`doughlab.policies.TrainConfig.obs_noise_std`; 0: off);
+    train_lr: every learner's peak AdamW learning rate (None: :attr:`doughlab.policies.TrainConfig.lr`, 1e-3; the
+    same cosine schedule and warm-up);
     setting: the learners' observation/action setting (a name of :data:`doughlab.policies.setting.SETTINGS`,
     optionally with field overrides, ``history:frame=tool``; :func:`doughlab.policies.setting.parse_setting`; every
     learner also runs in the paper's ``single-frame`` as the rows ``<method>@single-frame``);
@@ -81,6 +83,7 @@ class ReproduceSettings:
     val_rollouts: int = 4
     train_precision: str = "float32"
     train_obs_noise: float = 0.0
+    train_lr: float | None = None
     setting: str = DEFAULT_SETTING
     expert_iterations: int | None = None
     expert_lr: float | None = None
@@ -114,6 +117,7 @@ class ReproduceSettings:
                   ("train_precision", self.train_precision in PRECISIONS, f"must be one of {list(PRECISIONS)}"),
                   ("train_obs_noise", self.train_obs_noise is not None and _none_or_finite(self.train_obs_noise, 0.0),
                    "must be a finite number ≥ 0"),
+                  ("train_lr", _none_or_finite(self.train_lr, 0.0, strict=True), "must be a finite number > 0"),
                   ("eval_precision", self.eval_precision in PRECISIONS, f"must be one of {list(PRECISIONS)}"),
                   ("demo_batch", self.demo_batch >= 1, "must be ≥ 1"),
                   ("setting", _parses_as_setting(self.setting),

@@ -69,10 +69,11 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
 
 def _budget(s: dict) -> str:
     """The imitation budget of the settings ``s``: epochs (with the plateau rule) or steps, and the precision
-    when it is not float32 and the clouds' jitter when there is one."""
+    when it is not float32, the clouds' jitter when there is one and the learning rate when it is not the default."""
     precision = f" under {s['train_precision']} autocast" if s.get("train_precision", "float32") != "float32" else ""
     jitter = f", clouds jittered by N(0, {s['train_obs_noise']:g})" if s.get("train_obs_noise") else ""
-    return _steps_or_epochs(s) + precision + jitter
+    lr = f", learning rate {s['train_lr']:g}" if s.get("train_lr") is not None else ""
+    return _steps_or_epochs(s) + precision + jitter + lr
 
 
 def _steps_or_epochs(s: dict) -> str:

@@ -140,7 +140,8 @@ def test_bad_demos_fail_with_one_clear_error(run, tmp_path):
     with pytest.raises(BudgetError, match="other settings .*train_steps"):
         budget(run["out"], preset="tiny", demos="2,4", methods=["bc"], progress=False,
                overrides={**SETTINGS, "train_steps": "9"})
-    for key, value in (("train_precision", "bfloat16"), ("train_obs_noise", "0.01"), ("val_rollouts", "1")):
+    for key, value in (("train_precision", "bfloat16"), ("train_obs_noise", "0.01"), ("train_lr", "0.0003"),
+                       ("val_rollouts", "1")):
         with pytest.raises(BudgetError, match=f"other settings .*{key}"):
             budget(run["out"], preset="tiny", demos="2,4", methods=["bc"], progress=False,
                    overrides={**SETTINGS, key: value})

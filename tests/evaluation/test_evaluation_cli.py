@@ -238,3 +238,35 @@ def test_train_obs_noise_reaches_every_imitation_job_s_train_config_and_old_runs
             reproduce_settings("tiny", {"train_obs_noise": bad})
     _old_run_resumes_with_the_default(tmp_path / "old", "train_obs_noise", "0.0025",
                                       r"train_obs_noise: 0.0 → 0.0025")
+
+
+def test_train_lr_reaches_every_imitation_job_s_train_config_and_old_runs_resume(tmp_path, monkeypatch):
+    import doughlab.policies.data
+    from doughlab.evaluation.context import RunContext
+    from doughlab.evaluation.methods import REGISTRY
+    from doughlab.evaluation.progress import Progress
+    from doughlab.evaluation.settings import reproduce_settings
+    from doughlab.evaluation.stages.train import imitation_job, make_job
+    from doughlab.evaluation.tables import _budget
+    from doughlab.policies import TrainConfig
+
+    seen = []
+
+    def fake_train(kind, data, out, cfg, **kw):
+        seen.append(cfg.lr)
+        return None, {}
+    monkeypatch.setattr(doughlab.policies.data, "train_from_store", fake_train)
+    for overrides, lr in (({"train_lr": "3e-4"}, 3e-4), ({}, TrainConfig.lr)):  # unset: TrainConfig's default
+        settings = reproduce_settings("tiny", {"methods": "bc,ibc-langevin@single-frame,sac", **overrides})
+        ctx = RunContext(out=tmp_path / "run", settings=settings, seeds=[0], executor="local", address=None,
+                         progress=Progress(tmp_path / "run", 1, enabled=False), timings={})
+        jobs = [make_job(ctx, REGISTRY[m], 0) for m in settings.methods]
+        assert [job.lr for job in jobs[:2]] == [settings.train_lr] * 2
+        imitation_job(jobs[1])
+        assert seen[-1] == lr
+    assert _budget({"train_steps": 5, "train_lr": 3e-4}) == "5 steps, learning rate 0.0003"
+    assert _budget({"train_steps": 5, "train_lr": None}) == "5 steps"
+    for bad in ("0", "-1e-3", "nan"):
+        with pytest.raises(SettingsError, match="train_lr = .*: must be a finite number > 0"):
+            reproduce_settings("tiny", {"train_lr": bad})
+    _old_run_resumes_with_the_default(tmp_path / "old", "train_lr", "3e-4", r"train_lr: None → 0.0003")

@@ -107,6 +107,7 @@ def _study_meta(ctx: RunContext, demos: dict[str, Any]) -> dict[str, Any]:
             "demo_configs": demos.get("configs"), "train_steps": None if s.train_epochs else s.train_steps,
             "train_epochs": s.train_epochs or None, "batch_size": s.batch_size, "train_precision": s.train_precision,
             **({"train_obs_noise": s.train_obs_noise} if s.train_obs_noise else {}),
+            **({"train_lr": s.train_lr} if s.train_lr is not None else {}),
             "setting": parse_setting(s.setting).to_dict(), "paper_setting": "single-frame",
             "wall_time_s": round(sum(stages.values()), 1), "stage_times_s": stages,
             "invocations": len(ctx.timings["runs"]), "score_ceiling": _score_ceiling(ctx)}

@@ -42,6 +42,7 @@ class TrainJob:
     val_rollouts: int = 4
     precision: str = "float32"
     obs_noise: float = 0.0
+    lr: float | None = None  # None: TrainConfig's
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -59,7 +60,8 @@ def imitation_job(job: TrainJob, log: Callable[[str], None] | None = None) -> di
     every = max(1, _budget_steps(job) // VALIDATIONS)
     cfg = TrainConfig(steps=job.steps, epochs=job.epochs, batch_size=job.batch_size, seed=job.seed, ckpt_every=every,
                       eval_every=every, plateau_patience=job.plateau_patience, progress=False, tensorboard=True,
-                      precision=job.precision, obs_noise_std=job.obs_noise)
+                      precision=job.precision, obs_noise_std=job.obs_noise,
+                      **({"lr": job.lr} if job.lr is not None else {}))
     extra = {k: v for k, v in job.options.items() if k != "policy"}
     _, log_ = train_from_store(job.policy, job.data, job.out, cfg, val_fraction=job.val_fraction, preset=job.preset,
                                encoder=job.encoder, val_rollouts=job.val_rollouts, **extra)
@@ -148,7 +150,7 @@ def make_job(ctx: RunContext, method: Method, seed: int) -> TrainJob:
                     out=str(ctx.train_dir(method.name, seed)), preset=s.preset, steps=trainer.steps(ctx),
                     batch_size=s.batch_size, val_fraction=s.val_fraction, encoder=s.encoder,
                     epochs=s.train_epochs, plateau_patience=s.plateau_patience, val_rollouts=s.val_rollouts,
-                    precision=s.train_precision, obs_noise=s.train_obs_noise,
+                    precision=s.train_precision, obs_noise=s.train_obs_noise, lr=s.train_lr,
                     options=dict(method.options) if method.train == "sac" else
                     {"setting": s.setting, **method.options, **_config_overrides(s, method.policy)})
 
