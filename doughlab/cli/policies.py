@@ -43,6 +43,9 @@ def train_cmd(
     frame: str = typer.Option(None, "--frame", help="override: world | goal | tool"),
     centroids: bool = typer.Option(None, "--centroids/--no-centroids",
                                    help="override: the clouds' centroids join the tool vector"),
+    action_margin: float = typer.Option(None, "--action-margin",
+                                        help="override: the action box's margin beyond the demonstrated range, a "
+                                             "fraction of it on each side (IBC: 0.05)"),
     steps: int = typer.Option(5000, help="optimizer steps (ignored with --epochs)"),
     epochs: float = typer.Option(0.0, help="budget in passes over the training set (> 0 replaces --steps)"),
     plateau_patience: int = typer.Option(0, help="stop after this many evaluations without improvement (0: off)"),
@@ -85,7 +88,8 @@ def train_cmd(
         torch.set_num_threads(threads)
     try:
         chosen = get_setting(setting, obs_frames=obs_frames, prev_actions=prev_actions, chunk=chunk,
-                             execute=execute, tool_features=tool_features, frame=frame, centroids=centroids)
+                             execute=execute, tool_features=tool_features, frame=frame, centroids=centroids,
+                             action_margin=action_margin)
         cfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                           ckpt_every=ckpt_every, noise_std=noise_std, resume=resume, warmup_fraction=warmup_fraction,
                           plateau_patience=plateau_patience, plateau_min_delta=plateau_min_delta,

@@ -24,12 +24,15 @@ the actions act in — roll along the heading, yaw, vertical — and one frame f
 horizontal translation and a turn; the earlier frames' tool poses are expressed in it),
 ``centroids`` (the mean of each observed cloud and of the goal cloud, normalized, join the tool vector: where the
 dough is against the goal and the roller, which the max-pooled PointNet++ features of centred neighbourhoods
-carry only weakly; README "Observation and action settings").
+carry only weakly; README "Observation and action settings"), ``action_margin`` (the normalized action box [−1, 1]
+spans the demonstrated actions' per-dimension min/max widened by this fraction of their range on each side: IBC's
+0.05 by default, the box its samplers draw from and clip to; 0: exactly the demonstrated range).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +57,7 @@ class Setting:
     tool_features: str = "quat"
     frame: str = "world"
     centroids: bool = False
+    action_margin: float = 0.05
 
     def __post_init__(self) -> None:
         for f in ("obs_frames", "prev_actions", "chunk", "execute"):
@@ -76,6 +80,9 @@ class Setting:
             raise SettingError(f"setting {self.name!r}: centroids must be true or false, got {self.centroids!r}")
         if self.frame not in FRAMES:
             raise SettingError(f"setting {self.name!r}: frame must be one of {list(FRAMES)}, got {self.frame!r}")
+        m = self.action_margin
+        if isinstance(m, bool) or not isinstance(m, int | float) or not (math.isfinite(m) and 0 <= m <= 1):
+            raise SettingError(f"setting {self.name!r}: action_margin must be a number in [0, 1], got {m!r}")
 
     @property
     def tool_width(self) -> int:
@@ -151,12 +158,18 @@ def setting_from_dict(data: dict[str, Any] | None) -> Setting:
 
 
 def _field_value(key: str, text: str) -> Any:
-    """A ``field=value`` override's value: a boolean for a boolean field (1/0, true/false, yes/no), an integer
-    where it reads as one, else the text."""
-    if isinstance(getattr(SETTINGS["single-frame"], key, None), bool):
+    """A ``field=value`` override's value: a boolean for a boolean field (1/0, true/false, yes/no), a float for a
+    float field, an integer where it reads as one, else the text."""
+    default = getattr(SETTINGS["single-frame"], key, None)
+    if isinstance(default, bool):
         if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
             raise SettingError(f"{key} must be true or false, got {text!r}")
         return text.lower() in ("1", "true", "yes")
+    if isinstance(default, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise SettingError(f"{key} must be a number, got {text!r}") from None
     return int(text) if text.lstrip("-").isdigit() else text
 
 

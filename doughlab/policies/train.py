@@ -148,7 +148,7 @@ def build_policy(kind: str, dataset: Dataset, preset: str = "quick", encoder: st
         except processing.WindowError as e:
             raise TrainDataError(f"training dataset: {e}") from e
         obs = processing.stats_view(processing.geometry(batch, setting))
-    normalizer = Normalizer.compute(actions, obs, chunk=setting.chunk)
+    normalizer = Normalizer.compute(actions, obs, margin=setting.action_margin, chunk=setting.chunk)
     if config is not None:
         config = dataclasses.replace(config, setting=setting) if hasattr(config, "setting") else config
         return make_policy(kind, spec, action_dim, normalizer, config, preset, encoder, **overrides)

@@ -56,6 +56,30 @@ def test_single_frame_is_the_paper_and_overrides_are_named():
         Setting(centroids=1)
 
 
+def test_action_margin_sets_the_normalized_box_around_the_demonstrated_actions(tmp_path):
+    from doughlab.bench.policies import synthetic_clouds
+    from doughlab.policies.setting import setting_from_dict
+
+    data = synthetic_clouds(16)
+    lo, hi = data.actions.amin(0).double(), data.actions.amax(0).double()
+    for text, margin in (("single-frame", 0.05), ("single-frame:action_margin=0", 0.0),
+                         ("single-frame:action_margin=0.2", 0.2)):
+        setting = parse_setting(text)
+        assert setting.action_margin == margin and setting.is_paper == (margin == 0.05)
+        policy = build_policy("ibc-dfo", data, preset="tiny", setting=setting)
+        norm = policy.normalizer
+        low, high = torch.as_tensor(norm.action_low).double(), torch.as_tensor(norm.action_high).double()
+        assert torch.allclose(low, lo - margin * (hi - lo)) and torch.allclose(high, hi + margin * (hi - lo))
+        policy.save(tmp_path / text)
+        assert load_policy(tmp_path / text).config.setting.action_margin == margin
+    old = SETTINGS["tool-frame"].to_dict()
+    del old["action_margin"]  # a checkpoint saved before the field existed: IBC's margin, as it was trained
+    assert setting_from_dict(old) == SETTINGS["tool-frame"]
+    for bad in ("x", "-0.1", "nan", "2"):
+        with pytest.raises(SettingError, match="action_margin must be a number"):
+            parse_setting(f"tool-frame:action_margin={bad}")
+
+
 # ----------------------------------------------------------------------------------------------------
 # windows
 # ----------------------------------------------------------------------------------------------------

@@ -75,13 +75,16 @@ def test_train_cli(store, tmp_path):
     res = CliRunner().invoke(app, ["train", "bc", "--data", str(store), "--out", str(out), "--steps", "4",
                                    "--batch-size", "8", "--ckpt-every", "2", "--encoder", "pointnet",
                                    "--preset", "tiny", "--val-fraction", "0.34", "--noise-std", "0.01",
-                                   "--precision", "bfloat16"])
+                                   "--precision", "bfloat16", "--action-margin", "0"])
     assert res.exit_code == 0, res.output
     log = json.loads((out / "train_log.json").read_text())
     assert log["history"][-1]["step"] == 4 and log["train_config"]["noise_std"] == 0.01
     assert log["train_config"]["precision"] == "bfloat16"
+    assert json.loads((out / "best" / "config.json").read_text())["config"]["setting"]["action_margin"] == 0.0
     assert (out / "best" / "config.json").is_file() and (out / "last" / "train_state.pt").is_file()
-    res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "nope"), "--out", str(out)])
+    res = CliRunner().invoke(app, ["train", "bc", "--data", str(store), "--out", str(out), "--steps", "4"])
+    assert res.exit_code == 2 and "cannot resume it with 'single-frame'" in res.output  # the margin is the setting's
+    res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "new")])
     assert res.exit_code != 0 and "does not exist" in res.output
 
 
