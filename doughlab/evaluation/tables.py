@@ -2,7 +2,8 @@
 the CSV, and every episode's score (``per_config_scores.json``).
 
 ``build_results`` maps each method to ``heldout_mean``, ``heldout_std``, ``heldout_ci95``, ``heldout_n``,
-``train_mean``, ``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` per split, ``inference_ms_per_step``,
+``train_mean``, ``train_std``, ``train_ci95``, ``train_n``, ``seed_std`` and ``clipped_fraction`` (the mean over
+episodes of the share of steps whose action the env clipped to its box) per split, ``inference_ms_per_step``,
 ``paper_mean``/``paper_std`` (null where the paper reports nothing) and ``per_seed`` means; ``comparisons``
 are the paired differences between rows (:mod:`doughlab.evaluation.comparisons`). Means and stds are over
 all (configuration, seed) scores (:mod:`doughlab.evaluation.stats`).
@@ -21,6 +22,13 @@ import numpy as np
 from doughlab.evaluation.comparisons import comparisons, comparisons_markdown
 from doughlab.evaluation.convergence import convergence_markdown
 from doughlab.evaluation.stats import SCORE_FLOOR, aggregate, score_matrix
+
+
+def _mean_of(per_seed: Mapping[Any, list[dict]], key: str) -> float:
+    """Mean of the finite ``key`` values over every record of every seed (NaN when none has one)."""
+    vals = [r[key] for recs in per_seed.values() for r in recs
+            if isinstance(r.get(key), int | float) and math.isfinite(r[key])]
+    return float(np.mean(vals)) if vals else math.nan
 
 
 def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -47,7 +55,8 @@ def build_results(data: dict[str, Any], methods: Mapping[str, Mapping[str, Any]]
             row.update({f"{split}_mean": agg["mean"], f"{split}_std": agg["std"], f"{split}_ci95": agg["ci95"],
                         f"{split}_mean_raw": agg["mean_raw"], f"{split}_n": agg["n"],
                         f"{split}_floored": agg["n_floored"], f"{split}_failed": agg["n_failed"],
-                        f"{split}_seed_std": agg["seed_std"], f"{split}_configs": len(configs)})
+                        f"{split}_seed_std": agg["seed_std"], f"{split}_configs": len(configs),
+                        f"{split}_clipped_fraction": _mean_of(per_seed, "clipped_fraction")})
             # the expert's cost: configurations it optimised (a replayed demonstration plan costs nothing)
             ms += [r["inference_ms_per_step"] for recs in per_seed.values() for r in recs
                    if r.get("inference_ms_per_step") is not None

@@ -68,6 +68,12 @@ def test_report_is_a_function_of_data_and_method_descriptions():
     assert [r[0] for r in rows] == ["Explicit BC (MSE)", "Diffusion", "Expert (trajectory optimisation)",
                                     "Scripted warm start"]
     assert rows[1][3] == "not reported" and rows[0][3] == "0.48 ± 0.15"
+    assert math.isnan(d["heldout_clipped_fraction"])  # records from before the field: none
+    clipped = zip(_records([0.1, 0.2]), (0.25, 0.5), strict=True)
+    data["bc"]["heldout"] = {0: [dict(r, clipped_fraction=c) for r, c in clipped],
+                             1: [dict(_records([0.3])[0], clipped_fraction=0.0)]}
+    row = build_results(data, methods)["methods"]["bc"]
+    assert math.isclose(row["heldout_clipped_fraction"], 0.25) and math.isnan(row["train_clipped_fraction"])
 
 
 def test_the_scripted_warm_start_and_both_settings_are_rows_of_results_json():
