@@ -10,6 +10,8 @@ is classified by
 - ``best_at_first``: its kept checkpoint is its first validation (the score never beat the barely trained
   model: the choice rests on the validation configurations' noise);
 - ``best_fraction``: the kept checkpoint's step over the run's steps;
+- ``max_swing``: the largest change of the validation score between two successive validations (None with one):
+  how far apart checkpoints a few hundred steps apart roll — the noise the checkpoint choice works against;
 - ``val_score``: the validation score it was kept for, and (:func:`add_evaluated_scores`) its evaluated
   ``heldout_mean`` / ``train_mean``: the best of ~10 noisy validations overstates the model (``val_optimism``).
 
@@ -21,6 +23,7 @@ convergence``).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +44,12 @@ def run_convergence(curve: Mapping[str, Any]) -> dict[str, Any] | None:
     budget = curve.get("budget_steps") or steps
     score = (curve.get("best") or {}).get("score")
     interval = val[1][0] - val[0][0] if len(val) > 1 else steps
+    swing = max((abs(b[1] - a[1]) for a, b in pairwise(val)), default=None)
     return {"stopped_by": "plateau" if steps < budget else "budget", "best_step": int(best), "steps": int(steps),
             "budget_steps": int(budget), "best_fraction": round(best / steps, 3),
             "best_at_end": best > steps - interval, "best_at_first": best == val[0][0],
-            "val_score": float(score) if isinstance(score, int | float) else None}
+            "val_score": float(score) if isinstance(score, int | float) else None,
+            "max_swing": None if swing is None else round(float(swing), 4)}
 
 
 def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, dict[str, Any]]:
@@ -66,13 +71,16 @@ def convergence(curves: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[s
 
 def convergence_rows(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]) -> list[list[str]]:
     """One row per method: label, runs, plateau stops, budget-bound runs, first-validation picks, "best step /
-    steps" per seed, and the validation score's optimism ("–" without evaluated scores)."""
+    steps" per seed, the largest swing between successive validations per seed ("–" for a run without one) and
+    the validation score's optimism ("–" without evaluated scores)."""
     rows = []
     for m, c in conv.items():
-        seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for _, r in sorted(c["per_seed"].items()))
+        runs = [r for _, r in sorted(c["per_seed"].items())]
+        seeds = ", ".join(f"{r['best_step']}/{r['steps']}" for r in runs)
+        swings = " / ".join("–" if r.get("max_swing") is None else f"{r['max_swing']:.2f}" for r in runs)
         opt = "–" if c.get("val_optimism") is None else f"{c['val_optimism']:+.2f}"
         rows.append([labels.get(m, m), str(c["runs"]), str(c["plateau"]), str(c["budget_bound"]),
-                     str(c["best_at_first"]), seeds, opt])
+                     str(c["best_at_first"]), seeds, swings, opt])
     return rows
 
 
@@ -83,7 +91,8 @@ def convergence_markdown(conv: Mapping[str, Mapping[str, Any]], labels: Mapping[
         return ""
     opt = any(c.get("val_optimism") is not None for c in conv.values())
     head = ["Method", "runs", "stopped by the plateau", "budget-bound (best within the last validation interval)",
-            "best at the first validation", "best step / steps, per seed"]
+            "best at the first validation", "best step / steps, per seed",
+            "largest change between successive validations, per seed"]
     head += ["validation − held-out score (mean)"] if opt else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(row[:len(head)]) + " |" for row in convergence_rows(conv, labels)]

@@ -197,7 +197,7 @@ def report_html(results: dict[str, Any], data: dict[str, Any], meta: dict[str, A
                   "checkpoint is within its last validation interval (still improving).</p>",
                   _table_html(("method", "runs", "stopped by the plateau", "budget-bound",
                                "best at the first validation", "best step / steps",
-                               "validation − held-out"), conv)]
+                               "largest validation swing", "validation − held-out"), conv)]
     if arts.get("contact_sheet"):
         parts += ["<h2>Final dough shapes vs targets (held-out)</h2>",
                   f"<img src='{arts['contact_sheet']}' alt='contact sheet'>"]

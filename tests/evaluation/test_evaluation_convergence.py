@@ -20,7 +20,7 @@ def test_a_run_is_budget_bound_plateau_stopped_or_picked_at_its_first_validation
     past = _curve([(100, 0.1), (200, 0.6), (300, 0.5)], best=200, steps=300, budget=300)
     r = run_convergence(rising)
     assert r == {"stopped_by": "budget", "best_step": 300, "steps": 300, "budget_steps": 300, "best_fraction": 1.0,
-                 "best_at_end": True, "best_at_first": False, "val_score": None}
+                 "best_at_end": True, "best_at_first": False, "val_score": None, "max_swing": 0.2}
     e = run_convergence(early)
     assert e["stopped_by"] == "plateau" and e["best_at_first"] and not e["best_at_end"]
     assert abs(e["best_fraction"] - 1 / 3) < 1e-3
@@ -42,7 +42,8 @@ def test_a_run_is_budget_bound_plateau_stopped_or_picked_at_its_first_validation
     stopped_at_best = _curve([(100, 0.1), (200, 0.3)], best=200, steps=200, budget=400)
     assert convergence({"x": {"0": stopped_at_best}})["x"]["budget_bound"] == 0
     md = convergence_markdown(conv, {"bc": "Explicit BC"})
-    assert "| Explicit BC | 3 | 1 | 1 | 1 | 300/300, 100/300, 200/300 |" in md
+    assert "| Explicit BC | 3 | 1 | 1 | 1 | 300/300, 100/300, 200/300 | 0.20 / 0.30 / 0.50 |" in md
+    assert run_convergence(_curve([(100, 0.1)], best=100, steps=100, budget=100))["max_swing"] is None
     assert convergence_markdown({}, {}) == ""
 
 
