@@ -154,7 +154,10 @@ def results_markdown(results: dict[str, Any], meta: dict[str, Any]) -> str:
     s = meta["settings"]
     cfg = meta["eval_configs"]
     seeds = meta["seeds"]
-    total = sum(run.get("total_s", 0.0) for run in meta["timings"]["runs"])
+    # results.json's wall time (the stage times when the report began) where the metadata has it, so the two agree
+    total = (meta.get("study") or {}).get("wall_time_s")
+    if total is None:
+        total = sum(run.get("total_s", 0.0) for run in meta["timings"]["runs"])
     mach = meta["machine"]
     sac = "" if meta.get("sac_steps") is None else f"; SAC: {meta['sac_steps']} environment steps"  # none without SAC
     notes = [

@@ -120,6 +120,7 @@ def test_results_table_has_every_method_with_finite_scores(run_dir):
     assert meta["seeds"] == 1 and meta["demo_episodes"] == 4 and meta["demo_configs"] == 4  # coverage first
     assert meta["setting"]["name"] == DEFAULT_SETTING and meta["paper_setting"] == "single-frame"
     assert meta["wall_time_s"] > 0 and set(meta["stage_times_s"]) >= {"demos", "train", "evaluate"}
+    assert re.search(rf"wall time {meta['wall_time_s'] / 60:.1f} min over {meta['invocations']} invocation", md)
     assert {"bc@single-frame", "ibc-langevin@single-frame", "diffusion"} <= set(METHODS)
     run = json.loads((out / "run.json").read_text())
     from doughlab.tasks.ceiling import score_ceiling
