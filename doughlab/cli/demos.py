@@ -55,6 +55,12 @@ def info(
         r = summary["relabelled"]
         t.add_row("relabelled", f"{r['episodes']} episodes: the expert's re-plans {_fmt(r['expert_score_mean'])}, "
                                 f"the policy's own episodes {_fmt(r['policy_score_mean'])}")
+    if "actions" in summary:
+        acts = summary["actions"]
+        dims = ", ".join(f"[{_fmt(lo, 2)}, {_fmt(hi, 2)}]" for lo, hi in zip(acts["min"], acts["max"], strict=True))
+        t.add_row("actions", f"per dimension {dims}; at the env's bound (±1) on "
+                             f"{' / '.join(f'{x:.0%}' for x in acts['at_bound'])} of the steps, "
+                             f"any dimension on {acts['any_at_bound']:.0%}")
     for name, a in summary["arrays"].items():
         shape = ", ".join(["T", *map(str, a["step_shape"])])
         t.add_row(f"data/{name}", f"({shape}{',' if not a['step_shape'] else ''}) {a['dtype']}")

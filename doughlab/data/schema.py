@@ -26,6 +26,11 @@ from doughlab.data.episode import prepare_any
 from doughlab.data.errors import DatasetError
 from doughlab.data.store import EpisodeStore
 
+ACTION_BOUND = 1.0
+"""The env's action box is [−ACTION_BOUND, ACTION_BOUND] per dimension (``doughlab/RollDough-v0``)."""
+AT_BOUND_TOL = 1e-3
+"""An action component within this of ±ACTION_BOUND counts as at the bound (saturated)."""
+
 
 @dataclass(frozen=True)
 class ArraySpec:
@@ -98,8 +103,9 @@ class DemoStore(EpisodeStore):
         return out
 
     def summary(self) -> dict[str, Any]:
-        """Counts, episode lengths, expert-score statistics, arrays and size (plain JSON; non-finite numbers
-        become ``None``)."""
+        """Counts, episode lengths, expert-score statistics, the actions' range (``actions``: per-dimension
+        ``min``/``max``, ``at_bound`` — the share of steps whose component lies within :data:`AT_BOUND_TOL` of the
+        env's box — and ``any_at_bound``), arrays and size (plain JSON; non-finite numbers become ``None``)."""
 
         def num(x: float) -> float | None:
             return float(x) if x is not None and math.isfinite(x) else None
@@ -119,6 +125,12 @@ class DemoStore(EpisodeStore):
 
             stats["relabelled"] = {"episodes": len(relabelled), "expert_score_mean": mean("expert_score"),
                                    "policy_score_mean": mean("init_score")}
+        if self.n_steps and "action" in self.array_names:
+            a = self.read_steps("action").reshape(self.n_steps, -1).astype(np.float64)
+            at = np.abs(a) >= ACTION_BOUND - AT_BOUND_TOL
+            stats["actions"] = {"min": [num(x) for x in a.min(0)], "max": [num(x) for x in a.max(0)],
+                                "at_bound": [round(float(x), 4) for x in at.mean(0)],
+                                "any_at_bound": round(float(at.any(1).mean()), 4)}
         return {**super().summary(), **stats}
 
 

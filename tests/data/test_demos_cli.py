@@ -25,6 +25,12 @@ def test_info_json(reference_store: Path) -> None:
     assert info["expert_score_min"] == pytest.approx(scores.min())
     assert info["verified_episodes"] == N_REF
     assert info["arrays"]["tool"] == {"step_shape": [7], "dtype": "float32"}
+    a = store.read_steps("action").astype(np.float64)
+    at = np.abs(a) >= 1 - 1e-3  # the env's box is [−1, 1]
+    assert info["actions"]["min"] == pytest.approx(a.min(0).tolist())
+    assert info["actions"]["max"] == pytest.approx(a.max(0).tolist())
+    assert info["actions"]["at_bound"] == pytest.approx(at.mean(0).tolist(), abs=1e-4)
+    assert info["actions"]["any_at_bound"] == pytest.approx(at.any(1).mean(), abs=1e-4)
 
 
 def test_info_table(reference_store: Path) -> None:
@@ -33,6 +39,7 @@ def test_info_table(reference_store: Path) -> None:
     assert "episodes" in r.output and f"│ {N_REF} " in r.output.replace("  ", " ")
     mean = DemoStore(reference_store).summary()["expert_score_mean"]
     assert f"{mean:.3f}" in r.output
+    assert "at the env's bound (±1) on" in r.output
 
 
 def test_info_on_bad_store(tmp_path: Path) -> None:
