@@ -164,6 +164,52 @@ def toy_cmd(
     Console().print(f"wrote {json_path}" + (f" and {plot}" if plot else ""))
 
 
+def search_check_cmd(
+    runs: list[Path] = typer.Argument(..., help="training run directories (doughlab train --out, or a reproduce "
+                                                "run's train/KIND/seedN)"),
+    split: str = typer.Option("val", help="the run's own val or train episodes"),
+    grid: int = typer.Option(41, help="points per action dimension of the exhaustive search (0: none)"),
+    observations: int = typer.Option(60, min=1, help="observations per run, spread evenly over the split"),
+    checkpoint: str = typer.Option("best", help="best | last"),
+    data: Path = typer.Option(None, "--data", help="the demonstration store, if it moved since training"),
+    json_path: Path = typer.Option(None, "--json", help="write {runs, summary} here"),
+    workers: int = typer.Option(1, min=1, help="runs checked in parallel processes (one torch thread each)"),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads (with --workers 1)"),
+) -> None:
+    """Open loop, on a run's own demonstrations: each policy's action error per dimension and, for IBC, whether its
+    sampler finds the learned energy's minimum (against an exhaustive grid search of the action box)."""
+    import json
+
+    import torch
+
+    from doughlab.policies.search_check import check_runs, summarize
+
+    torch.set_num_threads(threads)
+    if checkpoint not in ("best", "last"):
+        raise typer.BadParameter(f"checkpoint is best or last, got {checkpoint!r}")
+    checks = check_runs(runs, workers, split=split, grid_points=grid, max_obs=observations, checkpoint=checkpoint,
+                        data=data)
+    summary = summarize(checks)
+    table = Table(title=f"doughlab search-check ({split}, {checkpoint}; |Δa| per dimension, normalized units)")
+    for col in ("learner", "runs", "|a − demo|", "share > 0.5", "E(sampler) − E(grid)", "share > tol", "|a − grid|",
+                "|grid − demo|", "E(demo) − E(grid)"):
+        table.add_column(col)
+
+    def dims(v: list[float]) -> str:
+        return " ".join(f"{x:.3f}" for x in v)
+
+    for label, row in summary.items():
+        g = row.get("grid")
+        table.add_row(label, str(row["runs"]), dims(row["action_error"]), dims(row["large_error_share"]),
+                      *([f"{g['energy_gap_mean']:.3f}", f"{g['share_gap_above_tol']:.2f}", dims(g["sampler_to_grid"]),
+                         dims(g["grid_error"]), f"{g['demo_gap_mean']:.2f}"] if g else ["-"] * 5))
+    Console().print(table)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps({"runs": checks, "summary": summary}, indent=1) + "\n")
+        Console().print(f"wrote {json_path}")
+
+
 def _draw_counts(text: str) -> tuple[int, ...]:
     """``--diffusion-modes`` "16,64" → (16, 64); anything but positive integers is one clear error."""
     try:
@@ -183,6 +229,7 @@ def register(app: typer.Typer) -> None:
         train_app.command(kind)(fn)
     app.add_typer(train_app, name="train")
     app.command("toy")(toy_cmd)
+    app.command("search-check")(search_check_cmd)
 
 
 def _per_kind_commands(train_cmd):

@@ -7,6 +7,7 @@ policy, train with the checkpoint chosen by closed-loop normalized EMD on valida
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,36 @@ def train_from_store(kind: str, data: str | Path, out: str | Path, cfg: TrainCon
                            "config_overrides": config_overrides or {},
                            "val_metric": "-normalized_emd (closed loop)" if metric else "action_mse"})
     return policy, log
+
+
+def load_run_split(run_dir: str | Path, split: str = "val", setting: Setting | None = None,
+                   data: str | Path | None = None) -> ArrayDataset:
+    """The ``split`` (``val`` or ``train``) episodes of the store a training run used, as its ``train_log.json``
+    records them, in windows of ``setting`` (default: single-frame). ``data``: the store, if it has moved since.
+    Raises :class:`TrainDataError` for a run without a log, a log without its split, or a missing store."""
+    from doughlab.data import DatasetError, DemoDataset
+
+    log_path = Path(run_dir) / "train_log.json"
+    if split not in ("val", "train"):
+        raise TrainDataError(f"split is 'val' or 'train', got {split!r}")
+    try:
+        info = json.loads(log_path.read_text())["data"]
+        episodes = info[f"{split}_episodes"]
+        store = Path(data or info["store"])
+    except FileNotFoundError:
+        raise TrainDataError(f"{run_dir} holds no train_log.json (a doughlab train run directory)") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise TrainDataError(f"{log_path} does not record the {split} episodes of its store ({e})") from None
+    if not episodes:
+        raise TrainDataError(f"{log_path}: the run had no {split} episodes")
+    if not store.exists():
+        raise TrainDataError(f"no demonstration store at {store} (the run's; pass the store if it moved)")
+    s = setting or SETTINGS["single-frame"]
+    try:
+        ds = DemoDataset(store, episodes=episodes, obs_frames=s.obs_frames, prev_actions=s.prev_actions, chunk=s.chunk)
+    except DatasetError as e:
+        raise TrainDataError(str(e)) from e
+    return ArrayDataset(ds.obs, ds.actions)
 
 
 def _task_configs(configs: list[dict]) -> list[dict]:

@@ -33,8 +33,10 @@ from doughlab.policies.samplers import (
     EnergyFn,
     GradFn,
     LangevinConfig,
+    check_grid,
     dfo_optimize,
     gradient_penalty,
+    grid_argmin,
     langevin_sample,
     uniform_actions,
 )
@@ -109,6 +111,7 @@ class ImplicitPolicy(Policy):
     def __init__(self, spec, action_dim, normalizer, config):
         super().__init__(spec, action_dim, normalizer, config)
         self.energy = EnergyMLP(self.feature_dim, action_dim, tuple(config.energy.hidden), config.energy.activation)
+        check_grid(config.inference_grid, action_dim)
         self._init_ema()
 
     def energy_fn(self, feats: Tensor):
@@ -125,6 +128,20 @@ class ImplicitPolicy(Policy):
     def negatives(self, feats: Tensor, generator) -> Tensor:
         """Negative actions ``(B, N, A)`` for the detached features ``feats (B, F)``."""
         raise NotImplementedError
+
+    def _sample(self, feats: Tensor, generator=None) -> Tensor:
+        """The learner's own inference sampler: normalized actions ``(B, A)`` for features ``(B, F)``."""
+        raise NotImplementedError
+
+    def _act(self, feats: Tensor, generator=None) -> Tensor:
+        points = self.config.inference_grid
+        if not points:
+            return self._sample(feats, generator)
+        out = []  # the diagnostic: the energy's minimum over a grid instead of the sampler's answer
+        for f in feats.split(max(1, CANDIDATE_BUDGET // points ** self.action_dim)):
+            out.append(grid_argmin(self.energy_fn(f), f.shape[0], self.action_dim, points, f.device,
+                                   chunk=max(1, CANDIDATE_BUDGET // f.shape[0])))
+        return torch.cat(out)
 
     def loss(self, obs: Obs, action: Tensor, generator: torch.Generator | None = None):
         x, _ = self.prepare_obs(obs)
@@ -158,9 +175,11 @@ class DFOPolicyConfig:
     temperature: float = 1.0
     dfo: DFOConfig = field(default_factory=DFOConfig)
     ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
+    inference_grid: int = 0  # > 0: act by the energy's minimum over this many points per dimension (a diagnostic)
 
     def __post_init__(self) -> None:
         check_decay(self.ema_decay)
+        check_grid(self.inference_grid)
 
 
 @register
@@ -173,7 +192,7 @@ class DFOPolicy(ImplicitPolicy):
     def negatives(self, feats: Tensor, generator) -> Tensor:
         return uniform_actions(feats.shape[0], self.config.n_negatives, self.action_dim, generator, self.device)
 
-    def _act(self, feats: Tensor, generator=None) -> Tensor:
+    def _sample(self, feats: Tensor, generator=None) -> Tensor:
         out = []
         for f in feats.split(max(1, CANDIDATE_BUDGET // self.config.dfo.n_samples)):
             best, _, _ = dfo_optimize(self.energy_fn(f), f.shape[0], self.action_dim, self.config.dfo,
@@ -209,9 +228,11 @@ class LangevinPolicyConfig:
     replay_size: int = 10000  # 0 disables the replay buffer
     replay_fraction: float = 0.5  # share of training chains started from the buffer
     ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
+    inference_grid: int = 0  # > 0: act by the energy's minimum over this many points per dimension (a diagnostic)
 
     def __post_init__(self) -> None:
         check_decay(self.ema_decay)
+        check_grid(self.inference_grid)
 
 
 @register
@@ -257,7 +278,7 @@ class LangevinPolicy(ImplicitPolicy):
             loss = loss + self.config.grad_penalty_weight * gp
         return loss, metrics
 
-    def _act(self, feats: Tensor, generator=None) -> Tensor:
+    def _sample(self, feats: Tensor, generator=None) -> Tensor:
         cfg = self.config
         steps = max(1, round(cfg.langevin.n_steps * cfg.inference_steps_factor))
         out = []

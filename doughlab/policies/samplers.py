@@ -14,6 +14,8 @@ observation is already folded in (see ``implicit.py``: it is encoded once and ti
   Δ = λₖ g ∇ₐE − √(2 λₖ g) s·ω, the unadjusted Langevin algorithm for p ∝ exp(−E) with step η = λₖ g
   (with g = 1 the noise is the textbook √(2λ)); ω ~ N(0, 1). λₖ decays polynomially.
 - :func:`gradient_penalty`: IBC's mean(max(0, ‖∇ₐE‖∞ − margin)²).
+- :func:`grid_argmin`: not a sampler but a diagnostic — the energy's minimum over a regular grid of the box,
+  refined once: what a perfect search of the learned energy returns (low-dimensional actions only).
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from doughlab.errors import DoughlabError
 
 EnergyFn = Callable[[Tensor], Tensor]
 GradFn = Callable[[Tensor], Tensor]  # actions (B, K, A) → ∇ₐE (B, K, A), e.g. ``EnergyMLP.energy_grad`` by hand
@@ -196,3 +200,66 @@ def gradient_penalty(energy_fn: EnergyFn, actions: Tensor, margin: float = 1.0) 
     """IBC's gradient penalty mean(max(0, ‖∇ₐE‖∞ − margin)²), differentiable w.r.t. the energy's parameters."""
     _, grad = energy_gradient(energy_fn, actions.detach().requires_grad_(True), create_graph=True)
     return torch.relu(grad.abs().amax(-1) - margin).square().mean()
+
+
+# ----------------------------------------------------------------------------------------------------
+# exhaustive search (a diagnostic: the energy's own minimum, to the grid's resolution)
+# ----------------------------------------------------------------------------------------------------
+GRID_MAX_CANDIDATES = 1 << 21
+"""The most grid points :func:`grid_argmin` accepts per observation (81³ = 531,441 fits; 41⁴ does not)."""
+REFINE_POINTS = 9
+"""Points per dimension of the local grid, ±one coarse spacing around the coarse minimum."""
+
+
+class GridSearchError(DoughlabError, ValueError):
+    """A grid too large for the action's dimension (points^A above :data:`GRID_MAX_CANDIDATES`)."""
+
+
+def check_grid(points: int, action_dim: int | None = None) -> None:
+    """Raise :class:`GridSearchError` unless ``points`` is 0 (no grid) or ≥ 2 and, given ``action_dim``,
+    ``points``^A ≤ :data:`GRID_MAX_CANDIDATES`."""
+    if not isinstance(points, int) or isinstance(points, bool) or points < 0 or points == 1:
+        raise GridSearchError(f"inference_grid is 0 (the learner's own sampler) or ≥ 2 points per dimension, "
+                              f"got {points!r}")
+    if points and action_dim is not None and points ** action_dim > GRID_MAX_CANDIDATES:
+        raise GridSearchError(f"a {points}-point grid over {action_dim} action dimensions is {points ** action_dim:,} "
+                              f"candidates per observation; at most {GRID_MAX_CANDIDATES:,}")
+
+
+def _unit_grid(points: int, action_dim: int, device: torch.device | str) -> Tensor:
+    """The ``points``^A grid of [0, 1]^A → ``(points^A, A)``."""
+    t = torch.linspace(0.0, 1.0, points, device=device)
+    return torch.cartesian_prod(*[t] * action_dim).reshape(-1, action_dim)
+
+
+def _argmin_over(energy_fn: EnergyFn, candidates: Tensor, chunk: int) -> Tensor:
+    """The lowest-energy rows ``(B, A)`` of ``candidates (B, K, A)``, energies taken ``chunk`` candidates at a time."""
+    best_e = best_a = None
+    for c in candidates.split(chunk, dim=1):
+        e = energy_fn(c)
+        i = e.argmin(-1)
+        e_min = e.gather(1, i[:, None])[:, 0]
+        a_min = c.gather(1, i[:, None, None].expand(-1, 1, c.shape[-1]))[:, 0]
+        if best_e is None:
+            best_e, best_a = e_min, a_min
+        else:
+            better = e_min < best_e
+            best_e = torch.where(better, e_min, best_e)
+            best_a = torch.where(better[:, None], a_min, best_a)
+    return best_a
+
+
+@torch.no_grad()
+def grid_argmin(energy_fn: EnergyFn, batch: int, action_dim: int, points: int,
+                device: torch.device | str = "cpu", chunk: int = 1 << 16) -> Tensor:
+    """The argmin ``(batch, A)`` of ``energy_fn`` over the regular ``points``^A grid of [−1, 1]^A, refined once by a
+    :data:`REFINE_POINTS`^A grid over ± one grid spacing around it (clipped to the box): the learned energy's own
+    minimum to ~1/(points·REFINE_POINTS) of the box, whatever a sampler would find. Raises :class:`GridSearchError`
+    when ``points``^A exceeds :data:`GRID_MAX_CANDIDATES` (a chunk of H actions is H·A dimensions)."""
+    check_grid(points, action_dim)
+    coarse_grid = (_unit_grid(points, action_dim, device) * 2 - 1).expand(batch, -1, -1)
+    coarse = _argmin_over(energy_fn, coarse_grid, chunk)
+    h = 2.0 / (points - 1)
+    lo, hi = (coarse - h).clamp(-1, 1), (coarse + h).clamp(-1, 1)
+    fine = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * _unit_grid(REFINE_POINTS, action_dim, device)
+    return _argmin_over(energy_fn, torch.cat([coarse.unsqueeze(1), fine], 1), chunk)
