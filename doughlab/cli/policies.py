@@ -173,6 +173,8 @@ def search_check_cmd(
     checkpoint: str = typer.Option("best", help="best | last"),
     data: Path = typer.Option(None, "--data", help="the demonstration store, if it moved since training"),
     json_path: Path = typer.Option(None, "--json", help="write {runs, summary} here"),
+    jitter: float = typer.Option(0.0025, min=0.0, help="std of the noise on every cloud point for the action's "
+                                                       "sensitivity (simulator length units)"),
     workers: int = typer.Option(1, min=1, help="runs checked in parallel processes (one torch thread each)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads (with --workers 1)"),
 ) -> None:
@@ -188,10 +190,11 @@ def search_check_cmd(
     if checkpoint not in ("best", "last"):
         raise typer.BadParameter(f"checkpoint is best or last, got {checkpoint!r}")
     checks = check_runs(runs, workers, split=split, grid_points=grid, max_obs=observations, checkpoint=checkpoint,
-                        data=data)
+                        data=data, jitter_std=jitter)
     summary = summarize(checks)
     table = Table(title=f"doughlab search-check ({split}, {checkpoint}; |Δa| per dimension, normalized units)")
-    for col in ("learner", "runs", "|a − demo|", "share > 0.5", "E(sampler) − E(grid)", "share > tol", "|a − grid|",
+    for col in ("learner", "runs", "|a − demo|", "share > 0.5", "|a − a(jittered)|", "E(sampler) − E(grid)",
+                "share > tol", "|a − grid|",
                 "|grid − demo|", "E(demo) − E(grid)"):
         table.add_column(col)
 
@@ -201,6 +204,7 @@ def search_check_cmd(
     for label, row in summary.items():
         g = row.get("grid")
         table.add_row(label, str(row["runs"]), dims(row["action_error"]), dims(row["large_error_share"]),
+                      dims(row["jitter_sensitivity"]),
                       *([f"{g['energy_gap_mean']:.3f}", f"{g['share_gap_above_tol']:.2f}", dims(g["sampler_to_grid"]),
                          dims(g["grid_error"]), f"{g['demo_gap_mean']:.2f}"] if g else ["-"] * 5))
     Console().print(table)

@@ -11,7 +11,10 @@ whether the sampler finds the minimum of the learned energy: the same observatio
 - ``sampler_to_grid`` / ``grid_error`` / ``action_error``: mean |Δa| per dimension between the sampler's action and
   the grid's, the grid's and the demonstration's, the sampler's and the demonstration's;
 - ``large_error_share`` (and ``grid_large_error_share``): the share of observations whose error in a dimension
-  exceeds :data:`LARGE_ERROR` — another mode of the demonstrations (a roll the other way), not an imprecise one.
+  exceeds :data:`LARGE_ERROR` — another mode of the demonstrations (a roll the other way), not an imprecise one;
+- ``resample_spread``: mean |Δa| between two queries of the same observation (the sampler's own randomness; 0 for
+  the deterministic explicit learners), ``jitter_sensitivity``: between the observation and the same one with
+  N(0, ``jitter_std``) noise on every cloud point — how far a sensor's worth of noise moves the action.
 
 When IBC scores below explicit BC, this says whether the energy is wrong or the search. ``doughlab search-check``.
 """
@@ -28,10 +31,13 @@ from doughlab.policies.base import Policy, load_policy, read_checkpoint_meta
 from doughlab.policies.data import load_run_split
 from doughlab.policies.implicit import CANDIDATE_BUDGET, ImplicitPolicy
 from doughlab.policies.samplers import check_grid, grid_argmin
-from doughlab.policies.train import TrainDataError
+from doughlab.policies.train import TrainDataError, jitter_clouds
 
 LARGE_ERROR = 0.5
 """An action error above this (a quarter of the normalized box) counts as a large one: another mode, not noise."""
+JITTER_STD = 0.0025
+"""Default std of the N(0, σ) noise on every cloud point for ``jitter_sensitivity`` (simulator length units: half the
+clouds' point spacing at ``quick``, the cloud-jitter ablation's)."""
 GAP_TOL = 0.1
 """An energy gap above this (a factor e^0.1 ≈ 1.1 in probability) counts as a search that stopped short."""
 
@@ -46,16 +52,17 @@ def _share_large(d: torch.Tensor) -> list[float]:
 
 @torch.no_grad()
 def check_policy(policy: Policy, obs: Any, actions: torch.Tensor, grid_points: int = 41, batch: int = 16,
-                 seed: int = 0) -> dict[str, Any]:
+                 seed: int = 0, jitter_std: float = JITTER_STD) -> dict[str, Any]:
     """The open-loop check of ``policy`` on observations ``obs`` with demonstrated actions ``(N, H·A)`` (raw units):
     the keys of the module docstring (``grid`` None for an explicit learner or ``grid_points`` 0), the
     ``observations`` count and the milliseconds per observation of the sampler (``ms_per_obs``) and the grid."""
     policy.eval()
     gen = torch.Generator(device=policy.device).manual_seed(seed)
+    noise = torch.Generator().manual_seed(seed + 1)
     implicit = isinstance(policy, ImplicitPolicy) and grid_points > 0
     if implicit:
         check_grid(grid_points, policy.action_dim)
-    act, grid, e_act, e_grid, e_demo = [], [], [], [], []
+    act, again, jittered, grid, e_act, e_grid, e_demo = [], [], [], [], [], [], []
     t_act = t_grid = 0.0
     demo = policy.prepare_action(actions)
     n = len(demo)
@@ -69,6 +76,9 @@ def check_policy(policy: Policy, obs: Any, actions: torch.Tensor, grid_points: i
             a = policy._act(feats, gen)
             t_act += time.perf_counter() - t0
             act.append(a)
+            again.append(policy._act(feats, gen))
+            xj, _ = policy.prepare_obs(jitter_clouds(part, jitter_std, noise))
+            jittered.append(policy._act(policy.encoder(xj), gen))
             if implicit:
                 e_fn = policy.energy_fn(feats)
                 t0 = time.perf_counter()
@@ -83,7 +93,10 @@ def check_policy(policy: Policy, obs: Any, actions: torch.Tensor, grid_points: i
     a = torch.cat(act)
     out: dict[str, Any] = {"kind": policy.kind, "setting": policy.setting.name, "observations": n,
                            "ms_per_obs": round(1e3 * t_act / n, 2), "action_error": _mean_abs(a - demo),
-                           "large_error_share": _share_large(a - demo), "grid": None}
+                           "large_error_share": _share_large(a - demo),
+                           "resample_spread": _mean_abs(a - torch.cat(again)),
+                           "jitter_sensitivity": _mean_abs(a - torch.cat(jittered)), "jitter_std": jitter_std,
+                           "grid": None}
     if implicit:
         g, gap, demo_gap = torch.cat(grid), torch.cat(e_act) - torch.cat(e_grid), torch.cat(e_demo) - torch.cat(e_grid)
         out["grid"] = {"points": grid_points, "ms_per_obs": round(1e3 * t_grid / n, 2),
@@ -96,7 +109,8 @@ def check_policy(policy: Policy, obs: Any, actions: torch.Tensor, grid_points: i
 
 
 def check_run(run_dir: str | Path, split: str = "val", grid_points: int = 41, max_obs: int = 60,
-              checkpoint: str = "best", data: str | Path | None = None, seed: int = 0) -> dict[str, Any]:
+              checkpoint: str = "best", data: str | Path | None = None, seed: int = 0,
+              jitter_std: float = JITTER_STD) -> dict[str, Any]:
     """:func:`check_policy` of the ``checkpoint`` (``best``/``last``) of the training run ``run_dir`` on up to
     ``max_obs`` observations spread evenly over its ``split`` episodes (``data``: the store, if it moved)."""
     policy = load_policy(Path(run_dir) / checkpoint)
@@ -104,7 +118,7 @@ def check_run(run_dir: str | Path, split: str = "val", grid_points: int = 41, ma
     idx = torch.linspace(0, len(ds) - 1, min(max_obs, len(ds))).round().long().unique()
     obs, actions = ds.take(idx)
     return {"run": str(run_dir), "checkpoint": checkpoint, "split": split,
-            **check_policy(policy, obs, actions, grid_points, seed=seed)}
+            **check_policy(policy, obs, actions, grid_points, seed=seed, jitter_std=jitter_std)}
 
 
 def _check_item(item: tuple) -> dict[str, Any]:
@@ -143,7 +157,8 @@ def summarize(checks: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     out = {}
     for label, runs in groups.items():
         row: dict[str, Any] = {"runs": len(runs), "action_error": mean([r["action_error"] for r in runs]),
-                               "large_error_share": mean([r["large_error_share"] for r in runs]),
+                               **{k: mean([r[k] for r in runs])
+                                  for k in ("large_error_share", "resample_spread", "jitter_sensitivity")},
                                "ms_per_obs": mean([r["ms_per_obs"] for r in runs])}
         grids = [r["grid"] for r in runs if r["grid"]]
         if len(grids) == len(runs):

@@ -79,6 +79,10 @@ def test_the_gap_is_zero_for_the_grid_itself_and_positive_for_a_bad_sampler(run)
     assert same["action_error"] == same["grid"]["grid_error"] and same["observations"] == 6
     assert same["large_error_share"] == same["grid"]["grid_large_error_share"]
     assert all(0 <= x <= 1 for x in same["large_error_share"])
+    assert same["resample_spread"] == [0.0] * 3  # the grid is deterministic
+    assert min(same["jitter_sensitivity"]) >= 0
+    calm = check_policy(policy, obs, actions, grid_points=points, batch=4, jitter_std=0.0)
+    assert calm["jitter_sensitivity"] == [0.0] * 3 and calm["action_error"] == same["action_error"]
     assert same["grid"]["demo_gap_mean"] >= 0  # nothing on the box is below the grid's minimum, to its resolution
 
     def worst(feats, generator=None):  # the grid's maximum: the search that fails the most
