@@ -215,6 +215,21 @@ def convergence_cmd(
     typer.echo(convergence_markdown(conv, labels) or f"{study}: no validated training run")
 
 
+def rollout_stats_cmd(
+    study: Path = typer.Argument(..., help="a reproduce run directory (its eval/ records)"),
+    methods: str = typer.Option("", help="comma-separated methods (default: every one evaluated)"),
+    json_out: Path = typer.Option(None, "--json", help="write the statistics here as JSON"),
+    md_out: Path = typer.Option(None, "--md", help="write the markdown table here"),
+) -> None:
+    """How each method acts closed loop: its actions' step-to-step change, sign flips and share at the bound, and
+    its roller path's distance from the expert's on the same configurations."""
+    from doughlab.evaluation.rollout_stats import rollout_markdown, rollout_stats
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()] or None
+    stats = rollout_stats(study, chosen)
+    _emit(stats, rollout_markdown(stats), json_out, md_out)
+
+
 def calibrate_cmd(
     study: Path = typer.Argument(..., help="a reproduce run directory or a published study (e.g. docs/quick)"),
     seeds: str = typer.Option("1,2,3,5,10", help="comma-separated numbers of seeds to simulate"),

@@ -60,9 +60,16 @@ def _vector_env(preset: str, n: int):
     return _ENVS[key]
 
 
+def _rounded(rows: list) -> list[list[float]]:
+    return [[round(float(v), 4) for v in r] for r in rows]
+
+
 def _record(cfg: TaskConfig, preset, final: np.ndarray, *, steps: int, clipped: int, act_s: float, plan_s: float,
-            sim_error: str | None, env_emd: Any, agent_info: dict, seed: int, label: str) -> dict[str, Any]:
-    """The per-configuration record (:mod:`doughlab.evaluation.evaluate`) of a finished episode."""
+            sim_error: str | None, env_emd: Any, agent_info: dict, seed: int, label: str, actions: list,
+            tool_path: list) -> dict[str, Any]:
+    """The per-configuration record (:mod:`doughlab.evaluation.evaluate`) of a finished episode; ``actions``
+    ``(steps, A)`` as the agent returned them (before the env's clip), ``tool_path`` ``(steps + 1, 3)`` the roller's
+    centre from the reset on (``doughlab.evaluation.rollout_stats``)."""
     s = score_final(cfg, preset, final)
     if sim_error and sim_error.startswith(f"{label}: non-finite action"):
         s["score"] = s["emd"] = math.nan
@@ -74,7 +81,8 @@ def _record(cfg: TaskConfig, preset, final: np.ndarray, *, steps: int, clipped: 
         "inference_ms_per_step": 1000.0 * (plan_s + act_s) / max(steps, 1),
         "act_ms_per_step": 1000.0 * act_s / max(steps, 1), "plan_seconds": plan_s, "steps": steps,
         "clipped_fraction": clipped / max(steps, 1), "sim_error": sim_error,
-        "agent_info": dict(agent_info), "seed": int(seed), "_final": np.asarray(final, dtype=np.float32),
+        "agent_info": dict(agent_info), "seed": int(seed), "actions": _rounded(actions),
+        "tool_path": _rounded(tool_path), "_final": np.asarray(final, dtype=np.float32),
     }
 
 
@@ -92,6 +100,7 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
     plan_s = time.perf_counter() - t0
     frames = [env.render()] if job.video else []
     act_s, clipped, steps, sim_error, info = 0.0, 0, 0, None, {}
+    actions, tool_path = [], [obs["tool"][:3]]
     for _ in range(p.horizon):
         t0 = time.perf_counter()
         a = np.asarray(agent.act(obs), dtype=np.float64)
@@ -99,10 +108,12 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
         if not np.isfinite(a).all():  # a broken policy: this episode fails (score NaN), the others go on
             sim_error = f"{job.agent.label}: non-finite action {a.tolist()} at step {steps}"
             break
+        actions.append(a)
         if np.abs(a).max() > 1.0:
             clipped += 1
             a = np.clip(a, -1.0, 1.0)
         obs, _, terminated, truncated, info = env.step(a)
+        tool_path.append(obs["tool"][:3])
         steps += 1
         if job.video:
             frames.append(env.render())
@@ -113,7 +124,8 @@ def run_episode(job: EpisodeJob) -> dict[str, Any]:
             break
     final = agent.final_hook(env.particles(), cfg, p)
     record = _record(cfg, p, final, steps=steps, clipped=clipped, act_s=act_s, plan_s=plan_s, sim_error=sim_error,
-                     env_emd=info.get("normalized_emd"), agent_info=agent.info, seed=job.seed, label=job.agent.label)
+                     env_emd=info.get("normalized_emd"), agent_info=agent.info, seed=job.seed, label=job.agent.label,
+                     actions=actions, tool_path=tool_path)
     if job.video:
         record["video_file"] = str(_write_video_atomic(frames, Path(job.video), fps=max(1, min(10, p.horizon // 2))))
     record["episode_seconds"] = time.perf_counter() - t_start
@@ -146,6 +158,8 @@ def run_episode_batch(jobs: tuple[EpisodeJob, ...]) -> list[dict[str, Any]]:
     emds: list[Any] = [None] * B
     finals: list[np.ndarray | None] = [None] * B
     live = np.ones(B, bool)
+    actions: list[list] = [[] for _ in range(B)]
+    tool_path: list[list] = [[obs["tool"][i, :3]] for i in range(B)]
     for _ in range(p.horizon):
         t0 = time.perf_counter()
         a = np.asarray(runner.act_batch(obs), dtype=np.float64).reshape(B, -1)
@@ -159,6 +173,9 @@ def run_episode_batch(jobs: tuple[EpisodeJob, ...]) -> list[dict[str, Any]]:
         a = np.where(live[:, None] & np.isfinite(a), a, 0.0)
         clipped += live & (np.abs(a).max(-1) > 1.0)
         obs, _, terminated, truncated, info = env.step(np.clip(a, -1.0, 1.0))
+        for i in np.flatnonzero(live):
+            actions[i].append(a[i])
+            tool_path[i].append(obs["tool"][i, :3])
         steps += live
         ended = live & (terminated | truncated)
         if ended.any():
@@ -179,7 +196,7 @@ def run_episode_batch(jobs: tuple[EpisodeJob, ...]) -> list[dict[str, Any]]:
         final = agent.final_hook(finals[i] if finals[i] is not None else x[i], cfg, p)
         rec = _record(cfg, p, final, steps=int(steps[i]), clipped=int(clipped[i]), act_s=act_s / B, plan_s=0.0,
                       sim_error=errors[i], env_emd=emds[i], agent_info=info_agent, seed=job.seed,
-                      label=first.agent.label)
+                      label=first.agent.label, actions=actions[i], tool_path=tool_path[i])
         rec["episode_seconds"] = wall / B
         records.append(rec)
     return records

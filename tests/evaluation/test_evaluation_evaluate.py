@@ -129,6 +129,11 @@ def test_batched_evaluation_scores_as_one_episode_at_a_time(bc_checkpoint, tmp_p
         assert rb["score"] == pytest.approx(rb["env_normalized_emd"], abs=1e-12)
         xa, xb = (np.load(tmp_path / d / r["final"])["x"] for d, r in (("solo", ra), ("batch", rb)))
         assert np.abs(xa - xb).max() < 1e-3
+        # the same actions and roller path recorded both ways
+        T = get_preset("tiny").horizon
+        assert np.asarray(rb["actions"]).shape == (T, 3) and np.asarray(rb["tool_path"]).shape == (T + 1, 3)
+        assert np.abs(np.asarray(ra["actions"]) - np.asarray(rb["actions"])).max() < 2e-2
+        assert np.abs(np.asarray(ra["tool_path"]) - np.asarray(rb["tool_path"])).max() < 1e-3
     with pytest.raises(ValueError, match="batch must be ≥ 1"):
         evaluate(bc_checkpoint, tmp_path / "zero", preset="tiny", configs=names, workers=1, batch=0)
     assert not (tmp_path / "zero").exists()  # refused before anything is written

@@ -57,6 +57,13 @@ def test_scripted_episode_matches_env_metric_and_writes_video(tmp_path):
     assert rec["score"] == pytest.approx(rec["env_normalized_emd"], abs=1e-12)
     assert 0.1 < rec["score"] < 1.0  # the scripted press-and-roll moves dough towards the target
     assert rec["_final"].shape == (get_preset("tiny").n_particles, 3)
+    # the record keeps the episode's actions (the scripted plan, to the record's 4 decimals) and the roller's path
+    from doughlab.tasks.scripted import scripted_actions
+
+    plan = np.clip(np.asarray(scripted_actions(load_config("heldout-01"), "tiny")), -1, 1)
+    assert np.abs(np.asarray(rec["actions"]) - plan).max() <= 5e-5
+    path = np.asarray(rec["tool_path"])
+    assert path.shape == (T + 1, 3) and np.abs(np.diff(path, axis=0)).max() > 0  # the roller moved
     frames = iio.imread(rec["video_file"])
     assert frames.shape == (T + 1, 96, 96, 3)
     assert not list(tmp_path.glob(".*partial*"))
