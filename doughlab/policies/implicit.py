@@ -227,12 +227,15 @@ class LangevinPolicyConfig:
     grad_margin: float = 1.0
     replay_size: int = 10000  # 0 disables the replay buffer
     replay_fraction: float = 0.5  # share of training chains started from the buffer
+    uniform_negatives: float = 0.0  # share of the negatives left uniform in the box, no chain (DFO's); 0: IBC's
     ema_decay: float = 0.0  # > 0: predict with an EMA of the weights (``policies.ema``; diffusion's default 0.995)
     inference_grid: int = 0  # > 0: act by the energy's minimum over this many points per dimension (a diagnostic)
 
     def __post_init__(self) -> None:
         check_decay(self.ema_decay)
         check_grid(self.inference_grid)
+        if not 0.0 <= self.uniform_negatives < 1.0:  # also refuses NaN
+            raise ValueError(f"uniform_negatives is a share of the negatives in [0, 1), got {self.uniform_negatives!r}")
 
 
 @register
@@ -250,11 +253,20 @@ class LangevinPolicy(ImplicitPolicy):
 
     def negatives(self, feats: Tensor, generator) -> Tensor:
         cfg, batch = self.config, feats.shape[0]
-        init = uniform_actions(batch, cfg.n_negatives, self.action_dim, generator, self.device)
+        n_uniform = round(cfg.uniform_negatives * cfg.n_negatives)
+        chains = self._chain_negatives(feats, cfg.n_negatives - n_uniform, generator)
+        if not n_uniform:
+            return chains
+        return torch.cat([chains, uniform_actions(batch, n_uniform, self.action_dim, generator, self.device)], 1)
+
+    def _chain_negatives(self, feats: Tensor, n: int, generator) -> Tensor:
+        """``n`` negatives per row: Langevin chains from uniform noise or the replay buffer."""
+        cfg, batch = self.config, feats.shape[0]
+        init = uniform_actions(batch, n, self.action_dim, generator, self.device)
         filled = min(self.replay_count, cfg.replay_size)
         if filled > 0 and cfg.replay_fraction > 0:
-            use = torch.rand(batch, cfg.n_negatives, generator=generator, device=self.device) < cfg.replay_fraction
-            pick = torch.randint(filled, (batch, cfg.n_negatives), generator=generator, device=self.device)
+            use = torch.rand(batch, n, generator=generator, device=self.device) < cfg.replay_fraction
+            pick = torch.randint(filled, (batch, n), generator=generator, device=self.device)
             init = torch.where(use.unsqueeze(-1), self.replay[pick], init)
         energy_fn, grad_fn = self.energy_fns(feats)
         negs = langevin_sample(energy_fn, init, cfg.langevin, generator=generator, grad_fn=grad_fn)

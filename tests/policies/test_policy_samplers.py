@@ -171,3 +171,33 @@ def test_langevin_policy_same_with_and_without_the_hand_gradient(activation, mon
     monkeypatch.setattr(type(policy.energy), "has_grad_by_hand", property(lambda self: False))
     with_autograd = run()
     assert torch.equal(by_default[0], with_autograd[0]) and torch.equal(by_default[1], with_autograd[1])
+
+
+def test_langevin_uniform_negatives_are_left_where_drawn():
+    from doughlab.policies import ArrayDataset, build_policy
+    from doughlab.policies.implicit import LangevinPolicyConfig
+    from doughlab.policies.presets import default_config
+
+    g = torch.Generator().manual_seed(0)
+    data = ArrayDataset(torch.randn(40, 4, generator=g), torch.rand(40, 3, generator=g) * 2 - 1)
+    base = default_config("ibc-langevin", "tiny")
+    feats = torch.randn(5, 8)
+    mixed = build_policy("ibc-langevin", data, preset="tiny",
+                         config=LangevinPolicyConfig(**{**base.__dict__, "uniform_negatives": 0.5}))
+    n = base.n_negatives
+    proj = torch.nn.Linear(8, mixed.feature_dim)
+    with torch.no_grad():
+        f = proj(feats)
+        negs = mixed.negatives(f, torch.Generator().manual_seed(1))
+    assert negs.shape == (5, n, 3) and mixed.replay_count == 5 * (n - n // 2)  # only the chains are replayed
+    # the uniform half is the generator's next uniform draw, untouched by a chain
+    gen = torch.Generator().manual_seed(1)
+    mixed_again = build_policy("ibc-langevin", data, preset="tiny",
+                               config=LangevinPolicyConfig(**{**base.__dict__, "uniform_negatives": 0.5}))
+    mixed_again.load_state_dict(mixed.state_dict())
+    with torch.no_grad():
+        mixed_again._chain_negatives(f, n - n // 2, gen)
+    assert torch.equal(negs[:, n - n // 2:], torch.rand(5, n // 2, 3, generator=gen) * 2 - 1)
+    assert base.uniform_negatives == 0.0  # IBC's: every negative a chain's end
+    with pytest.raises(ValueError, match="uniform_negatives"):
+        LangevinPolicyConfig(uniform_negatives=1.0)
