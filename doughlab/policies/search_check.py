@@ -14,7 +14,9 @@ whether the sampler finds the minimum of the learned energy: the same observatio
   exceeds :data:`LARGE_ERROR` — another mode of the demonstrations (a roll the other way), not an imprecise one;
 - ``resample_spread``: mean |Δa| between two queries of the same observation (the sampler's own randomness; 0 for
   the deterministic explicit learners), ``jitter_sensitivity``: between the observation and the same one with
-  N(0, ``jitter_std``) noise on every cloud point — how far a sensor's worth of noise moves the action.
+  N(0, ``jitter_std``) noise on every cloud point — how far a sensor's worth of noise moves the action;
+- ``at_bound`` / ``demo_at_bound``: the share of the learner's / the demonstrations' actions at the env's bound ±1
+  (env units, after its clip), per dimension.
 
 When IBC scores below explicit BC, this says whether the energy is wrong or the search. ``doughlab search-check``.
 """
@@ -38,12 +40,20 @@ LARGE_ERROR = 0.5
 JITTER_STD = 0.0025
 """Default std of the N(0, σ) noise on every cloud point for ``jitter_sensitivity`` (simulator length units: half the
 clouds' point spacing at ``quick``, the cloud-jitter ablation's)."""
+AT_BOUND = 1.0 - 1e-3
+"""An action (env units, after the env's clip) at least this large in magnitude is at the env's bound."""
 GAP_TOL = 0.1
 """An energy gap above this (a factor e^0.1 ≈ 1.1 in probability) counts as a search that stopped short."""
 
 
 def _mean_abs(d: torch.Tensor) -> list[float]:
     return [round(float(x), 4) for x in d.abs().mean(0)]
+
+
+def _at_bound(policy: Policy, a: torch.Tensor) -> list[float]:
+    """The share of the normalized actions ``a`` that land on the env's bound ±1 in its own units (after its clip)."""
+    env = policy.normalizer.unnormalize_action(a).clamp(-1.0, 1.0)
+    return [round(float(x), 4) for x in (env.abs() >= AT_BOUND).float().mean(0)]
 
 
 def _share_large(d: torch.Tensor) -> list[float]:
@@ -96,7 +106,7 @@ def check_policy(policy: Policy, obs: Any, actions: torch.Tensor, grid_points: i
                            "large_error_share": _share_large(a - demo),
                            "resample_spread": _mean_abs(a - torch.cat(again)),
                            "jitter_sensitivity": _mean_abs(a - torch.cat(jittered)), "jitter_std": jitter_std,
-                           "grid": None}
+                           "at_bound": _at_bound(policy, a), "demo_at_bound": _at_bound(policy, demo), "grid": None}
     if implicit:
         g, gap, demo_gap = torch.cat(grid), torch.cat(e_act) - torch.cat(e_grid), torch.cat(e_demo) - torch.cat(e_grid)
         out["grid"] = {"points": grid_points, "ms_per_obs": round(1e3 * t_grid / n, 2),
@@ -158,7 +168,8 @@ def summarize(checks: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     for label, runs in groups.items():
         row: dict[str, Any] = {"runs": len(runs), "action_error": mean([r["action_error"] for r in runs]),
                                **{k: mean([r[k] for r in runs])
-                                  for k in ("large_error_share", "resample_spread", "jitter_sensitivity")},
+                                  for k in ("large_error_share", "resample_spread", "jitter_sensitivity", "at_bound",
+                                            "demo_at_bound")},
                                "ms_per_obs": mean([r["ms_per_obs"] for r in runs])}
         grids = [r["grid"] for r in runs if r["grid"]]
         if len(grids) == len(runs):

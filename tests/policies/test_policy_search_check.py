@@ -80,6 +80,8 @@ def test_the_gap_is_zero_for_the_grid_itself_and_positive_for_a_bad_sampler(run)
     assert same["large_error_share"] == same["grid"]["grid_large_error_share"]
     assert all(0 <= x <= 1 for x in same["large_error_share"])
     assert same["resample_spread"] == [0.0] * 3  # the grid is deterministic
+    env = policy.normalizer.unnormalize_action(policy.prepare_action(actions)).clamp(-1, 1)
+    assert same["demo_at_bound"] == [round(float(x), 4) for x in (env.abs() >= 0.999).float().mean(0)]
     assert min(same["jitter_sensitivity"]) >= 0
     calm = check_policy(policy, obs, actions, grid_points=points, batch=4, jitter_std=0.0)
     assert calm["jitter_sensitivity"] == [0.0] * 3 and calm["action_error"] == same["action_error"]
