@@ -220,6 +220,8 @@ def rollout_stats_cmd(
     methods: str = typer.Option("", help="comma-separated methods (default: every one evaluated)"),
     json_out: Path = typer.Option(None, "--json", help="write the statistics here as JSON"),
     md_out: Path = typer.Option(None, "--md", help="write the markdown table here"),
+    plot: Path = typer.Option(None, "--plot", help="write the roller's distance from the expert's path against the "
+                                                   "step here (PNG)"),
 ) -> None:
     """How each method acts closed loop: its actions' step-to-step change, sign flips and share at the bound, and
     its roller path's distance from the expert's on the same configurations."""
@@ -228,6 +230,10 @@ def rollout_stats_cmd(
     chosen = [m.strip() for m in methods.split(",") if m.strip()] or None
     stats = rollout_stats(study, chosen)
     _emit(stats, rollout_markdown(stats), json_out, md_out)
+    if plot is not None:
+        from doughlab.evaluation.figures import path_gap_figure
+
+        typer.echo(f"wrote {path_gap_figure(stats, plot)}")
 
 
 def calibrate_cmd(

@@ -225,3 +225,26 @@ def _save(fig, path: str | Path) -> Path:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return path
+
+
+def path_gap_figure(stats: dict[str, dict[str, Any]], path: str | Path, labels: dict[str, str] | None = None) -> Path:
+    """The roller's distance from the expert's path against the step, one line per method, a panel per split
+    (``stats``: :func:`doughlab.evaluation.rollout_stats.rollout_stats`); PNG at ``path``."""
+    plt = _plt()
+    splits = sorted({s for m in stats.values() for s, r in m.items() if "path_gap" in r}, reverse=True)
+    fig, axes = plt.subplots(1, max(1, len(splits)), figsize=(5.2 * max(1, len(splits)), 3.8), squeeze=False,
+                             sharey=True)
+    kinds = list(dict.fromkeys(m.split("@")[0] for m in stats))  # one colour per learner, dashed in another setting
+    for ax, split in zip(axes[0], splits, strict=False):
+        for method, by_split in stats.items():
+            r = by_split.get(split, {})
+            if "path_gap" in r:
+                ax.plot(r["path_gap"], "--" if "@" in method else "-", color=f"C{kinds.index(method.split('@')[0])}",
+                        label=(labels or {}).get(method, method), linewidth=1.4)
+        ax.set_title(f"{split} configurations")
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("roller's distance from the expert's")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -49,8 +49,10 @@ def test_statistics_are_the_hand_computed_ones(run):
 
 def test_cli_and_a_run_without_actions(run, tmp_path):
     out = tmp_path / "stats.json"
-    r = CliRunner().invoke(app, ["rollout-stats", str(run), "--methods", "bc", "--json", str(out)])
+    png = tmp_path / "gap.png"
+    r = CliRunner().invoke(app, ["rollout-stats", str(run), "--methods", "bc", "--json", str(out), "--plot", str(png)])
     assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| bc | train | 2 |" in r.output and list(json.loads(out.read_text())) == ["bc"]
     empty = tmp_path / "empty"
     _write(empty, "bc", 0, "train", [{"config": "train-000", "score": 0.2}])
