@@ -137,6 +137,9 @@ def dfo_optimize(energy_fn: EnergyFn, batch: int, action_dim: int, cfg: DFOConfi
 # ----------------------------------------------------------------------------------------------------
 # Langevin dynamics
 # ----------------------------------------------------------------------------------------------------
+NOISE_MODES = ("paper", "true")
+
+
 @dataclass
 class LangevinConfig:
     """Langevin MCMC. IBC defaults: 100 steps (inference: ×2), λ 0.1 → 1e-5 with power 2, noise 1.0,
@@ -150,6 +153,11 @@ class LangevinConfig:
     gradient_scale: float = 0.5
     delta_clip: float = 0.1  # max |Δ| per step and dimension; <= 0 disables
     noise_mode: str = "paper"  # "paper" (seed/IBC: noise ∝ λ) | "true" (ULA: noise √(2λg))
+
+    def __post_init__(self) -> None:
+        if self.noise_mode not in NOISE_MODES:  # a JSON override ``noise_mode=true`` is the bool True: refused here
+            raise ValueError(f"unknown Langevin noise_mode {self.noise_mode!r}; choose one of the strings "
+                             f"{list(NOISE_MODES)} (quoted in an override: noise_mode='\"true\"')")
 
 
 def polynomial_schedule(k: int, n_steps: int, init: float, final: float, power: float) -> float:

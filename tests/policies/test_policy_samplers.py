@@ -201,3 +201,17 @@ def test_langevin_uniform_negatives_are_left_where_drawn():
     assert base.uniform_negatives == 0.0  # IBC's: every negative a chain's end
     with pytest.raises(ValueError, match="uniform_negatives"):
         LangevinPolicyConfig(uniform_negatives=1.0)
+
+
+def test_langevin_noise_mode_is_checked_on_construction():
+    # a JSON override `noise_mode=true` arrives as the bool True: one clear error before any training
+    for bad in (True, "ULA", None):
+        with pytest.raises(ValueError, match="unknown Langevin noise_mode"):
+            LangevinConfig(noise_mode=bad)
+    from doughlab.policies.base import override_config
+    from doughlab.policies.presets import default_config
+
+    cfg = override_config(default_config("ibc-langevin", "tiny"), {"langevin.noise_mode": "true"}, "ibc-langevin")
+    assert cfg.langevin.noise_mode == "true"
+    with pytest.raises(Exception, match="unknown Langevin noise_mode True"):
+        override_config(default_config("ibc-langevin", "tiny"), {"langevin.noise_mode": True}, "ibc-langevin")
