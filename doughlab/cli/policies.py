@@ -194,8 +194,7 @@ def search_check_cmd(
     summary = summarize(checks)
     table = Table(title=f"doughlab search-check ({split}, {checkpoint}; |Δa| per dimension, normalized units)")
     for col in ("learner", "runs", "|a − demo|", "share > 0.5", "|a − a(jittered)|", "E(sampler) − E(grid)",
-                "share > tol", "|a − grid|",
-                "|grid − demo|", "E(demo) − E(grid)"):
+                "share > tol", "|a − grid|", "|grid − demo|", "E(demo) − E(grid)"):
         table.add_column(col)
 
     def dims(v: list[float]) -> str:
