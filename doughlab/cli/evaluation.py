@@ -222,13 +222,15 @@ def rollout_stats_cmd(
     md_out: Path = typer.Option(None, "--md", help="write the markdown table here"),
     plot: Path = typer.Option(None, "--plot", help="write the roller's distance from the expert's path against the "
                                                    "step here (PNG)"),
+    expert_from: Path = typer.Option(None, "--expert-from", help="take the expert's episodes from this run (one "
+                                                                 "evaluated on the same configurations)"),
 ) -> None:
     """How each method acts closed loop: its actions' step-to-step change, sign flips and share at the bound, and
     its roller path's distance from the expert's on the same configurations."""
     from doughlab.evaluation.rollout_stats import rollout_markdown, rollout_stats
 
     chosen = [m.strip() for m in methods.split(",") if m.strip()] or None
-    stats = rollout_stats(study, chosen)
+    stats = rollout_stats(study, chosen, expert_from)
     _emit(stats, rollout_markdown(stats), json_out, md_out)
     if plot is not None:
         from doughlab.evaluation.figures import path_gap_figure

@@ -70,16 +70,21 @@ def _mean(values: list) -> list[float] | None:
     return [round(float(x), 4) for x in np.mean(np.stack(values), axis=0)]
 
 
-def rollout_stats(run: str | Path, methods: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def rollout_stats(run: str | Path, methods: list[str] | None = None,
+                  expert_run: str | Path | None = None) -> dict[str, dict[str, Any]]:
     """``{method: {split: stats}}`` for the evaluated methods of the reproduce run ``run`` (all, or ``methods``):
     the module docstring's statistics as means over episodes, ``path_gap`` per step, ``path_gap_mean`` and
-    ``path_gap_final``, and ``episodes``. Raises :class:`EvaluationError` when no record holds actions (a run
-    evaluated before they were recorded: evaluate it again)."""
+    ``path_gap_final``, and ``episodes``. ``expert_run``: take the expert's episodes from that run (an ablation run
+    that did not evaluate the expert, on the same configurations). Raises :class:`EvaluationError` when no record
+    holds actions (a run evaluated before they were recorded: evaluate it again)."""
     eps = _episodes(Path(run))
     if not eps:
         raise EvaluationError(f"{run}: no evaluation record holds actions and a roller path (evaluated before they "
                               "were recorded? evaluate again into a new OUT pointing at its demos/ and train/)")
-    expert = {split: {c: rs[0] for c, rs in cfgs.items()} for split, cfgs in eps.get(EXPERT, {}).items()}
+    source = eps if expert_run is None else _episodes(Path(expert_run))
+    if expert_run is not None and EXPERT not in source:
+        raise EvaluationError(f"{expert_run}: no expert evaluation with actions and a roller path")
+    expert = {split: {c: rs[0] for c, rs in cfgs.items()} for split, cfgs in source.get(EXPERT, {}).items()}
     out: dict[str, dict[str, Any]] = {}
     for method in methods or sorted(eps):
         if method not in eps:

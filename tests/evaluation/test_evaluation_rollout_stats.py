@@ -59,3 +59,15 @@ def test_cli_and_a_run_without_actions(run, tmp_path):
     r = CliRunner().invoke(app, ["rollout-stats", str(empty)])
     assert r.exit_code == 2 and "no evaluation record holds actions" in r.output
     assert np.isfinite(json.loads(out.read_text())["bc"]["train"]["path_gap_mean"])
+
+
+def test_the_expert_from_another_run(run, tmp_path):
+    other = tmp_path / "ablation"
+    learner = json.loads((run / "eval" / "bc" / "seed0" / "train" / "per_config.json").read_text())
+    _write(other, "bc", 0, "train", learner)
+    alone = rollout_stats(other)
+    assert "path_gap" not in alone["bc"]["train"]  # no expert in the ablation run
+    borrowed = rollout_stats(other, expert_run=run)["bc"]["train"]
+    assert borrowed["path_gap"] == [0.0, 0.0, 0.3] and borrowed["vs_expert"] == 1
+    with pytest.raises(EvaluationError, match="no expert evaluation"):
+        rollout_stats(other, expert_run=other)
