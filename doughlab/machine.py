@@ -43,8 +43,15 @@ def machine_info() -> dict[str, Any]:
         import torch
 
         info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+        # the kernels torch runs here (AVX2, AVX512, …): bfloat16 is fast only with native support (README "Precision")
+        info["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     except Exception:  # noqa: BLE001
-        info["cuda"] = None
+        info.setdefault("cuda", None)
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
+        info["cpu_bf16"] = any(f in flags.split() for f in ("avx512_bf16", "amx_bf16"))
+    except (OSError, StopIteration):
+        pass
     return info
 
 

@@ -121,9 +121,13 @@ def policies(preset: Preset = typer.Option(Preset.quick, help=PRESET_HELP),
              json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Action-selection latency (1 observation, 512+256 points) and training samples/s per policy kind."""
     from doughlab.bench.policies import run_policies_bench, write_result
+    from doughlab.policies.precision import slow_bfloat16_message
 
     chosen = tuple(k.strip() for k in kinds.split(","))
     try:
+        for which, prec in (("--precision", precision), ("--predict-precision", predict_precision)):
+            if prec == "bfloat16" and (slow := slow_bfloat16_message(prec)) is not None:
+                typer.echo(f"warning: {which} bfloat16: {slow}", err=True)
         bench = run_policies_bench(preset.value, encoder, chosen, calls=calls, train_steps=train_steps,
                                    threads=threads, chunk=chunk, execute=execute, batch_size=batch_size,
                                    precision=precision, predict_precision=predict_precision)

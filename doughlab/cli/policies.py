@@ -81,6 +81,7 @@ def train_cmd(
 
     from doughlab.policies.data import train_from_store
     from doughlab.policies.overrides import parse_overrides
+    from doughlab.policies.precision import slow_bfloat16_message
     from doughlab.policies.setting import SettingError, get_setting
     from doughlab.policies.train import TrainConfig, TrainDataError
 
@@ -97,6 +98,8 @@ def train_cmd(
                           obs_noise_std=obs_noise)
     except (SettingError, TrainDataError) as e:
         raise typer.BadParameter(str(e)) from None
+    if (slow := slow_bfloat16_message(precision, device)) is not None:
+        typer.echo(f"warning: {slow}", err=True)
     _, log = train_from_store(kind.value, data, out, cfg, val_fraction, preset.value, encoder.value, setting=chosen,
                               val_rollouts=val_rollouts, config_overrides=parse_overrides(policy_set or []))
     best = log.get("best") or {}

@@ -24,6 +24,7 @@ the same ``OUT`` with other settings is refused (naming the fields), except the 
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -45,6 +46,7 @@ from doughlab.evaluation.settings import (
 )
 from doughlab.evaluation.stages import STAGES
 from doughlab.io import json_roundtrip, read_json, write_json
+from doughlab.policies.precision import slow_bfloat16_message
 
 __all__ = ["BASELINES", "LABELS", "LEARNED", "METHODS", "PAPER_RESULTS", "REGISTRY", "REPRODUCE_PRESETS", "SEEDLESS",
            "STAGES", "ReproduceError", "ReproduceSettings", "SettingsError", "reproduce", "reproduce_settings"]
@@ -145,6 +147,10 @@ def reproduce(out: str | Path, preset: str = "quick", seeds: int = 1, overrides:
                      address=address, progress=prog, timings=timings)
     which = f"seed {first_seed}" if seeds == 1 else f"seeds {first_seed}–{first_seed + seeds - 1}"
     prog.log(f"doughlab reproduce: preset {preset}, {which}, {settings.workers} worker(s) → {out}")
+    for field in ("train_precision", "eval_precision"):
+        precision = getattr(settings, field)
+        if (slow := slow_bfloat16_message(precision)) is not None:
+            print(f"warning: {field}=bfloat16: {slow}", file=sys.stderr, flush=True)  # shown without progress too
     outputs: dict[str, Any] = {}
     try:
         for name in stages:
