@@ -32,6 +32,7 @@ from doughlab.errors import ArgumentRangeError
 from doughlab.policies import KINDS, ArrayDataset, build_policy, get_setting
 from doughlab.policies.batches import with_groupings
 from doughlab.policies.precision import PRECISIONS, autocast
+from doughlab.policies.presets import check_kind
 
 TARGET_MS = {"bc": 5.0, "ibc-dfo": 15.0, "ibc-langevin": 50.0, "diffusion": 20.0}
 """Latency targets per executed action (ms, one core): issue 11's for BC and IBC, issue 13's for diffusion; Gaussian
@@ -135,6 +136,8 @@ def run_policies_bench(preset: str = "quick", encoder: str = "pointnet2", kinds:
     for p in (precision, predict_precision):
         if p not in PRECISIONS:
             raise ArgumentRangeError(f"precision must be one of {list(PRECISIONS)}, got {p!r}")
+    for kind in kinds:  # before the seconds of peak measurements
+        check_kind(kind)
     setting = get_setting("single-frame", chunk=chunk, execute=execute)
     torch.set_num_threads(threads)
     torch.manual_seed(0)

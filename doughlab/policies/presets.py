@@ -42,7 +42,7 @@ def encoder_config(preset: str = "quick", kind: str = "pointnet2") -> EncoderCon
 
 def default_config(kind: str, preset: str = "quick", encoder: str = "pointnet2") -> Any:
     """The config dataclass of policy ``kind`` at ``preset`` (see module docstring)."""
-    _check_kind(kind)
+    check_kind(kind)
     enc = encoder_config(preset, encoder)
     if kind in ("bc", "bc-gaussian"):
         hidden = {"tiny": (64, 64), "quick": (256, 256, 256), "paper": (512, 512, 512)}[preset]
@@ -70,7 +70,7 @@ def make_policy(kind: str, spec: ObsSpec, action_dim: int, normalizer: Normalize
                 preset: str = "quick", encoder: str = "pointnet2", **overrides: Any) -> Policy:
     """Build a fresh policy; ``config`` defaults to :func:`default_config`, top-level fields replaced by
     ``overrides`` (e.g. ``n_negatives=64``)."""
-    _check_kind(kind)
+    check_kind(kind)
     import doughlab.policies  # noqa: F401  (registers the classes)
 
     config = default_config(kind, preset, encoder) if config is None else config
@@ -79,7 +79,8 @@ def make_policy(kind: str, spec: ObsSpec, action_dim: int, normalizer: Normalize
     return POLICY_REGISTRY[kind](spec, action_dim, normalizer, config)
 
 
-def _check_kind(kind: str) -> None:
+def check_kind(kind: str) -> None:
+    """:class:`UnknownNameError` naming the kinds unless ``kind`` is one of :data:`KINDS`."""
     if kind not in KINDS:
         raise UnknownNameError(f"unknown policy kind {kind!r}; choose one of {list(KINDS)}")
 
