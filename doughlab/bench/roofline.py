@@ -40,15 +40,18 @@ def count_flops(fn: Callable[[], Any]) -> int:
     return counter.total
 
 
-def matmul_peak_gflops(n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
+def matmul_peak_gflops(n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32,
+                       budget_s: float = 2.0) -> float:
     """GFLOP/s of an ``n × n`` matmul in ``dtype`` (best of ``repeats``, after a warm-up) on torch's current
-    threads."""
+    threads; fewer repeats (at least 2) once ``budget_s`` seconds have gone (an emulated bfloat16 product takes
+    ≈ 2 s at n = 1,024)."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(2):
-        a @ b
-    best = float("inf")
-    for _ in range(repeats):
+    a @ b
+    best, start = float("inf"), time.perf_counter()
+    for i in range(repeats):
         t0 = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - t0)
+        if i >= 1 and time.perf_counter() - start > budget_s:
+            break
     return 2.0 * n ** 3 / best / 1e9
