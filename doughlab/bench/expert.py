@@ -107,7 +107,7 @@ def _write(path, result: dict) -> None:
 def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iterations: int | None = None,
                     score_every: int | None = None, lr: float | None = None, sequential: bool = True,
                     json_path: str | Path | None = None, emd_weight: float | None = None,
-                    softness: float | None = None) -> dict:
+                    softness: float | None = None, reset_at_bounds: bool | None = None) -> dict:
     """The batched expert against one configuration at a time, same warm start and iterations.
 
     ``configs`` training configurations (spread over the 125) are optimised ``batch`` at a time by
@@ -116,20 +116,21 @@ def run_batch_bench(preset: str = "tiny", configs: int = 4, batch: int = 4, iter
     process per demonstration (optimisation and scoring, as ``demos generate`` spends them before the
     replay); ``cpu_seconds_per_demo``: the process's CPU seconds (less sensitive to a loaded machine).
     The JSON at ``json_path`` is rewritten after every scoring, so an interrupted run keeps its curve.
-    ``emd_weight``, ``softness``: the expert's EMD loss term and contact softness
-    (:class:`~doughlab.expert.ExpertSettings`).
+    ``emd_weight``, ``softness``, ``reset_at_bounds``: the expert's EMD loss term, contact softness and projected
+    Adam (:class:`~doughlab.expert.ExpertSettings`).
     """
     if batch < 1 or configs < 1:
         raise ValueError(f"batch and configs must be ≥ 1, got batch={batch}, configs={configs}")
     torch.set_num_threads(1)
     p = get_preset(preset)
     s = expert_settings(p, iterations=iterations, lr=lr, score_every=score_every, emd_weight=emd_weight,
-                        softness=softness)
+                        softness=softness, reset_at_bounds=reset_at_bounds)
     chosen = spread_train_configs(configs)
     rows = [{"config": c.name, "batched": {"score_curve": []}} for c in chosen]
     result = {"preset": p.name, "iterations": s.iterations, "lr": s.lr, "score_every": s.score_every,
               "emd_weight": s.emd_weight, "softness": s.loss_preset(p).opt_softness,
-              "select": s.select, "init": s.init, "configs": len(chosen), "batch": batch, "rows": rows,
+              "select": s.select, "init": s.init, "reset_at_bounds": s.reset_at_bounds,
+              "configs": len(chosen), "batch": batch, "rows": rows,
               "complete": False, "host": machine_info()}
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}

@@ -75,6 +75,9 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
                                                        "expert's loss (default 0: PlasticineLab's loss)"),
            softness: float = typer.Option(None, help="with --batch: roller contact softness of the optimised "
                                                      "episodes (default: the preset's, 666)"),
+           reset_at_bounds: bool = typer.Option(None, "--reset-at-bounds/--no-reset-at-bounds",
+                                                help="with --batch: projected Adam (momentum pushing an action out "
+                                                     "of its bound zeroed)"),
            json_path: Path = typer.Option(None, "--json", help="write the result here")) -> None:
     """Seconds and score per expert demo; iterations saved by the scripted warm start vs zero init.
 
@@ -88,7 +91,7 @@ def expert(preset: Preset = typer.Option(Preset.tiny, help=PRESET_HELP),
             raise typer.Exit(2)
         try:
             result = run_batch_bench(preset.value, configs, batch, iterations, score_every, lr, sequential, json_path,
-                                     emd_weight, softness)
+                                     emd_weight, softness, reset_at_bounds)
         except ValueError as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2) from None

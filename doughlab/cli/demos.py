@@ -89,6 +89,9 @@ def generate(
                                                 "loss (default 0: PL's loss; README \"The EMD term\")"),
     softness: float = typer.Option(None, help="expert: roller contact softness of the optimised episodes (default: "
                                               "the preset's, PlasticineLab's 666; 0 = the env's hard contact)"),
+    reset_at_bounds: bool = typer.Option(None, "--reset-at-bounds/--no-reset-at-bounds",
+                                         help="expert: zero Adam's momentum that pushes an action at its bound "
+                                              "outwards (projected Adam; README \"Momentum at the bounds\")"),
     batch: int = typer.Option(1, help="demonstrations optimised together in one batched simulation per task"),
 ) -> None:
     """Generate expert demonstrations by trajectory optimisation (resumable; skips finished episodes)."""
@@ -97,7 +100,7 @@ def generate(
 
     try:
         settings = expert_settings(preset.value, iterations=iterations, lr=lr, init=init, emd_weight=emd_weight,
-                                   softness=softness)
+                                   softness=softness, reset_at_bounds=reset_at_bounds)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

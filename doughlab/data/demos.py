@@ -50,7 +50,8 @@ def demo_fingerprint(preset, spec: DemoSpec) -> str:
 
 
 def _spec_dict(spec: DemoSpec) -> dict:
-    """The spec as hashed into an episode's fingerprint: ``emd_weight``, ``softness`` and a relabelling spec's
+    """The spec as hashed into an episode's fingerprint: ``emd_weight``, ``softness``, ``reset_at_bounds`` and a
+    relabelling spec's
     ``init_actions`` / ``fixed_steps`` only when set, so the stores made before they existed keep their
     fingerprints."""
     d = asdict(spec)
@@ -60,6 +61,8 @@ def _spec_dict(spec: DemoSpec) -> dict:
         del d["settings"]["emd_weight"]
     if spec.settings.softness is None:
         del d["settings"]["softness"]
+    if not spec.settings.reset_at_bounds:
+        del d["settings"]["reset_at_bounds"]
     return d
 
 

@@ -33,9 +33,10 @@ class ReproduceSettings:
     """Sizes of one reproduction run.
 
     demo_episodes: expert demonstrations (uniform over the 125 training configurations);
-    expert_iterations / expert_lr / expert_emd_weight / expert_softness: trajectory-optimisation overrides (None:
-    the preset's :func:`doughlab.expert.expert_settings`); train_steps, batch_size, val_fraction: imitation training
-    (gradient steps; ``val_fraction`` of the demonstrated *configurations* is held out of training);
+    expert_iterations / expert_lr / expert_emd_weight / expert_softness / expert_reset_at_bounds: trajectory-
+    optimisation overrides (None: the preset's :func:`doughlab.expert.expert_settings`); train_steps, batch_size,
+    val_fraction: imitation training (gradient steps; ``val_fraction`` of the demonstrated *configurations* is held
+    out of training);
     train_epochs > 0: the budget in passes over the training set instead of ``train_steps``;
     plateau_patience > 0: stop after that many validations without improvement; val_rollouts: validation
     configurations rolled out closed loop to choose the checkpoint by normalized EMD (0: by action MSE);
@@ -89,6 +90,7 @@ class ReproduceSettings:
     expert_lr: float | None = None
     expert_emd_weight: float | None = None
     expert_softness: float | None = None
+    expert_reset_at_bounds: bool = False
     demo_batch: int = 1
     sac_steps: int | None = None
     heldout_configs: int = 10
@@ -136,6 +138,7 @@ class ReproduceSettings:
                   ("expert_lr", _none_or_finite(self.expert_lr, 0.0, strict=True), "must be a finite number > 0"),
                   ("expert_emd_weight", _none_or_finite(self.expert_emd_weight, 0.0), "must be a finite number ≥ 0"),
                   ("expert_softness", _none_or_finite(self.expert_softness, 0.0), "must be a finite number ≥ 0"),
+                  ("expert_reset_at_bounds", isinstance(self.expert_reset_at_bounds, bool), "must be true or false"),
                   ("eval_checkpoint", self.eval_checkpoint in EVAL_CHECKPOINTS, f"must be one of {EVAL_CHECKPOINTS}"),
                   ("methods", bool(self.methods) and all(m in REGISTRY for m in self.methods),
                    f"must be a non-empty subset of {list(REGISTRY)}")]
@@ -187,7 +190,8 @@ class ReproduceSettings:
         from doughlab.expert import expert_settings
 
         return expert_settings(self.preset, iterations=self.expert_iterations, lr=self.expert_lr,
-                               emd_weight=self.expert_emd_weight, softness=self.expert_softness)
+                               emd_weight=self.expert_emd_weight, softness=self.expert_softness,
+                               reset_at_bounds=self.expert_reset_at_bounds)
 
     def sac_budget(self) -> int:
         """SAC environment steps: ``sac_steps`` or the preset's :func:`doughlab.rl.sac_budget`."""
@@ -222,9 +226,11 @@ def convert(key: str, value: Any, current: Any) -> Any:
         return tuple(v.strip() for v in text.split(",") if v.strip())
     if text.lower() in ("none", "null", ""):
         return None
+    if isinstance(current, bool):
+        if text.lower() not in ("1", "true", "yes", "0", "false", "no"):
+            raise SettingsError(f"reproduce setting {key}: cannot read {value!r} as true or false")
+        return text.lower() in ("1", "true", "yes")
     try:
-        if isinstance(current, bool):
-            return text.lower() in ("1", "true", "yes")
         kind = _number_type(key, current)
         if kind is not None:
             return kind(text)

@@ -21,6 +21,7 @@ import torch
 from doughlab.expert.optimize import (
     ExpertResult,
     ExpertSettings,
+    clipped_step,
     env_score,
     expert_settings,
     initial_actions,
@@ -235,9 +236,7 @@ def optimize_batch(configs: Sequence[TaskConfig | str | dict], preset: str | Pre
             actions.grad[frozen] = 0.0
         if s.grad_clip:
             _clip_per_scene(actions.grad, s.grad_clip)
-        opt.step()
-        with torch.no_grad():
-            actions.clamp_(-1.0, 1.0)
+        clipped_step(opt, actions, s.reset_at_bounds)
     if s.select == "score" and s.score_every:
         best, best_it, final = best_by_score, best_score_it, best_score
         best_loss = np.array([curves[b][best_it[b]] for b in range(B)])

@@ -32,7 +32,10 @@ class ExpertSettings:
     in places; see README "Expert"); grad_clip: max gradient norm (0 = off); emd_weight: weight of the final
     state's EMD to the target added to PlasticineLab's loss (``LossWeights.emd``; 0, the default, is PL's loss;
     README "Expert", "The EMD term"); softness: the roller contact softness of the optimised episodes (None: the
-    preset's ``opt_softness``, PlasticineLab's 666; 0: the env's hard contact; README "Expert", "Contact softness").
+    preset's ``opt_softness``, PlasticineLab's 666; 0: the env's hard contact; README "Expert", "Contact softness");
+    reset_at_bounds: after each clipped step, zero Adam's first moment where it points out of [−1, 1] from an action
+    at the bound (projected Adam: a component the loss pushes against the bound starts back at once when the
+    gradient turns, instead of first unwinding its momentum; README "Expert", "Momentum at the bounds").
     """
 
     iterations: int = 1000
@@ -43,6 +46,7 @@ class ExpertSettings:
     grad_clip: float = 0.0
     emd_weight: float = 0.0
     softness: float | None = None
+    reset_at_bounds: bool = False
 
     def __post_init__(self) -> None:
         if self.iterations < 0 or self.score_every < 0:
@@ -132,6 +136,18 @@ def env_score(config: TaskConfig | str | dict, actions: np.ndarray, preset: str 
     return float(info.get("normalized_emd", np.nan))
 
 
+def clipped_step(opt: torch.optim.Adam, actions: torch.Tensor, reset_at_bounds: bool = False) -> None:
+    """One Adam step on ``actions`` (any shape), then the clip to [−1, 1]; with ``reset_at_bounds`` the first moment of
+    each component left at a bound is zeroed where it points outwards (the update is −lr·m̂/(√v̂+ε): outwards is
+    m < 0 at +1 and m > 0 at −1)."""
+    opt.step()
+    with torch.no_grad():
+        actions.clamp_(-1.0, 1.0)
+        if reset_at_bounds:
+            m = opt.state[actions]["exp_avg"]
+            m[((actions >= 1.0) & (m < 0)) | ((actions <= -1.0) & (m > 0))] = 0.0
+
+
 def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "quick",
                      settings: ExpertSettings | None = None, device: str | None = "cpu",
                      callback: Callable[[int, float], None] | None = None, final_score: bool = True) -> ExpertResult:
@@ -176,9 +192,7 @@ def optimize_actions(config: TaskConfig | str | dict, preset: str | Preset = "qu
             raise FloatingPointError(f"expert gradient is not finite at iteration {it} for {cfg.name}")
         if s.grad_clip:
             torch.nn.utils.clip_grad_norm_([actions], s.grad_clip)
-        opt.step()
-        with torch.no_grad():
-            actions.clamp_(-1.0, 1.0)
+        clipped_step(opt, actions, s.reset_at_bounds)
     if s.select == "score" and s.score_every:
         best, best_it, score = best_by_score, best_score_it, best_score
         best_loss = curve[best_it]

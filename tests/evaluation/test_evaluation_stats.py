@@ -90,6 +90,10 @@ def test_reproduce_settings_overrides_are_typed_and_checked():
     assert reproduce_settings("tiny").expert_settings().softness is None
     with pytest.raises(ValueError, match="expert_softness.*≥ 0"):
         reproduce_settings("tiny", {"expert_softness": "-5"})
+    assert reproduce_settings("tiny", {"expert_reset_at_bounds": "true"}).expert_settings().reset_at_bounds is True
+    assert reproduce_settings("tiny").expert_settings().reset_at_bounds is False
+    with pytest.raises(ValueError, match="expert_reset_at_bounds: cannot read 'maybe' as true or false"):
+        reproduce_settings("tiny", {"expert_reset_at_bounds": "maybe"})
     for key, bad in (("expert_softness", "inf"), ("expert_emd_weight", "nan"), ("expert_lr", "0"),
                      ("expert_lr", "inf"), ("expert_iterations", "-1")):
         with pytest.raises(ValueError, match=f"{key}.*must be"):  # refused before a run directory is made

@@ -84,8 +84,9 @@ def test_the_emd_weight_changes_the_optimised_loss_and_only_then_the_fingerprint
 
 
 def _fingerprint_changes_only_when_set(changed: ExpertSettings) -> None:
-    """Stores made before ``emd_weight``, ``softness`` and the relabelling fields (``init_actions``,
-    ``fixed_steps``) existed keep their fingerprints; ``changed``, which sets one of them, makes another store."""
+    """Stores made before ``emd_weight``, ``softness``, ``reset_at_bounds`` and the relabelling fields
+    (``init_actions``, ``fixed_steps``) existed keep their fingerprints; ``changed``, which sets one of them, makes
+    another store."""
     from dataclasses import asdict
 
     from doughlab.data.demos import demo_jobs
@@ -93,7 +94,8 @@ def _fingerprint_changes_only_when_set(changed: ExpertSettings) -> None:
 
     old_style = demo_jobs("tiny", episodes=1, settings=ExpertSettings(iterations=1, lr=0.1))[0]
     spec = asdict(old_style.args)
-    del spec["settings"]["emd_weight"], spec["settings"]["softness"], spec["init_actions"], spec["fixed_steps"]
+    del spec["settings"]["emd_weight"], spec["settings"]["softness"], spec["settings"]["reset_at_bounds"]
+    del spec["init_actions"], spec["fixed_steps"]
     assert old_style.fingerprint == job_fingerprint({"preset": get_preset("tiny").summary(), "spec": spec})
     assert demo_jobs("tiny", episodes=1, settings=changed)[0].fingerprint != old_style.fingerprint
 
@@ -120,3 +122,13 @@ def test_the_softness_changes_the_optimised_contact_and_only_then_the_fingerprin
     b = optimize_actions(CFG, "tiny", ExpertSettings(iterations=1, lr=0.1, softness=0.0), final_score=False)
     assert a.loss_curve[0] != pytest.approx(b.loss_curve[0], rel=1e-4)
     _fingerprint_changes_only_when_set(ExpertSettings(iterations=1, lr=0.1, softness=0.0))
+
+
+def test_the_projected_adam_changes_the_plan_and_only_then_the_fingerprint():
+    # train-124 at tiny: the warm start leaves actions at the bound that the gradient pushes outwards
+    kept = optimize_actions("train-124", "tiny", ExpertSettings(iterations=4, lr=0.3), final_score=False)
+    reset = optimize_actions("train-124", "tiny", ExpertSettings(iterations=4, lr=0.3, reset_at_bounds=True),
+                             final_score=False)
+    assert kept.loss_curve[:2] == reset.loss_curve[:2]  # the same first step: nothing to reset before it
+    assert kept.loss_curve != reset.loss_curve
+    _fingerprint_changes_only_when_set(ExpertSettings(iterations=1, lr=0.1, reset_at_bounds=True))

@@ -106,3 +106,29 @@ def test_a_fixed_prefix_is_kept_and_the_rest_re_planned_from_the_given_plan():
     for bad in ([10, 0], [-1, 0], [1]):
         with pytest.raises(ValueError, match="fixed_steps must be 2 integers"):
             optimize_batch(CFGS[:2], "tiny", SETTINGS, init_actions=given, fixed_steps=bad)
+
+
+def test_the_projected_step_drops_only_the_momentum_that_pushes_out_of_the_box():
+    from doughlab.expert.optimize import clipped_step
+
+    def run(reset: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        a = torch.tensor([0.99, -0.99, 0.0, 0.99], requires_grad=True)
+        opt = torch.optim.Adam([a], lr=0.05)
+        # the gradient pushes components 0 and 1 out through +1 / −1, component 2 inside, component 3 inwards
+        a.grad = torch.tensor([-1.0, 1.0, -1.0, 1.0])
+        clipped_step(opt, a, reset)
+        return a.detach().clone(), opt.state[a]["exp_avg"].clone()
+
+    kept_a, kept_m = run(False)
+    reset_a, reset_m = run(True)
+    assert torch.equal(kept_a, reset_a) and kept_a.tolist() == pytest.approx([1.0, -1.0, 0.05, 0.94])
+    assert kept_m.tolist() == pytest.approx([-0.1, 0.1, -0.1, 0.1])
+    assert reset_m.tolist() == pytest.approx([0.0, 0.0, -0.1, 0.1])  # only the two at a bound pushing outwards
+    # the next step with the gradient turned: the reset components move back in at once, the kept ones stay put
+    for reset, expect_inside in ((False, False), (True, True)):
+        a = torch.tensor([1.0], requires_grad=True)
+        opt = torch.optim.Adam([a], lr=0.05)
+        for g in (-1.0, -1.0, -1.0, 0.5):
+            a.grad = torch.tensor([g])
+            clipped_step(opt, a, reset)
+        assert (a.item() < 1.0) == expect_inside
