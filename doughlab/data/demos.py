@@ -51,9 +51,8 @@ def demo_fingerprint(preset, spec: DemoSpec) -> str:
 
 def _spec_dict(spec: DemoSpec) -> dict:
     """The spec as hashed into an episode's fingerprint: ``emd_weight``, ``softness``, ``reset_at_bounds`` and a
-    relabelling spec's
-    ``init_actions`` / ``fixed_steps`` only when set, so the stores made before they existed keep their
-    fingerprints."""
+    relabelling spec's ``init_actions`` / ``fixed_steps`` only when set, so the stores made before they existed keep
+    their fingerprints."""
     d = asdict(spec)
     if not spec.relabels:
         del d["init_actions"], d["fixed_steps"]
