@@ -59,3 +59,12 @@ def test_reproduce_warns_once_per_slow_setting(monkeypatch, tmp_path, capsys):
     reproduce(tmp_path / "run", "tiny", overrides={"train_precision": "bfloat16"}, stages=(), progress=False)
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
     assert len(lines) == 1 and lines[0].startswith("warning: train_precision=bfloat16: a bfloat16 matrix product")
+
+
+def test_train_warns_then_names_the_missing_store(monkeypatch, tmp_path):
+    monkeypatch.setattr(precision, "bfloat16_speedup", lambda *a, **k: 0.01)
+    res = CliRunner().invoke(app, ["train", "bc", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run"),
+                                   "--precision", "bfloat16"], env={"DOUGHLAB_DEBUG": ""})
+    assert res.exit_code == 2
+    assert res.output.splitlines()[0].startswith("warning: a bfloat16 matrix product runs 100.0× slower")
+    assert "error: no demonstration store at" in res.output
