@@ -43,8 +43,7 @@ def machine_info() -> dict[str, Any]:
         import torch
 
         info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-        # the kernels torch runs here (AVX2, AVX512, …): bfloat16 is fast only with native support (README "Precision")
-        info["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+        info["torch_cpu_capability"] = torch_cpu_capability()
     except Exception:  # noqa: BLE001
         info.setdefault("cuda", None)
     try:
@@ -53,6 +52,17 @@ def machine_info() -> dict[str, Any]:
     except (OSError, StopIteration):
         pass
     return info
+
+
+def torch_cpu_capability() -> str | None:
+    """The CPU kernels torch runs here (``DEFAULT``, ``AVX2``, ``AVX512``, …; None where unknown): bfloat16 is fast only
+    with native support (README "Precision")."""
+    try:
+        import torch
+
+        return torch.backends.cpu.get_cpu_capability()
+    except Exception:  # noqa: BLE001 — no torch, an older one or an unusual build
+        return None
 
 
 def available_memory() -> int | None:

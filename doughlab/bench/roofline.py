@@ -10,13 +10,14 @@ faster, so ``peak / flops per sample`` bounds its samples/s from above.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
+
+from doughlab.policies.precision import matmul_seconds
 
 
 class _FlopCounter(TorchDispatchMode):
@@ -45,13 +46,4 @@ def matmul_peak_gflops(n: int = 1024, repeats: int = 10, dtype: torch.dtype = to
     """GFLOP/s of an ``n × n`` matmul in ``dtype`` (best of ``repeats``, after a warm-up) on torch's current
     threads; fewer repeats (at least 2) once ``budget_s`` seconds have gone (an emulated bfloat16 product takes
     ≈ 2 s at n = 1,024)."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    a @ b
-    best, start = float("inf"), time.perf_counter()
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
-        if i >= 1 and time.perf_counter() - start > budget_s:
-            break
-    return 2.0 * n ** 3 / best / 1e9
+    return 2.0 * n ** 3 / matmul_seconds(n, dtype, repeats=repeats, budget_s=budget_s) / 1e9

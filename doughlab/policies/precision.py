@@ -15,6 +15,7 @@ from functools import cache
 
 import torch
 
+from doughlab.machine import torch_cpu_capability
 from doughlab.policies.batches import TrainDataError
 
 PRECISIONS = ("float32", "bfloat16")
@@ -35,6 +36,26 @@ def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autoca
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
 
 
+def matmul_seconds(n: int, dtype: torch.dtype = torch.float32, device: str = "cpu", repeats: int = 2,
+                   budget_s: float = math.inf) -> float:
+    """Seconds of one ``(n, n) @ (n, n)`` product in ``dtype`` on ``device`` and torch's current threads: the best of
+    ``repeats`` after a warm-up, fewer (at least 2) once ``budget_s`` seconds of timing have gone."""
+    dev = torch.device(device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    a, b = torch.randn(n, n, dtype=dtype, device=dev), torch.randn(n, n, dtype=dtype, device=dev)
+    a @ b
+    sync()
+    best, start = math.inf, time.perf_counter()
+    for i in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        sync()
+        best = min(best, time.perf_counter() - t)
+        if i >= 1 and time.perf_counter() - start > budget_s:
+            break
+    return max(best, 1e-9)
+
+
 @cache
 def bfloat16_speedup(device: str = "cpu", n: int = 512, repeats: int = 2) -> float:
     """How many times faster an ``(n, n) @ (n, n)`` product runs in bfloat16 than in float32 on ``device`` (its
@@ -42,30 +63,7 @@ def bfloat16_speedup(device: str = "cpu", n: int = 512, repeats: int = 2) -> flo
     > 1 where the hardware has bfloat16 matrix units, ≈ 0.01 where torch emulates them (measured on an AVX2-only
     AMD EPYC: 0.9 against 79 GFLOP/s at n = 1,024; small products, n ≤ 128, can time either way there). Cached per
     process; ≈ 1 s on such a CPU at the default size, milliseconds where bfloat16 is native."""
-    dev = torch.device(device)
-    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    a = torch.randn(n, n, device=dev)
-
-    def seconds(x: torch.Tensor) -> float:
-        x @ x
-        sync()
-        best = math.inf
-        for _ in range(repeats):
-            t = time.perf_counter()
-            x @ x
-            sync()
-            best = min(best, time.perf_counter() - t)
-        return max(best, 1e-9)
-
-    return seconds(a) / seconds(a.to(torch.bfloat16))
-
-
-def cpu_capability() -> str | None:
-    """torch's CPU kernel level on this machine (``DEFAULT``, ``AVX2``, ``AVX512``, …; None where unknown)."""
-    try:
-        return torch.backends.cpu.get_cpu_capability()
-    except Exception:  # noqa: BLE001 — an older torch or an unusual build
-        return None
+    return matmul_seconds(n, torch.float32, device, repeats) / matmul_seconds(n, torch.bfloat16, device, repeats)
 
 
 def slow_bfloat16_message(precision: str, device: torch.device | str = "cpu") -> str | None:
@@ -79,6 +77,6 @@ def slow_bfloat16_message(precision: str, device: torch.device | str = "cpu") ->
         return None
     where = f"this {kind}"
     if kind == "cpu":
-        where = f"this CPU (torch CPU capability {cpu_capability()}: no native bfloat16)"
+        where = f"this CPU (torch CPU capability {torch_cpu_capability()}: no native bfloat16)"
     return (f"a bfloat16 matrix product runs {1 / speedup:.1f}× slower than float32's on {where}: bfloat16 will be "
             "slower, not faster — use float32")
